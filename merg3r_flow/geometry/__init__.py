@@ -1,0 +1,1 @@
+"""Geometry: pure functions grouped by topic (cameras, rotations, similarity transforms)."""

@@ -1,0 +1,11 @@
+"""The stage modules, one per stage, each thin over engine functions.
+
+``STAGES`` is the explicit, ordered registry that ``merg3r_flow.pipeline.default_pipeline`` uses.
+Stages that do not exist yet are simply not listed.
+"""
+
+from __future__ import annotations
+
+from merg3r_flow.pipeline import StageSpec
+
+STAGES: tuple[StageSpec, ...] = ()

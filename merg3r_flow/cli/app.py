@@ -1,0 +1,161 @@
+"""The ``merg3r`` application: stage commands, ``status``, and the error policy.
+
+Error policy: a ``UserError`` prints one line (``error: ...``) on stderr and exits with code 2;
+``--verbose`` adds the traceback. Any other exception is a bug: it propagates with its traceback
+and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from merg3r_flow import __version__
+from merg3r_flow.errors import UserError
+from merg3r_flow.pipeline import Pipeline, default_pipeline
+
+_state = {"verbose": False}
+console = Console(stderr=False, highlight=False)
+err_console = Console(stderr=True, highlight=False)
+
+
+def _print_outcome(outcome: Any, message: str | None) -> None:
+    if message is not None:
+        err_console.print(message)
+        return
+    m = outcome.manifest
+    if not outcome.ran:
+        console.print(f"{outcome.stage}: fresh, nothing to do (--force reruns)")
+        return
+    counts = ", ".join(f"{k}={v}" for k, v in m.summary.items() if not isinstance(v, dict | list))
+    console.print(
+        f"{outcome.stage}: done in {m.wall_time_s:.1f} s, peak RSS "
+        f"{m.peak_rss_bytes / 2**20:.0f} MiB ({outcome.reason}){'; ' + counts if counts else ''}"
+    )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"merg3r-flow {__version__}")
+        raise typer.Exit(0)
+
+
+def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
+    def status(
+        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        as_json: Annotated[bool, typer.Option("--json", help="print JSON for scripts")] = False,
+    ) -> None:
+        """Show each stage as fresh, stale (with the reason) or missing."""
+        from merg3r_flow.staleness import pipeline_status
+        from merg3r_flow.workspace import Workspace
+
+        ws = Workspace(workspace)
+        if not ws.root.is_dir():
+            raise UserError(f"{workspace}: no such workspace directory")
+        states = pipeline_status(ws, pipeline())
+        if as_json:
+            rows = [
+                {
+                    "stage": s.stage,
+                    "state": s.state,
+                    "reason": s.reason,
+                    "finished_at": s.manifest.finished_at.isoformat() if s.manifest else None,
+                    "wall_time_s": s.manifest.wall_time_s if s.manifest else None,
+                }
+                for s in states
+            ]
+            typer.echo(json.dumps(rows, indent=2))
+            return
+        table = Table(title=f"workspace {ws.root}")
+        for col in ("stage", "state", "reason", "finished", "time"):
+            table.add_column(col)
+        colour = {"fresh": "green", "stale": "yellow", "missing": "red"}
+        for s in states:
+            finished = s.manifest.finished_at.strftime("%Y-%m-%d %H:%M") if s.manifest else ""
+            took = f"{s.manifest.wall_time_s:.1f} s" if s.manifest else ""
+            table.add_row(s.stage, f"[{colour[s.state]}]{s.state}[/]", s.reason, finished, took)
+        console.print(table)
+
+    return status
+
+
+def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Typer:
+    """The typer application for ``pipeline`` (tests pass a pipeline of test stages)."""
+    from merg3r_flow.cli.stage_commands import make_stage_command
+
+    app = typer.Typer(
+        name="merg3r",
+        help="merg3r-flow: divide-and-conquer 3D reconstruction from large image collections.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+        rich_markup_mode=None,
+    )
+
+    @app.callback()
+    def _root(
+        verbose: Annotated[
+            bool, typer.Option("--verbose", "-v", help="show tracebacks of errors")
+        ] = False,
+        version: Annotated[
+            bool,
+            typer.Option(
+                "--version", help="print the version", is_eager=True, callback=_print_version
+            ),
+        ] = False,
+    ) -> None:
+        _state["verbose"] = verbose
+
+    for spec in pipeline().stages:
+        app.command(spec.name, help=spec.help)(make_stage_command(spec, pipeline, _print_outcome))
+    app.command("status")(_status_command(pipeline))
+    _register_tools(app)
+    return app
+
+
+def _register_tools(app: typer.Typer) -> None:
+    """Commands that are not pipeline stages."""
+    from merg3r_flow.cli.schemas_cmd import schemas_command
+
+    app.command("schemas")(schemas_command)
+
+
+def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
+    """Run ``app`` with the project's error policy; returns the exit code."""
+    _state["verbose"] = False
+    try:
+        app(args=argv, prog_name="merg3r", standalone_mode=False)
+    except typer.Exit as exc:
+        return exc.exit_code
+    except typer.TyperException as exc:  # usage errors: unknown option, missing argument, ...
+        exc.show()  # type: ignore[attr-defined]
+        return int(getattr(exc, "exit_code", 2))
+    except typer.Abort:
+        err_console.print("aborted")
+        return 130
+    except UserError as exc:
+        if _state["verbose"]:
+            traceback.print_exc()
+        message = " ".join(str(exc).split())
+        err_console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console-script entry point."""
+    code = run_cli(build_app(), argv)
+    if argv is None:
+        sys.exit(code)
+    return code

@@ -1,0 +1,137 @@
+"""Typer commands generated from the stage registry: one ``merg3r <stage>`` per stage.
+
+Every field of a stage's parameter model becomes an option (``subset_size`` -> ``--subset-size``)
+whose default is "not given", so that values resolve as defaults < merg3r.yaml < command line.
+Fields of types a command line cannot express (lists, nested models) are configuration-file only.
+"""
+
+from __future__ import annotations
+
+import inspect
+import types
+import typing
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import typer
+from pydantic import BaseModel
+from pydantic.fields import FieldInfo
+
+from merg3r_flow.pipeline import Pipeline, StageSpec
+
+_SIMPLE = (int, float, str, Path)
+
+
+def _unwrap(tp: Any) -> Any:
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return tp
+
+
+def _default_text(field: FieldInfo) -> str:
+    if field.is_required():
+        return "required"
+    default = field.get_default(call_default_factory=True)
+    return f"default: {default}"
+
+
+def option_for_field(name: str, field: FieldInfo) -> inspect.Parameter | None:
+    """The CLI option of one parameter field, or None when the field is file-only."""
+    tp = _unwrap(field.annotation)
+    flag = "--" + name.replace("_", "-")
+    help_text = f"{field.description or ''} [{_default_text(field)}]".strip()
+    if tp is bool:
+        opt = typer.Option(f"{flag}/--no-{flag[2:]}", help=help_text, show_default=False)
+        annotation: Any = Annotated[bool | None, opt]
+    elif typing.get_origin(tp) is Literal:
+        choices = ", ".join(str(c) for c in typing.get_args(tp))
+        opt = typer.Option(flag, help=f"{help_text} (one of: {choices})", show_default=False)
+        annotation = Annotated[str | None, opt]
+    elif tp in _SIMPLE:
+        opt = typer.Option(flag, help=help_text, show_default=False)
+        annotation = Annotated[tp | None, opt]
+    else:
+        return None
+    return inspect.Parameter(
+        name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=annotation
+    )
+
+
+def cli_fields(model: type[BaseModel]) -> list[str]:
+    """Names of the parameter fields that have a command-line option."""
+    return [n for n, f in model.model_fields.items() if option_for_field(n, f) is not None]
+
+
+def make_stage_command(
+    spec: StageSpec, pipeline: Callable[[], Pipeline], on_outcome: Callable[..., None]
+) -> Callable[..., None]:
+    """Build the typer command function of one stage."""
+
+    def command(**kwargs: Any) -> None:
+        from merg3r_flow.runner import run_stage, write_stamp
+        from merg3r_flow.workspace import Workspace
+
+        ws = Workspace(kwargs.pop("workspace"))
+        force = kwargs.pop("force")
+        device = kwargs.pop("device")
+        stamp = kwargs.pop("write_stamp")
+        overrides = {k: v for k, v in kwargs.items() if v is not None}
+        if stamp is not None:
+            write_stamp(ws, pipeline(), spec.name, overrides, stamp)
+            return
+        outcome = run_stage(
+            ws,
+            pipeline(),
+            spec.name,
+            overrides,
+            force=force,
+            device=device,
+            log=lambda msg: on_outcome(None, msg),
+        )
+        on_outcome(outcome, None)
+
+    params = [
+        inspect.Parameter(
+            "workspace",
+            inspect.Parameter.KEYWORD_ONLY,
+            annotation=Annotated[Path, typer.Argument(help="scene workspace directory")],
+        ),
+        inspect.Parameter(
+            "force",
+            inspect.Parameter.KEYWORD_ONLY,
+            default=False,
+            annotation=Annotated[bool, typer.Option("--force", help="rerun even when fresh")],
+        ),
+        inspect.Parameter(
+            "device",
+            inspect.Parameter.KEYWORD_ONLY,
+            default=None,
+            annotation=Annotated[
+                str | None, typer.Option("--device", help="torch device, e.g. cpu or cuda:0")
+            ],
+        ),
+        inspect.Parameter(
+            "write_stamp",
+            inspect.Parameter.KEYWORD_ONLY,
+            default=None,
+            annotation=Annotated[
+                Path | None,
+                typer.Option(
+                    "--write-stamp",
+                    hidden=True,
+                    help="write the Make parameter stamp to this file and exit",
+                ),
+            ],
+        ),
+    ]
+    for name, field in spec.params.model_fields.items():
+        option = option_for_field(name, field)
+        if option is not None:
+            params.append(option)
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    command.__name__ = spec.name.replace("-", "_")
+    command.__doc__ = spec.help
+    return command

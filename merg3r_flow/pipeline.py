@@ -1,0 +1,119 @@
+"""The stage registry: what each stage is called, its parameters, what it reads, how it runs.
+
+``default_pipeline()`` is the one explicit list of the project's stages, in run order. Tests build
+their own ``Pipeline`` of test stages with the same machinery.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel
+
+from merg3r_flow.workspace import Workspace
+
+
+@dataclass
+class StageContext:
+    """What a stage's ``run`` function receives.
+
+    Attributes:
+        workspace: the scene workspace.
+        params: the resolved parameters (the stage's params model).
+        out_dir: the directory the stage writes its artifacts into (``W/<stage>``).
+        inputs: the upstream stages' directories by stage name.
+        device: the requested torch device ('cpu', 'cuda:0', ...), or None for the default.
+    """
+
+    workspace: Workspace
+    params: Any
+    out_dir: Path
+    inputs: dict[str, Path]
+    device: str | None = None
+
+
+@dataclass
+class StageResult:
+    """What a stage's ``run`` function returns.
+
+    Attributes:
+        outputs: paths (relative to ``out_dir``) of every artifact it wrote.
+        summary: key counts for the manifest and the CLI summary.
+        device: the device actually used.
+    """
+
+    outputs: list[str]
+    summary: dict[str, Any] = field(default_factory=dict)
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One stage of the pipeline.
+
+    Attributes:
+        name: the CLI and directory name ('embed', 'infer-subset', ...).
+        help: one-line description (the CLI help).
+        params: pydantic model of the parameters (its fields become CLI options).
+        upstream: names of the stages whose outputs it reads.
+        run: the engine entry point.
+        external_inputs: fingerprints of user files the stage reads (e.g. the image folder),
+            computed from the parameters, so that a changed input makes it stale.
+    """
+
+    name: str
+    help: str
+    params: type[BaseModel]
+    upstream: tuple[str, ...]
+    run: Callable[[StageContext], StageResult]
+    external_inputs: Callable[[Any], Mapping[str, str]] | None = None
+
+    @property
+    def section(self) -> str:
+        """The configuration-file section of this stage (its name)."""
+        return self.name
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """An ordered set of stages, each upstream of the ones after it."""
+
+    stages: tuple[StageSpec, ...]
+
+    def __post_init__(self) -> None:
+        seen: set[str] = set()
+        for spec in self.stages:
+            missing = [u for u in spec.upstream if u not in seen]
+            if missing:
+                raise ValueError(f"stage {spec.name}: upstream {missing} must come before it")
+            seen.add(spec.name)
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.stages]
+
+    def get(self, name: str) -> StageSpec:
+        for spec in self.stages:
+            if spec.name == name:
+                return spec
+        raise KeyError(name)
+
+    def downstream(self, name: str) -> list[str]:
+        """Stages that depend on ``name``, directly or transitively, in run order."""
+        affected = {name}
+        out = []
+        for spec in self.stages:
+            if any(u in affected for u in spec.upstream):
+                affected.add(spec.name)
+                out.append(spec.name)
+        return out
+
+
+def default_pipeline() -> Pipeline:
+    """The project's stages in run order (the one explicit registry)."""
+    from merg3r_flow.stages import STAGES
+
+    return Pipeline(STAGES)

@@ -1,0 +1,163 @@
+"""Run one stage: resolve parameters, lock, skip when fresh, run, hash outputs, write manifest."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from merg3r_flow import __version__
+from merg3r_flow.config import check_sections, params_dict
+from merg3r_flow.errors import StageError
+from merg3r_flow.hashing import hash_json, hash_tree
+from merg3r_flow.lock import stage_lock
+from merg3r_flow.pipeline import Pipeline, StageContext
+from merg3r_flow.resources import ResourceMonitor
+from merg3r_flow.schemas.manifest import Manifest, OutputRecord
+from merg3r_flow.staleness import (
+    StageState,
+    external_inputs,
+    resolve_stage_params,
+    stage_state,
+    tree_size,
+)
+from merg3r_flow.store import clean_temporaries, write_json
+from merg3r_flow.workspace import Workspace
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What ``run_stage`` did: ran (with the reason), or found the stage fresh."""
+
+    stage: str
+    ran: bool
+    reason: str
+    manifest: Manifest
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+def current_states(ws: Workspace, pipeline: Pipeline, upto: str) -> dict[str, StageState]:
+    """States of the stages before ``upto`` (parameters from defaults and the file)."""
+    states: dict[str, StageState] = {}
+    for spec in pipeline.stages:
+        if spec.name == upto:
+            break
+        params = resolve_stage_params(ws, spec)
+        states[spec.name] = stage_state(ws, spec, params, states, external_inputs(spec, params))
+    return states
+
+
+def run_stage(
+    ws: Workspace,
+    pipeline: Pipeline,
+    name: str,
+    overrides: dict[str, Any] | None = None,
+    *,
+    force: bool = False,
+    device: str | None = None,
+    log: Log = lambda _msg: None,
+) -> RunOutcome:
+    """Run stage ``name`` of ``pipeline`` in ``ws`` unless it is fresh (or ``force``).
+
+    The old manifest is removed before the stage writes anything, so an interrupted run is never
+    mistaken for a finished one; the new manifest is written last.
+    """
+    spec = pipeline.get(name)
+    path = ws.config_path()
+    check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
+    params = resolve_stage_params(ws, spec, overrides)
+    external = external_inputs(spec, params)
+    upstream = current_states(ws, pipeline, name)
+    for up in spec.upstream:
+        if upstream[up].manifest is None:
+            raise StageError(
+                f"stage '{name}' needs the output of '{up}': run `merg3r {up} {ws.root}` first"
+            )
+        if upstream[up].state != "fresh":
+            log(f"warning: upstream '{up}' is stale ({upstream[up].reason}); using its last output")
+
+    out_dir = ws.stage_dir(name)
+    with stage_lock(out_dir / ".lock", f"stage '{name}'"):
+        state = stage_state(ws, spec, params, upstream, external)
+        if state.state == "fresh" and not force:
+            assert state.manifest is not None
+            os.utime(ws.manifest_path(name))  # settles Make, whose targets are the manifests
+            return RunOutcome(name, False, "fresh", state.manifest)
+        reason = "forced" if force else state.reason
+        ws.manifest_path(name).unlink(missing_ok=True)
+        clean_temporaries(out_dir)
+        started = _now()
+        context = StageContext(
+            workspace=ws,
+            params=params,
+            out_dir=out_dir,
+            inputs={up: ws.stage_dir(up) for up in spec.upstream},
+            device=device,
+        )
+        with ResourceMonitor() as monitor:
+            result = spec.run(context)
+        outputs = {}
+        for rel in result.outputs:
+            target = out_dir / rel
+            if not target.exists():
+                raise RuntimeError(f"stage '{name}' reported output {rel} but did not write it")
+            outputs[rel] = OutputRecord(hash=hash_tree(target), bytes=tree_size(target))
+        inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
+        inputs.update(external)
+        current = params_dict(params)
+        manifest = Manifest(
+            stage=name,
+            params=current,
+            params_hash=hash_json(current),
+            inputs=inputs,
+            outputs=outputs,
+            output_hash=hash_json({k: v.hash for k, v in sorted(outputs.items())}),
+            package_version=__version__,
+            started_at=started,
+            finished_at=_now(),
+            wall_time_s=monitor.wall_time_s,
+            peak_rss_bytes=monitor.peak_rss_bytes,
+            device=result.device,
+            peak_gpu_bytes=monitor.peak_gpu_bytes,
+            summary=result.summary,
+        )
+        write_json(ws.manifest_path(name), manifest)
+    return RunOutcome(name, True, reason, manifest)
+
+
+def write_stamp(
+    ws: Workspace,
+    pipeline: Pipeline,
+    name: str,
+    overrides: dict[str, Any] | None,
+    stamp_path: os.PathLike[str] | str,
+) -> bool:
+    """Write the stage's parameter stamp for Make; rewrite it only when its content changes.
+
+    The stamp holds the resolved parameters and the fingerprints of user inputs, i.e. all that
+    decides freshness apart from the upstream manifests (which are Make prerequisites). Returns
+    whether the file changed.
+    """
+    from pathlib import Path
+
+    from merg3r_flow.hashing import canonical_json
+    from merg3r_flow.store import atomic_path
+
+    spec = pipeline.get(name)
+    params = resolve_stage_params(ws, spec, overrides)
+    content = canonical_json(
+        {"params": params_dict(params), "inputs": external_inputs(spec, params)}
+    )
+    stamp = Path(stamp_path)
+    if stamp.is_file() and stamp.read_text() == content:
+        return False
+    with atomic_path(stamp) as tmp:
+        tmp.write_text(content)
+    return True

@@ -1,0 +1,147 @@
+"""Is a stage fresh, stale (and why), or missing?
+
+A stage is fresh when its manifest exists, its parameter hash matches the current resolved
+parameters, its recorded input hashes match the current upstream manifests (and user-file
+fingerprints), its upstream stages are fresh, and every recorded output is still on disk with
+its recorded size.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel
+
+from merg3r_flow.config import params_dict, resolve_params
+from merg3r_flow.errors import ArtifactError, UserError
+from merg3r_flow.hashing import hash_json
+from merg3r_flow.pipeline import Pipeline, StageSpec
+from merg3r_flow.schemas.manifest import Manifest
+from merg3r_flow.store import read_json
+from merg3r_flow.workspace import Workspace
+
+State = Literal["fresh", "stale", "missing"]
+
+
+@dataclass(frozen=True)
+class StageState:
+    """The state of one stage and a one-line reason."""
+
+    stage: str
+    state: State
+    reason: str
+    manifest: Manifest | None = None
+
+
+def tree_size(path: Path) -> int:
+    """Bytes of a file, or of all files under a directory."""
+    if path.is_file():
+        return path.stat().st_size
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        total += sum((Path(root) / f).stat().st_size for f in files)
+    return total
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def describe_param_change(old: dict[str, Any], new: dict[str, Any]) -> str:
+    """'k: 5 -> 10, seed: 0 -> 1' for the keys whose values differ."""
+    keys = sorted(set(old) | set(new))
+    changed = [k for k in keys if old.get(k) != new.get(k)]
+    return ", ".join(f"{k}: {_short(old.get(k))} -> {_short(new.get(k))}" for k in changed[:4]) + (
+        f" (+{len(changed) - 4} more)" if len(changed) > 4 else ""
+    )
+
+
+def read_manifest(ws: Workspace, stage: str, unit: str | None = None) -> Manifest | None:
+    """The stage's manifest, None when absent; ArtifactError when damaged."""
+    path = ws.manifest_path(stage, unit)
+    if not path.is_file():
+        return None
+    return read_json(path, Manifest)
+
+
+def stage_state(
+    ws: Workspace,
+    spec: StageSpec,
+    params: BaseModel,
+    upstream_states: dict[str, StageState],
+    external: dict[str, str] | None = None,
+) -> StageState:
+    """State of ``spec`` given its resolved ``params`` and the states of its upstream stages."""
+    try:
+        manifest = read_manifest(ws, spec.name)
+    except ArtifactError as exc:
+        return StageState(spec.name, "stale", f"manifest is damaged: {exc}")
+    if manifest is None:
+        return StageState(spec.name, "missing", "never run (no manifest)")
+    current = params_dict(params)
+    if manifest.params_hash != hash_json(current):
+        change = describe_param_change(manifest.params, current)
+        return StageState(spec.name, "stale", f"parameters changed: {change}", manifest)
+    for up in spec.upstream:
+        up_state = upstream_states[up]
+        if up_state.manifest is None:
+            return StageState(spec.name, "stale", f"upstream '{up}' has no output", manifest)
+        if manifest.inputs.get(up) != up_state.manifest.output_hash:
+            return StageState(
+                spec.name, "stale", f"upstream '{up}' changed since this ran", manifest
+            )
+        if up_state.state != "fresh":
+            return StageState(spec.name, "stale", f"upstream '{up}' is stale", manifest)
+    for key, value in (external or {}).items():
+        if manifest.inputs.get(key) != value:
+            return StageState(spec.name, "stale", f"input '{key}' changed since this ran", manifest)
+    stage_dir = ws.stage_dir(spec.name)
+    for rel, record in manifest.outputs.items():
+        path = stage_dir / rel
+        if not path.exists():
+            return StageState(spec.name, "stale", f"output {rel} is missing", manifest)
+        if tree_size(path) != record.bytes:
+            return StageState(spec.name, "stale", f"output {rel} was modified", manifest)
+    return StageState(spec.name, "fresh", "up to date", manifest)
+
+
+def resolve_stage_params(
+    ws: Workspace, spec: StageSpec, overrides: dict[str, Any] | None = None
+) -> BaseModel:
+    """Resolved parameters of a stage: defaults < workspace configuration < overrides."""
+    config = ws.read_config()
+    path = ws.config_path()
+    return resolve_params(
+        spec.params,
+        spec.section,
+        config.get(spec.section),
+        overrides,
+        file_name=str(path) if path else "defaults",
+    )
+
+
+def external_inputs(spec: StageSpec, params: BaseModel) -> dict[str, str]:
+    return dict(spec.external_inputs(params)) if spec.external_inputs else {}
+
+
+def pipeline_status(ws: Workspace, pipeline: Pipeline) -> list[StageState]:
+    """State of every stage, with parameters from defaults and the configuration file."""
+    from merg3r_flow.config import check_sections
+
+    path = ws.config_path()
+    check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
+    states: dict[str, StageState] = {}
+    for spec in pipeline.stages:
+        try:
+            params = resolve_stage_params(ws, spec)
+            external = external_inputs(spec, params)
+        except UserError as exc:  # reported in the table, not fatal for the other stages
+            state: State = "missing" if not ws.manifest_path(spec.name).is_file() else "stale"
+            states[spec.name] = StageState(spec.name, state, f"cannot resolve: {exc}")
+            continue
+        states[spec.name] = stage_state(ws, spec, params, states, external)
+    return list(states.values())

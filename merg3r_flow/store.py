@@ -1,0 +1,376 @@
+"""Artifact I/O: the one module that writes and reads Zarr groups, Parquet tables and JSON.
+
+Every write is atomic: the artifact is written into a temporary sibling (``.tmp.<name>.<pid>.<n>``),
+flushed to disk (fsync of every file and directory), then renamed onto its final name. A crash
+never leaves partial data under the final name; leftovers of dead writers are removed by
+``clean_temporaries``. Every read validates the artifact against its schema (name, version,
+columns or arrays, dtypes and shapes) before returning it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import os
+import re
+import shutil
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from merg3r_flow.errors import ArtifactError
+from merg3r_flow.schemas.base import (
+    SCHEMA_KEY,
+    VERSION_KEY,
+    ArtifactSchema,
+    JsonSchema,
+    TableSchema,
+    ZarrSchema,
+    arrow_type,
+)
+
+J = TypeVar("J", bound=JsonSchema)
+Z = TypeVar("Z", bound=ZarrSchema)
+
+_TMP_PREFIX = ".tmp."
+_OLD_PREFIX = ".old."
+_counter = itertools.count()
+_TMP_RE = re.compile(r"^\.(tmp|old)\..+\.(\d+)\.\d+$")
+
+
+# --------------------------------------------------------------------------- atomic primitives
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(path: Path) -> None:
+    """fsync every file and directory under ``path`` (or the file itself)."""
+    if path.is_file():
+        _fsync_path(path)
+        return
+    for root, _dirs, files in os.walk(path):
+        for name in files:
+            _fsync_path(Path(root) / name)
+        _fsync_path(Path(root))
+
+
+def _sibling(final: Path, prefix: str) -> Path:
+    return final.parent / f"{prefix}{final.name}.{os.getpid()}.{next(_counter)}"
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+@contextlib.contextmanager
+def atomic_path(final: Path) -> Iterator[Path]:
+    """Yield a temporary sibling path to write a file or directory into; publish it on success.
+
+    On normal exit the temporary is fsynced and renamed onto ``final`` (an existing directory
+    is first moved aside, then removed). On an exception it is deleted and ``final`` is left as
+    it was.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _sibling(final, _TMP_PREFIX)
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise RuntimeError(f"atomic write of {final}: nothing was written")
+        fsync_tree(tmp)
+        if final.is_dir() and not final.is_symlink():
+            old = _sibling(final, _OLD_PREFIX)
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        _fsync_path(final.parent)
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_temporaries(directory: Path) -> list[Path]:
+    """Remove temporaries left in ``directory`` by writers that are no longer running."""
+    removed: list[Path] = []
+    if not Path(directory).is_dir():
+        return removed
+    for entry in Path(directory).iterdir():
+        m = _TMP_RE.match(entry.name)
+        if m and not _pid_alive(int(m.group(2))):
+            _remove(entry)
+            removed.append(entry)
+    return removed
+
+
+# --------------------------------------------------------------------------- schema checks
+
+
+def _check_stamp(
+    path: Path, found_name: Any, found_version: Any, schema: type[ArtifactSchema]
+) -> None:
+    if found_name is None:
+        raise ArtifactError(
+            f"{path}: not a merg3r-flow artifact (no schema stamp); rerun the stage that writes it"
+        )
+    if found_name != schema.SCHEMA_NAME:
+        raise ArtifactError(
+            f"{path}: holds a '{found_name}' artifact where '{schema.SCHEMA_NAME}' was expected"
+        )
+    if int(found_version) != schema.SCHEMA_VERSION:
+        from merg3r_flow import __version__
+
+        raise ArtifactError(
+            f"{path}: '{found_name}' schema version {found_version} is not readable by "
+            f"merg3r-flow {__version__} (it reads version {schema.SCHEMA_VERSION}); rerun the "
+            "stage that wrote it with --force"
+        )
+
+
+def _require(path: Path) -> None:
+    if not path.exists():
+        raise ArtifactError(f"{path}: artifact is missing; run the stage that writes it first")
+
+
+# --------------------------------------------------------------------------- JSON
+
+
+def write_json(path: Path, document: JsonSchema) -> None:
+    """Write a JSON artifact atomically, stamped with its schema name and version."""
+    payload = {SCHEMA_KEY: document.SCHEMA_NAME, VERSION_KEY: document.SCHEMA_VERSION}
+    payload.update(document.model_dump(mode="json"))
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: Path, schema: type[J]) -> J:
+    """Read and validate a JSON artifact."""
+    path = Path(path)
+    _require(path)
+    try:
+        payload = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(
+            f"{path}: unreadable JSON ({exc}); rerun the stage that writes it"
+        ) from exc
+    if not isinstance(payload, dict):
+        raise ArtifactError(f"{path}: expected a JSON object; rerun the stage that writes it")
+    _check_stamp(path, payload.pop(SCHEMA_KEY, None), payload.pop(VERSION_KEY, 0), schema)
+    try:
+        return schema.model_validate(payload)
+    except ValueError as exc:
+        first = str(exc).splitlines()[1:3]
+        raise ArtifactError(
+            f"{path}: does not match schema '{schema.SCHEMA_NAME}': {' '.join(first)}"
+        ) from exc
+
+
+# --------------------------------------------------------------------------- Parquet
+
+
+def _parse_arrow(name: str) -> pa.DataType:
+    if name.startswith("list<") and name.endswith(">"):
+        return pa.list_(_parse_arrow(name[5:-1]))
+    return {"string": pa.string(), "bool": pa.bool_()}.get(name) or pa.type_for_alias(name)
+
+
+def arrow_schema(schema: type[TableSchema]) -> pa.Schema:
+    """The Arrow schema of a table contract, with its stamp in the metadata."""
+    fields = []
+    for column in schema.model_fields:
+        type_name, nullable = arrow_type(schema, column)
+        fields.append(pa.field(column, _parse_arrow(type_name), nullable=nullable))
+    meta = {SCHEMA_KEY: schema.SCHEMA_NAME, VERSION_KEY: str(schema.SCHEMA_VERSION)}
+    return pa.schema(fields, metadata=meta)
+
+
+def to_table(schema: type[TableSchema], columns: Mapping[str, Any] | pa.Table) -> pa.Table:
+    """Build an Arrow table of a contract from columns (lists or numpy arrays), validated."""
+    target = arrow_schema(schema)
+    if isinstance(columns, pa.Table):
+        columns = {name: columns.column(name) for name in columns.column_names}
+    given, expected = set(columns), set(target.names)
+    if given != expected:
+        raise ValueError(
+            f"table '{schema.SCHEMA_NAME}': columns {sorted(given ^ expected)} do not match the "
+            f"schema (expected {sorted(expected)})"
+        )
+    arrays = []
+    for field in target:
+        values = columns[field.name]
+        if isinstance(values, np.ndarray) and values.ndim > 1:
+            values = list(values)
+        arrays.append(
+            pa.array(values, type=field.type)
+            if not isinstance(values, pa.ChunkedArray)
+            else values.cast(field.type)
+        )
+    table = pa.Table.from_arrays(arrays, schema=target)
+    _check_nulls(schema, table, "<new table>")
+    return table
+
+
+def _check_nulls(schema: type[TableSchema], table: pa.Table, where: str) -> None:
+    for field in table.schema:
+        if not field.nullable and table.column(field.name).null_count:
+            raise ArtifactError(
+                f"{where}: column '{field.name}' of '{schema.SCHEMA_NAME}' has nulls"
+            )
+
+
+def write_table(
+    path: Path, schema: type[TableSchema], columns: Mapping[str, Any] | pa.Table
+) -> pa.Table:
+    """Write a Parquet table atomically; returns the validated Arrow table."""
+    table = to_table(schema, columns)
+    with atomic_path(Path(path)) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return table
+
+
+def read_table(path: Path, schema: type[TableSchema]) -> pa.Table:
+    """Read a Parquet table and check its stamp, columns, types and nulls."""
+    path = Path(path)
+    _require(path)
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise ArtifactError(
+            f"{path}: unreadable Parquet ({exc}); rerun the stage that writes it"
+        ) from exc
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    _check_stamp(path, meta.get(SCHEMA_KEY), meta.get(VERSION_KEY, 0), schema)
+    target = arrow_schema(schema)
+    if set(table.column_names) != set(target.names):
+        raise ArtifactError(
+            f"{path}: columns {sorted(set(table.column_names) ^ set(target.names))} do not match "
+            f"schema '{schema.SCHEMA_NAME}'; rerun the stage that writes it"
+        )
+    for field in target:
+        if table.schema.field(field.name).type != field.type:
+            raise ArtifactError(
+                f"{path}: column '{field.name}' is {table.schema.field(field.name).type}, schema "
+                f"'{schema.SCHEMA_NAME}' says {field.type}"
+            )
+    _check_nulls(schema, table, str(path))
+    return table.select(target.names)
+
+
+# --------------------------------------------------------------------------- Zarr
+
+
+def _check_arrays(path: Path, schema: type[ZarrSchema], group: Any) -> None:
+    present = set(group.array_keys())
+    declared = set(schema.ARRAYS)
+    unknown = present - declared
+    missing = {k for k, spec in schema.ARRAYS.items() if not spec.optional} - present
+    if unknown or missing:
+        raise ArtifactError(
+            f"{path}: arrays do not match schema '{schema.SCHEMA_NAME}' "
+            f"(missing {sorted(missing)}, unknown {sorted(unknown)})"
+        )
+    sizes: dict[str, int] = {}
+    for key in sorted(present):
+        spec, array = schema.ARRAYS[key], group[key]
+        if np.dtype(array.dtype) != np.dtype(spec.dtype):
+            raise ArtifactError(f"{path}/{key}: dtype {array.dtype}, schema says {spec.dtype}")
+        if len(array.shape) != len(spec.dims):
+            raise ArtifactError(f"{path}/{key}: shape {array.shape}, schema says {spec.dims}")
+        for dim, n in zip(spec.dims, array.shape, strict=True):
+            if isinstance(dim, int):
+                if n != dim:
+                    raise ArtifactError(
+                        f"{path}/{key}: shape {array.shape}, schema says {spec.dims}"
+                    )
+            elif sizes.setdefault(dim, n) != n:
+                raise ArtifactError(
+                    f"{path}/{key}: dimension {dim} is {n} here but {sizes[dim]} in another array"
+                )
+
+
+@contextlib.contextmanager
+def zarr_writer(path: Path, schema: type[Z], attrs: Z) -> Iterator[Any]:
+    """Write a Zarr group atomically: yields the group (in a temporary sibling) to fill.
+
+    On exit the arrays are checked against ``schema.ARRAYS``, the attributes (``attrs``, with the
+    schema stamp) are written, and the group is published under ``path``.
+    """
+    import zarr
+
+    if not isinstance(attrs, schema):
+        raise TypeError(f"attrs must be a {schema.__name__}")
+    with atomic_path(Path(path)) as tmp:
+        group = zarr.open_group(str(tmp), mode="w")
+        yield group
+        _check_arrays(Path(path), schema, group)
+        group.attrs.update(
+            {
+                SCHEMA_KEY: schema.SCHEMA_NAME,
+                VERSION_KEY: schema.SCHEMA_VERSION,
+                **attrs.model_dump(mode="json"),
+            }
+        )
+
+
+def write_zarr(
+    path: Path,
+    schema: type[Z],
+    attrs: Z,
+    arrays: Mapping[str, np.ndarray],
+    chunks: Mapping[str, tuple[int, ...]] | None = None,
+) -> None:
+    """Write a Zarr group of in-memory arrays atomically (see ``zarr_writer`` for streaming)."""
+    chunks = dict(chunks or {})
+    with zarr_writer(path, schema, attrs) as group:
+        for key, value in arrays.items():
+            value = np.asarray(value)
+            group.create_array(key, data=value, chunks=chunks.get(key, "auto"))
+
+
+def open_zarr(path: Path, schema: type[Z]) -> tuple[Any, Z]:
+    """Open a Zarr group read-only, validated; returns (group, attributes model)."""
+    import zarr
+
+    path = Path(path)
+    _require(path)
+    try:
+        group = zarr.open_group(str(path), mode="r")
+        attrs = dict(group.attrs)
+    except Exception as exc:  # zarr raises a variety of errors for damaged groups
+        raise ArtifactError(
+            f"{path}: unreadable Zarr group ({exc}); rerun the stage that writes it"
+        ) from exc
+    _check_stamp(path, attrs.pop(SCHEMA_KEY, None), attrs.pop(VERSION_KEY, 0), schema)
+    _check_arrays(path, schema, group)
+    try:
+        model = schema.model_validate(attrs)
+    except ValueError as exc:
+        raise ArtifactError(
+            f"{path}: attributes do not match schema '{schema.SCHEMA_NAME}'"
+        ) from exc
+    return group, model

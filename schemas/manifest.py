@@ -1,0 +1,45 @@
+"""The manifest every stage run writes last, next to its outputs (``<stage>/manifest.json``)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.schemas.base import JsonSchema
+
+
+class OutputRecord(BaseModel):
+    """One artifact a stage wrote: its content hash and size on disk."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    hash: str = Field(description="content hash of the file or directory tree (b2:...)")
+    bytes: int = Field(ge=0, description="total size in bytes")
+
+
+class Manifest(JsonSchema):
+    """What one stage run did, read and wrote. Written atomically after all outputs."""
+
+    SCHEMA_NAME: ClassVar[str] = "manifest"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    stage: str = Field(description="stage name, e.g. 'order'")
+    unit: str | None = Field(None, description="unit of a fanned-out stage, e.g. 'subset_0003'")
+    params: dict[str, Any] = Field(description="resolved parameters (defaults < file < CLI)")
+    params_hash: str = Field(description="hash of the canonical JSON of params")
+    inputs: dict[str, str] = Field(
+        description="input name -> hash: an upstream stage's output_hash, or a fingerprint of "
+        "user files for the first stage"
+    )
+    outputs: dict[str, OutputRecord] = Field(description="path relative to the stage dir -> record")
+    output_hash: str = Field(description="hash over all outputs; what downstream stages record")
+    package_version: str
+    started_at: datetime
+    finished_at: datetime
+    wall_time_s: float = Field(ge=0)
+    peak_rss_bytes: int = Field(ge=0, description="peak resident memory of the run")
+    device: str = Field(description="'cpu' or the torch device used, e.g. 'cuda:0'")
+    peak_gpu_bytes: int | None = Field(None, description="peak GPU memory when a GPU was used")
+    summary: dict[str, Any] = Field(default_factory=dict, description="key counts of the run")

@@ -1,0 +1,86 @@
+"""The CLI layer: generated stage options, status, error policy, exit codes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from merg3r_flow.cli.app import build_app, run_cli
+from tests.core import toy
+
+
+def cli(argv: list[str]) -> int:
+    return run_cli(build_app(toy.toy_pipeline), argv)
+
+
+def test_stage_command_options_from_params(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    assert cli(["a", "--help"]) == 0
+    out = capsys.readouterr().out
+    for flag in ("--n", "--scale", "--fail", "--no-fail", "--force", "--device"):
+        assert flag in out
+    assert "--write-stamp" not in out  # hidden (Make only)
+    assert "number of values [default: 4]" in out
+
+
+def test_run_status_and_noop(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    w = str(tmp_path / "w")
+    assert cli(["a", w, "--n", "3"]) == 0
+    assert "a: done in" in capsys.readouterr().out
+    assert cli(["a", w, "--n", "3"]) == 0
+    assert "a: fresh, nothing to do" in capsys.readouterr().out
+    assert cli(["status", w, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["stage"], r["state"]) for r in rows] == [
+        ("a", "stale"),
+        ("b", "missing"),
+        ("c", "missing"),
+    ]
+    assert rows[0]["reason"] == "parameters changed: n: 3 -> 4"  # the file/default says n=4
+    assert cli(["status", w]) == 0
+    out = capsys.readouterr().out
+    assert "missing" in out and "stale" in out
+
+
+def test_user_errors_are_one_line_with_exit_2(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    w = tmp_path / "w"
+    assert cli(["b", str(w)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: stage 'b' needs the output of 'a'")
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert cli(["a", str(w), "--n", "0"]) == 2
+    assert "option --n" in capsys.readouterr().err
+    assert cli(["status", str(tmp_path / "nowhere")]) == 2
+    assert "no such workspace" in capsys.readouterr().err
+
+
+def test_verbose_shows_traceback(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert cli(["--verbose", "b", str(tmp_path / "w")]) == 2
+    assert "Traceback" in capsys.readouterr().err
+
+
+def test_usage_errors_exit_non_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli(["a"]) == 2  # missing WORKSPACE argument
+    assert cli(["nosuchcommand"]) == 2
+
+
+def test_bugs_are_not_swallowed(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="injected"):
+        cli(["a", str(tmp_path / "w"), "--fail"])
+
+
+def test_console_script_exit_codes(tmp_path: Path) -> None:
+    exe = Path(sys.executable).with_name("merg3r")
+    ok = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=False)
+    assert ok.returncode == 0 and ok.stdout.startswith("merg3r-flow ")
+    bad = subprocess.run(
+        [str(exe), "status", str(tmp_path / "absent")], capture_output=True, text=True, check=False
+    )
+    assert bad.returncode == 2 and bad.stderr.startswith("error:")

@@ -1,0 +1,177 @@
+"""Manifests, staleness and the runner on a pipeline of test stages."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+from merg3r_flow.errors import ConfigError, StageError
+from merg3r_flow.runner import run_stage, write_stamp
+from merg3r_flow.schemas.manifest import Manifest
+from merg3r_flow.staleness import pipeline_status
+from merg3r_flow.store import read_json
+from merg3r_flow.workspace import Workspace
+from tests.core import toy
+
+
+@pytest.fixture()
+def ws(tmp_path: Path) -> Workspace:
+    toy.CALLS.clear()
+    return Workspace(tmp_path / "w")
+
+
+def run_all(ws: Workspace, **overrides: dict) -> list[str]:
+    pipe = toy.toy_pipeline()
+    ran = []
+    for name in pipe.names:
+        if run_stage(ws, pipe, name, overrides.get(name)).ran:
+            ran.append(name)
+    return ran
+
+
+def states(ws: Workspace) -> dict[str, tuple[str, str]]:
+    return {s.stage: (s.state, s.reason) for s in pipeline_status(ws, toy.toy_pipeline())}
+
+
+def test_fresh_after_run_and_noop_second_time(ws: Workspace) -> None:
+    assert {k: v[0] for k, v in states(ws).items()} == dict.fromkeys("abc", "missing")
+    assert run_all(ws) == ["a", "b", "c"]
+    assert {k: v[0] for k, v in states(ws).items()} == dict.fromkeys("abc", "fresh")
+    assert run_all(ws) == []
+    assert toy.CALLS == ["a", "b", "c"]
+
+
+def test_manifest_records_everything(ws: Workspace) -> None:
+    run_all(ws)
+    m = read_json(ws.manifest_path("b"), Manifest)
+    a = read_json(ws.manifest_path("a"), Manifest)
+    assert m.stage == "b" and m.params == {"offset": 0.0, "label": "x"}
+    assert m.inputs == {"a": a.output_hash}
+    assert set(m.outputs) == {"sums.parquet"} and m.outputs["sums.parquet"].bytes > 0
+    assert m.peak_rss_bytes > 10 * 2**20 and m.wall_time_s >= 0 and m.device == "cpu"
+    assert m.summary == {"rows": 4}
+    assert m.finished_at >= m.started_at
+
+
+def test_parameter_change_reruns_stage_and_dependents(ws: Workspace) -> None:
+    run_all(ws)
+    (ws.root / "merg3r.yaml").write_text("b:\n  offset: 2.0\n")
+    st = states(ws)
+    assert st["a"][0] == "fresh"
+    assert st["b"] == ("stale", "parameters changed: offset: 0.0 -> 2.0")
+    assert st["c"] == ("stale", "upstream 'b' is stale")
+    toy.CALLS.clear()
+    assert run_all(ws) == ["b", "c"]
+    assert toy.CALLS == ["b", "c"]
+
+
+def test_upstream_change_and_same_output(ws: Workspace) -> None:
+    run_all(ws)
+    pipe = toy.toy_pipeline()
+    # rerunning 'a' with identical output keeps 'b' fresh (hashes are of content)
+    assert run_stage(ws, pipe, "a", force=True).ran
+    assert states(ws)["b"][0] == "fresh"
+    run_stage(ws, pipe, "a", {"n": 6})
+    assert states(ws)["b"] == ("stale", "upstream 'a' changed since this ran")
+
+
+def test_deleted_and_modified_outputs_are_stale(ws: Workspace) -> None:
+    run_all(ws)
+    (ws.stage_dir("c") / "kept.txt").write_text("tampered, longer than before......")
+    assert states(ws)["c"] == ("stale", "output kept.txt was modified")
+    import shutil
+
+    shutil.rmtree(ws.stage_dir("a") / "values.zarr")
+    st = states(ws)
+    assert st["a"] == ("stale", "output values.zarr is missing")
+    assert st["b"] == ("stale", "upstream 'a' is stale")
+
+
+def test_force_reruns(ws: Workspace) -> None:
+    run_all(ws)
+    out = run_stage(ws, toy.toy_pipeline(), "c", force=True)
+    assert out.ran and out.reason == "forced"
+
+
+def test_cli_overrides_beat_file_values(ws: Workspace) -> None:
+    ws.root.mkdir(parents=True)
+    (ws.root / "merg3r.yaml").write_text("a:\n  n: 3\n  scale: 2.0\n")
+    out = run_stage(ws, toy.toy_pipeline(), "a", {"n": 7})
+    assert out.manifest.params == {"n": 7, "scale": 2.0, "fail": False}
+
+
+def test_missing_upstream_is_a_clear_error(ws: Workspace) -> None:
+    with pytest.raises(StageError, match=r"needs the output of 'a': run `merg3r a"):
+        run_stage(ws, toy.toy_pipeline(), "b")
+
+
+def test_failed_run_leaves_no_manifest_and_rerun_resumes(ws: Workspace) -> None:
+    pipe = toy.toy_pipeline()
+    run_stage(ws, pipe, "a")
+    with pytest.raises(RuntimeError, match="injected"):
+        run_stage(ws, pipe, "a", {"fail": True})
+    assert not ws.manifest_path("a").exists()  # old manifest removed before the run began
+    assert not (ws.stage_dir("a") / ".lock").exists()
+    assert states(ws)["a"][0] == "missing"
+    assert run_stage(ws, pipe, "a").ran
+
+
+def test_lock_blocks_a_second_run_and_stale_lock_is_cleared(ws: Workspace) -> None:
+    pipe = toy.toy_pipeline()
+    lock = ws.stage_dir("a") / ".lock"
+    lock.parent.mkdir(parents=True)
+    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "since": 0}))
+    with pytest.raises(StageError, match="already running on this workspace"):
+        run_stage(ws, pipe, "a")
+    # a lock of a process that no longer exists is stale and taken over
+    dead = 2**22 + 12345
+    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": dead, "since": 0}))
+    assert run_stage(ws, pipe, "a").ran
+    assert not lock.exists()
+
+
+def test_config_errors_list_valid_keys(ws: Workspace) -> None:
+    ws.root.mkdir(parents=True)
+    cfg = ws.root / "merg3r.yaml"
+    cfg.write_text("b:\n  ofset: 1\n")
+    with pytest.raises(ConfigError) as err:
+        run_stage(ws, toy.toy_pipeline(), "b")
+    assert str(err.value) == (
+        f"{cfg}: unknown key 'b.ofset' (did you mean 'offset'?); valid keys for b: offset, label"
+    )
+    cfg.write_text("bb:\n  offset: 1\n")
+    with pytest.raises(ConfigError, match=r"unknown section 'bb' \(did you mean 'b'\?\); valid"):
+        run_stage(ws, toy.toy_pipeline(), "a")
+    cfg.write_text("a:\n  n: zero\n")
+    with pytest.raises(ConfigError, match=r"'a.n': Input should be a valid integer"):
+        run_stage(ws, toy.toy_pipeline(), "a")
+    cfg.write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        run_stage(ws, toy.toy_pipeline(), "a")
+    cfg.unlink()
+    with pytest.raises(ConfigError, match=r"option --n: 'a.n': Input should be greater"):
+        run_stage(ws, toy.toy_pipeline(), "a", {"n": 0})
+
+
+def test_toml_configuration(ws: Workspace) -> None:
+    ws.root.mkdir(parents=True)
+    (ws.root / "merg3r.toml").write_text("[a]\nn = 2\n")
+    assert run_stage(ws, toy.toy_pipeline(), "a").manifest.params["n"] == 2
+    (ws.root / "merg3r.yaml").write_text("a: {}\n")
+    with pytest.raises(ConfigError, match="several configuration files"):
+        run_stage(ws, toy.toy_pipeline(), "a")
+
+
+def test_stamp_rewritten_only_on_change(ws: Workspace, tmp_path: Path) -> None:
+    pipe = toy.toy_pipeline()
+    stamp = tmp_path / "a.stamp"
+    assert write_stamp(ws, pipe, "a", {}, stamp)
+    mtime = stamp.stat().st_mtime_ns
+    assert not write_stamp(ws, pipe, "a", {}, stamp)
+    assert stamp.stat().st_mtime_ns == mtime
+    assert write_stamp(ws, pipe, "a", {"n": 9}, stamp)
+    assert json.loads(stamp.read_text())["params"]["n"] == 9

@@ -1,0 +1,213 @@
+"""Artifact store: round trips, atomic writes, schema refusal."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from datetime import UTC
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from merg3r_flow.errors import ArtifactError
+from merg3r_flow.schemas.base import ArraySpec
+from merg3r_flow.schemas.manifest import Manifest
+from merg3r_flow.store import (
+    atomic_path,
+    clean_temporaries,
+    open_zarr,
+    read_json,
+    read_table,
+    write_json,
+    write_table,
+    write_zarr,
+    zarr_writer,
+)
+from tests.core.toy import SumRow, ValuesGroup
+
+
+def _values(n: int = 5) -> dict[str, np.ndarray]:
+    return {
+        "values": np.linspace(0, 1, n, dtype=np.float32),
+        "pairs": np.arange(2 * n, dtype=np.int64).reshape(n, 2),
+    }
+
+
+def test_zarr_round_trip(tmp_path: Path) -> None:
+    arrays = _values()
+    write_zarr(
+        tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=2.5), arrays, chunks={"values": (2,)}
+    )
+    group, attrs = open_zarr(tmp_path / "v.zarr", ValuesGroup)
+    assert attrs.scale == 2.5
+    np.testing.assert_array_equal(group["values"][:], arrays["values"])
+    np.testing.assert_array_equal(group["pairs"][:], arrays["pairs"])
+    assert group["values"].chunks == (2,)
+
+
+def test_parquet_round_trip(tmp_path: Path) -> None:
+    write_table(
+        tmp_path / "t.parquet",
+        SumRow,
+        {"index": [0, 1], "value": np.array([0.5, 1.5]), "label": ["a", "b"]},
+    )
+    table = read_table(tmp_path / "t.parquet", SumRow)
+    assert table.column("label").to_pylist() == ["a", "b"]
+    assert str(table.schema.field("index").type) == "int64"
+
+
+def test_json_round_trip_and_stamp(tmp_path: Path) -> None:
+    from datetime import datetime
+
+    now = datetime.now(UTC)
+    m = Manifest(
+        stage="x",
+        params={"k": 1},
+        params_hash="h",
+        inputs={},
+        outputs={},
+        output_hash="o",
+        package_version="0",
+        started_at=now,
+        finished_at=now,
+        wall_time_s=0.0,
+        peak_rss_bytes=1,
+        device="cpu",
+    )
+    write_json(tmp_path / "m.json", m)
+    raw = json.loads((tmp_path / "m.json").read_text())
+    assert raw["_schema"] == "manifest" and raw["_schema_version"] == 1
+    assert read_json(tmp_path / "m.json", Manifest) == m
+
+
+def test_table_rejects_wrong_columns_and_nulls(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="columns"):
+        write_table(tmp_path / "t.parquet", SumRow, {"index": [0], "value": [1.0]})
+    with pytest.raises(ArtifactError, match="nulls"):
+        write_table(tmp_path / "t.parquet", SumRow, {"index": [0], "value": [None], "label": ["a"]})
+    assert not (tmp_path / "t.parquet").exists()
+
+
+def test_zarr_rejects_inconsistent_dims_and_unknown_arrays(tmp_path: Path) -> None:
+    bad = _values()
+    bad["pairs"] = np.zeros((3, 2), np.int64)
+    with pytest.raises(ArtifactError, match="dimension N"):
+        write_zarr(tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=1), bad)
+    extra = {**_values(), "other": np.zeros(3)}
+    with pytest.raises(ArtifactError, match="unknown"):
+        write_zarr(tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=1), extra)
+    assert not (tmp_path / "v.zarr").exists()
+    assert list(tmp_path.iterdir()) == []  # temporaries removed
+
+
+def test_refuses_other_schema_version(tmp_path: Path) -> None:
+    class ValuesV2(ValuesGroup):
+        SCHEMA_VERSION: ClassVar[int] = 2
+
+    class SumV2(SumRow):
+        SCHEMA_VERSION: ClassVar[int] = 2
+
+    write_zarr(tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=1), _values())
+    with pytest.raises(ArtifactError, match="schema version 1 is not readable.*reads version 2"):
+        open_zarr(tmp_path / "v.zarr", ValuesV2)
+    write_table(tmp_path / "t.parquet", SumRow, {"index": [0], "value": [1.0], "label": ["a"]})
+    with pytest.raises(ArtifactError, match="--force"):
+        read_table(tmp_path / "t.parquet", SumV2)
+
+
+def test_refuses_other_schema_name_and_unstamped(tmp_path: Path) -> None:
+    write_table(tmp_path / "t.parquet", SumRow, {"index": [0], "value": [1.0], "label": ["a"]})
+    write_zarr(tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=1), _values())
+
+    class OtherGroup(ValuesGroup):
+        SCHEMA_NAME: ClassVar[str] = "toy_other"
+
+    with pytest.raises(ArtifactError, match="'toy_values' artifact where 'toy_other'"):
+        open_zarr(tmp_path / "v.zarr", OtherGroup)
+    table = pq.read_table(tmp_path / "t.parquet").replace_schema_metadata({})
+    pq.write_table(table, tmp_path / "plain.parquet")
+    with pytest.raises(ArtifactError, match="not a merg3r-flow artifact"):
+        read_table(tmp_path / "plain.parquet", SumRow)
+
+
+def test_truncated_artifacts_are_detected(tmp_path: Path) -> None:
+    write_table(tmp_path / "t.parquet", SumRow, {"index": [0], "value": [1.0], "label": ["a"]})
+    data = (tmp_path / "t.parquet").read_bytes()
+    (tmp_path / "t.parquet").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ArtifactError, match="unreadable Parquet"):
+        read_table(tmp_path / "t.parquet", SumRow)
+    (tmp_path / "m.json").write_text('{"_schema": "manifest", "_sch')
+    with pytest.raises(ArtifactError, match="unreadable JSON"):
+        read_json(tmp_path / "m.json", Manifest)
+    with pytest.raises(ArtifactError, match="missing"):
+        read_table(tmp_path / "absent.parquet", SumRow)
+
+
+def test_exception_mid_write_keeps_old_artifact(tmp_path: Path) -> None:
+    target = tmp_path / "v.zarr"
+    write_zarr(target, ValuesGroup, ValuesGroup(scale=1.0), _values(5))
+    with (
+        pytest.raises(RuntimeError, match="boom"),
+        zarr_writer(target, ValuesGroup, ValuesGroup(scale=9.0)) as group,
+    ):
+        group.create_array("values", data=np.zeros(7, np.float32))
+        raise RuntimeError("boom")
+    group, attrs = open_zarr(target, ValuesGroup)
+    assert attrs.scale == 1.0 and group["values"].shape == (5,)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.zarr"]
+
+
+@pytest.mark.parametrize("kind", ["zarr", "parquet"])
+def test_killed_writer_never_publishes_partial_data(tmp_path: Path, kind: str) -> None:
+    """A process killed mid-write (os._exit) leaves only a temporary, which is cleaned up."""
+    script = textwrap.dedent(
+        f"""
+        import os, sys, numpy as np
+        sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
+        from merg3r_flow.store import zarr_writer, atomic_path
+        from tests.core.toy import ValuesGroup
+        target = sys.argv[1]
+        if {kind!r} == "zarr":
+            with zarr_writer(target, ValuesGroup, ValuesGroup(scale=1.0)) as g:
+                g.create_array("values", data=np.zeros(1000, np.float32), chunks=(10,))
+                os._exit(9)
+        else:
+            with atomic_path(target) as tmp:
+                with open(tmp, "wb") as f:
+                    f.write(b"PAR1" + b"x" * 1000)
+                    f.flush()
+                    os._exit(9)
+        """
+    )
+    target = tmp_path / ("v.zarr" if kind == "zarr" else "t.parquet")
+    proc = subprocess.run([sys.executable, "-c", script, str(target)], check=False)
+    assert proc.returncode == 9
+    assert not target.exists()
+    leftovers = [p for p in tmp_path.iterdir() if p.name.startswith(".tmp.")]
+    assert leftovers, "the killed writer should have left its temporary"
+    removed = clean_temporaries(tmp_path)
+    assert sorted(removed) == sorted(leftovers)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_clean_temporaries_spares_live_writers(tmp_path: Path) -> None:
+    live = tmp_path / f".tmp.x.zarr.{os.getpid()}.0"
+    live.mkdir()
+    assert clean_temporaries(tmp_path) == []
+    assert live.exists()
+
+
+def test_atomic_path_requires_content(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="nothing was written"), atomic_path(tmp_path / "f"):
+        pass
+
+
+def test_array_spec_is_strict() -> None:
+    with pytest.raises(ValueError):
+        ArraySpec(dtype="float32", dims=("N",), colour="red")  # type: ignore[call-arg]

@@ -1,7 +1,8 @@
 """A set of pinhole cameras in the project's conventions.
 
 Conventions (fixed for the whole project):
-- ``cam_from_world`` is the world-to-camera transform ``[R | t]`` (3x4): ``x_cam = R @ x_world + t``.
+- ``cam_from_world`` is the world-to-camera transform ``[R | t]`` (3x4):
+  ``x_cam = R @ x_world + t``.
 - Camera axes are OpenCV's: x right, y down, z forward.
 - Intrinsics ``K`` are in pixels of the stated ``width`` x ``height`` image, with the
   pixel-centre convention of OpenCV (the centre of the top-left pixel is (0, 0)).

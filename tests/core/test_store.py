@@ -114,7 +114,7 @@ def test_refuses_other_schema_version(tmp_path: Path) -> None:
         SCHEMA_VERSION: ClassVar[int] = 2
 
     write_zarr(tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=1), _values())
-    with pytest.raises(ArtifactError, match="schema version 1 is not readable.*reads version 2"):
+    with pytest.raises(ArtifactError, match=r"schema version 1 is not readable.*reads version 2"):
         open_zarr(tmp_path / "v.zarr", ValuesV2)
     write_table(tmp_path / "t.parquet", SumRow, {"index": [0], "value": [1.0], "label": ["a"]})
     with pytest.raises(ArtifactError, match="--force"):

@@ -21,9 +21,10 @@ JSON_DIR = Path(__file__).resolve().parent / "json"
 
 def artifact_schemas() -> list[type[ArtifactSchema]]:
     """Every artifact contract of the project."""
+    from merg3r_flow.eval.evaluate import EvalResult
     from merg3r_flow.schemas import artifacts
 
-    return [Manifest, *artifacts.ALL]
+    return [Manifest, *artifacts.ALL, EvalResult]
 
 
 def config_model() -> type[BaseModel]:

@@ -123,8 +123,10 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
 
 def _register_tools(app: typer.Typer) -> None:
     """Commands that are not pipeline stages."""
+    from merg3r_flow.cli.eval import eval_command
     from merg3r_flow.cli.schemas_cmd import schemas_command
 
+    app.command("eval")(eval_command)
     app.command("schemas")(schemas_command)
 
 

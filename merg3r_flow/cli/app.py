@@ -125,7 +125,9 @@ def _register_tools(app: typer.Typer) -> None:
     """Commands that are not pipeline stages."""
     from merg3r_flow.cli.eval import eval_command
     from merg3r_flow.cli.schemas_cmd import schemas_command
+    from merg3r_flow.cli.synth import synth_command
 
+    app.command("synth")(synth_command)
     app.command("eval")(eval_command)
     app.command("schemas")(schemas_command)
 

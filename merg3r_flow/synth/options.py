@@ -1,0 +1,101 @@
+"""Options and summary of the synthetic dataset generator (``merg3r synth``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from merg3r_flow.errors import ConfigError
+
+SceneName = Literal["room", "turntable", "house", "facade"]
+TrajectoryName = Literal["orbit", "walk", "random"]
+
+
+class SynthOptions(BaseModel):
+    """What to render. Scene units are metres; the world frame is z up.
+
+    Attributes:
+        scene: which scene to build.
+        trajectory: camera path; None uses the scene's natural one (room/turntable: orbit,
+            house/facade: walk).
+        num_frames: scene frames N (10..10000).
+        width, height: image size in pixels.
+        fov_deg: horizontal field of view; PINHOLE intrinsics with fx = fy and the principal
+            point at the image centre ((W - 1) / 2, (H - 1) / 2 in OpenCV pixel centres).
+        shuffle: give images names whose numbers are a random permutation of the video index.
+        distractors: frames of a different scene inserted at random video positions.
+        seed: random seed; the same options give byte-identical datasets.
+        image_format: png (lossless) or jpg (quality 95).
+        antialias: supersample pixels on geometric edges.
+        texture_size: side of the texture images in texels (power of two; smaller is faster).
+        cloud_points: candidate surface samples for the reference cloud (only those seen by a
+            scene camera are kept).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    scene: SceneName = "room"
+    trajectory: TrajectoryName | None = None
+    num_frames: int = Field(60, ge=10, le=10000)
+    width: int = Field(320, ge=16, le=4096)
+    height: int = Field(240, ge=16, le=4096)
+    fov_deg: float = Field(60.0, gt=10.0, lt=150.0)
+    shuffle: bool = True
+    distractors: int = Field(0, ge=0, le=10000)
+    seed: int = Field(0, ge=0)
+    image_format: Literal["png", "jpg"] = "png"
+    antialias: bool = True
+    texture_size: int = Field(512, ge=32, le=2048)
+    cloud_points: int = Field(200_000, ge=1000, le=5_000_000)
+
+    @field_validator("texture_size")
+    @classmethod
+    def _power_of_two(cls, value: int) -> int:
+        if value & (value - 1):
+            raise ValueError("must be a power of two (e.g. 256 or 512)")
+        return value
+
+    def resolved_trajectory(self) -> TrajectoryName:
+        """The trajectory actually used (the scene's natural one when ``trajectory`` is None)."""
+        if self.trajectory is not None:
+            return self.trajectory
+        return "walk" if self.scene in ("house", "facade") else "orbit"
+
+    def intrinsics(self) -> np.ndarray:
+        """[3, 3] K in pixels of (width, height), OpenCV pixel centres."""
+        f = (self.width / 2.0) / np.tan(np.deg2rad(self.fov_deg) / 2.0)
+        return np.array(
+            [[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]]
+        )
+
+
+def make_options(**values: object) -> SynthOptions:
+    """``SynthOptions(**values)``, with validation failures as a one-line ``ConfigError``."""
+    try:
+        return SynthOptions(**values)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        parts = []
+        for err in exc.errors():
+            name = ".".join(str(p) for p in err["loc"]) or "options"
+            parts.append(f"{name}={err.get('input')!r}: {err['msg']}")
+        raise ConfigError("invalid synth option " + "; ".join(parts)) from None
+
+
+class SynthSummary(BaseModel):
+    """What ``generate`` wrote."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    out_dir: Path
+    scene: str
+    trajectory: str
+    num_frames: int
+    num_distractors: int
+    width: int
+    height: int
+    cloud_points: int
+    seconds: float
+    frames_per_second: float

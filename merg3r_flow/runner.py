@@ -19,6 +19,7 @@ from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
     StageState,
     external_inputs,
+    last_overrides,
     resolve_stage_params,
     stage_state,
     tree_size,
@@ -49,7 +50,7 @@ def current_states(ws: Workspace, pipeline: Pipeline, upto: str) -> dict[str, St
     for spec in pipeline.stages:
         if spec.name == upto:
             break
-        params = resolve_stage_params(ws, spec)
+        params = resolve_stage_params(ws, spec, last_overrides(ws, spec))
         states[spec.name] = stage_state(ws, spec, params, states, external_inputs(spec, params))
     return states
 
@@ -112,10 +113,12 @@ def run_stage(
         inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
         inputs.update(external)
         current = params_dict(params)
+        given = {k for k, v in (overrides or {}).items() if v is not None}
         manifest = Manifest(
             stage=name,
             params=current,
             params_hash=hash_json(current),
+            cli_overrides={k: current[k] for k in sorted(given)},
             inputs=inputs,
             outputs=outputs,
             output_hash=hash_json({k: v.hash for k, v in sorted(outputs.items())}),

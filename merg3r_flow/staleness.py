@@ -124,6 +124,20 @@ def resolve_stage_params(
     )
 
 
+def last_overrides(ws: Workspace, spec: StageSpec) -> dict[str, Any]:
+    """The command-line parameters of the stage's last run (empty when none or unreadable).
+
+    Status and upstream checks resolve a stage's parameters as defaults < configuration file <
+    these, so a stage run with ``--images X`` stays fresh until the file, a default, an input
+    or an output changes; a new run with other options is compared with what it is given.
+    """
+    try:
+        manifest = read_manifest(ws, spec.name)
+    except ArtifactError:
+        return {}
+    return dict(manifest.cli_overrides) if manifest else {}
+
+
 def external_inputs(spec: StageSpec, params: BaseModel) -> dict[str, str]:
     return dict(spec.external_inputs(params)) if spec.external_inputs else {}
 
@@ -137,7 +151,7 @@ def pipeline_status(ws: Workspace, pipeline: Pipeline) -> list[StageState]:
     states: dict[str, StageState] = {}
     for spec in pipeline.stages:
         try:
-            params = resolve_stage_params(ws, spec)
+            params = resolve_stage_params(ws, spec, last_overrides(ws, spec))
             external = external_inputs(spec, params)
         except UserError as exc:  # reported in the table, not fatal for the other stages
             state: State = "missing" if not ws.manifest_path(spec.name).is_file() else "stale"

@@ -1,7 +1,116 @@
-"""Artifact contracts of the stages (tables and Zarr groups). ``ALL`` lists them."""
+"""Artifact contracts of the stages (tables and Zarr groups). ``ALL`` lists them.
+
+Image identity: ``image_id`` is the row of the image in ``embed/catalog.parquet`` (sorted by
+relative path, stable across reruns on the same folder); every later artifact refers to images
+by ``image_id``.
+"""
 
 from __future__ import annotations
 
-from merg3r_flow.schemas.base import ArtifactSchema
+from typing import Any, ClassVar, Literal
 
-ALL: list[type[ArtifactSchema]] = []
+from pydantic import Field
+
+from merg3r_flow.schemas.base import ArraySpec, ArtifactSchema, TableSchema, ZarrSchema
+
+
+class CatalogRow(TableSchema):
+    """``embed/catalog.parquet``: one row per image file found in the input."""
+
+    SCHEMA_NAME: ClassVar[str] = "catalog"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_id: int = Field(description="row index; stable id of the image in all artifacts")
+    relpath: str = Field(description="path relative to the image root (POSIX separators)")
+    width: int = Field(description="width in pixels after EXIF orientation (0 if bad)")
+    height: int = Field(description="height in pixels after EXIF orientation (0 if bad)")
+    channels: int = Field(description="stored channels: 1 gray, 2 gray+alpha, 3 RGB, 4 RGBA")
+    bit_depth: int = Field(description="stored bits per sample (8, 16, ...)")
+    size_bytes: int = Field(description="file size in bytes")
+    sha256: str = Field(description="hex SHA-256 of the file bytes")
+    duplicate_of: int | None = Field(description="image_id of an identical earlier file")
+    status: Literal["ok", "bad"] = Field(description="'bad' rows are skipped (--skip-bad)")
+    reason: str | None = Field(description="why the file is bad")
+    usable: bool = Field(description="ok and not a duplicate: takes part in reconstruction")
+
+
+class DescriptorsGroup(ZarrSchema):
+    """``embed/descriptors.zarr``: one global descriptor per usable image."""
+
+    SCHEMA_NAME: ClassVar[str] = "descriptors"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "image_ids": ArraySpec(dtype="int64", dims=("N",), description="catalogue image ids"),
+        "descriptors": ArraySpec(
+            dtype="float32", dims=("N", "D"), description="unit-L2 global descriptors"
+        ),
+    }
+
+    backend: str = Field(description="descriptor backend name")
+    backend_options: dict[str, Any] = Field(description="the backend's resolved options")
+    dimension: int = Field(description="descriptor length D")
+    image_root: str = Field(description="absolute folder the catalogue relpaths are relative to")
+
+
+class OrderRow(TableSchema):
+    """``order/order.parquet``: the pseudo-video, then the outliers pushed out of it."""
+
+    SCHEMA_NAME: ClassVar[str] = "order"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    rank: int | None = Field(description="position in the pseudo-video; null for outliers")
+    image_id: int
+    similarity_to_next: float | None = Field(description="similarity to the next image in order")
+    is_outlier: bool
+    outlier_reason: str | None
+
+
+class SimilarityGroup(ZarrSchema):
+    """``order/similarity.zarr``: the similarity of the usable images and the path's quality.
+
+    Rows and columns follow ``image_ids``. The exact top-k neighbour graph is always stored;
+    the dense matrix only up to ``store_dense_max_n`` images.
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "similarity"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "image_ids": ArraySpec(dtype="int64", dims=("N",)),
+        "neighbors": ArraySpec(
+            dtype="int64", dims=("N", "K"), description="row indices of the K most similar"
+        ),
+        "neighbor_similarity": ArraySpec(dtype="float32", dims=("N", "K")),
+        "similarity": ArraySpec(
+            dtype="float32", dims=("N", "N"), description="dense matrix M", optional=True
+        ),
+    }
+
+    representation: str = Field(description="how the path was solved: dense, sparse or graph")
+    path_weight: float = Field(description="sum of consecutive similarities along the path")
+    upper_bound: float = Field(description="provable upper bound on the best path weight")
+    gap: float = Field(description="1 - path_weight / upper_bound")
+    construction_weight: float = Field(description="path weight before local search")
+    moves: int = Field(description="improving local-search moves")
+    exact: bool = Field(description="the path is a proven optimum")
+    num_outliers: int
+
+
+class SubsetRow(TableSchema):
+    """``partition/subsets.parquet``: subset membership, one row per (subset, image)."""
+
+    SCHEMA_NAME: ClassVar[str] = "subsets"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    subset_id: int
+    position: int = Field(description="position of the image within its subset")
+    image_id: int
+    is_overlap: bool = Field(description="shared with the previous or the next subset")
+
+
+ALL: list[type[ArtifactSchema]] = [
+    CatalogRow,
+    DescriptorsGroup,
+    OrderRow,
+    SimilarityGroup,
+    SubsetRow,
+]

@@ -29,6 +29,10 @@ class Manifest(JsonSchema):
     unit: str | None = Field(None, description="unit of a fanned-out stage, e.g. 'subset_0003'")
     params: dict[str, Any] = Field(description="resolved parameters (defaults < file < CLI)")
     params_hash: str = Field(description="hash of the canonical JSON of params")
+    cli_overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="the parameters given on the command line (status re-applies them)",
+    )
     inputs: dict[str, str] = Field(
         description="input name -> hash: an upstream stage's output_hash, or a fingerprint of "
         "user files for the first stage"

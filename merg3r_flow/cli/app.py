@@ -23,8 +23,8 @@ from merg3r_flow.errors import UserError
 from merg3r_flow.pipeline import Pipeline, default_pipeline
 
 _state = {"verbose": False}
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
+console = Console(stderr=False, highlight=False, soft_wrap=True)
+err_console = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
 def _print_outcome(outcome: Any, message: str | None) -> None:

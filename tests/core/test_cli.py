@@ -36,15 +36,22 @@ def test_run_status_and_noop(capsys: pytest.CaptureFixture[str], tmp_path: Path)
     assert "a: fresh, nothing to do" in capsys.readouterr().out
     assert cli(["status", w, "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
+    # status re-applies the options of the last run: a is fresh as it was run
     assert [(r["stage"], r["state"]) for r in rows] == [
-        ("a", "stale"),
+        ("a", "fresh"),
         ("b", "missing"),
         ("c", "missing"),
     ]
-    assert rows[0]["reason"] == "parameters changed: n: 3 -> 4"  # the file/default says n=4
+    (tmp_path / "w" / "merg3r.yaml").write_text("a:\n  scale: 3.0\n")
+    assert cli(["status", w, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows[0]["reason"] == "parameters changed: scale: 1.0 -> 3.0"
+    # a plain run is compared with what it is given: n falls back to its default
+    assert cli(["a", w]) == 0
+    assert "parameters changed: n: 3 -> 4, scale: 1.0 -> 3.0" in capsys.readouterr().out
     assert cli(["status", w]) == 0
     out = capsys.readouterr().out
-    assert "missing" in out and "stale" in out
+    assert "missing" in out and "fresh" in out
 
 
 def test_user_errors_are_one_line_with_exit_2(

@@ -1,0 +1,130 @@
+"""The one explicit registry of global-descriptor backends: name -> (options model, factory).
+
+``create_backend("aliked-vlad", {"clusters": 64})`` validates the options with the backend's
+pydantic model and builds the backend. Unknown names and invalid options raise ConfigError.
+Backend modules are imported only when their backend is created (torch, transformers are heavy).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from merg3r_flow.descriptors.base import DescriptorBackend
+from merg3r_flow.errors import ConfigError
+
+DEFAULT_BACKEND = "aliked-vlad"
+"""The offline default, chosen by ordering quality in benchmarks/bench_embed.py."""
+
+
+@dataclass(frozen=True)
+class BackendSpec:
+    """How to build one backend: its options model and a factory taking validated options."""
+
+    options: Callable[[], type[BaseModel]]
+    factory: Callable[[Any], DescriptorBackend]
+    summary: str
+
+
+def _tiny_options() -> type[BaseModel]:
+    from merg3r_flow.descriptors.classic import TinyOptions
+
+    return TinyOptions
+
+
+def _tiny(o: Any) -> DescriptorBackend:
+    from merg3r_flow.descriptors.classic import TinyBackend
+
+    return TinyBackend(o)
+
+
+def _hist_options() -> type[BaseModel]:
+    from merg3r_flow.descriptors.classic import HistogramOptions
+
+    return HistogramOptions
+
+
+def _hist(o: Any) -> DescriptorBackend:
+    from merg3r_flow.descriptors.classic import HistogramBackend
+
+    return HistogramBackend(o)
+
+
+def _vlad_options() -> type[BaseModel]:
+    from merg3r_flow.descriptors.aliked_vlad import AlikedVladOptions
+
+    return AlikedVladOptions
+
+
+def _vlad(o: Any) -> DescriptorBackend:
+    from merg3r_flow.descriptors.aliked_vlad import AlikedVladBackend
+
+    return AlikedVladBackend(o)
+
+
+def _dino_options() -> type[BaseModel]:
+    from merg3r_flow.descriptors.dinov2 import Dinov2Options
+
+    return Dinov2Options
+
+
+def _dino(o: Any) -> DescriptorBackend:
+    from merg3r_flow.descriptors.dinov2 import Dinov2Backend
+
+    return Dinov2Backend(o)
+
+
+BACKENDS: dict[str, BackendSpec] = {
+    "aliked-vlad": BackendSpec(
+        _vlad_options, _vlad, "VLAD over ALIKED features, per-collection codebook (offline)"
+    ),
+    "histogram": BackendSpec(
+        _hist_options, _hist, "gradient-orientation + colour histograms + thumbnail (classical)"
+    ),
+    "tiny": BackendSpec(_tiny_options, _tiny, "16x16 gray thumbnail (classical baseline)"),
+    "dinov2": BackendSpec(
+        _dino_options, _dino, "DINOv2 mean patch token (needs local weights, transformers)"
+    ),
+}
+"""Every backend, by name. Add a backend here and nowhere else."""
+
+
+def backend_names() -> list[str]:
+    """Registered backend names, sorted."""
+    return sorted(BACKENDS)
+
+
+def backend_options(name: str, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
+    """Validated options object of backend ``name`` (ConfigError on unknown name/bad options)."""
+    spec = _spec(name)
+    model = spec.options()
+    if isinstance(options, model):
+        return options
+    if isinstance(options, BaseModel):
+        options = options.model_dump()
+    try:
+        return model.model_validate(dict(options or {}))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "options"
+        raise ConfigError(
+            f"invalid option {where!r} for descriptor backend {name!r}: {first['msg']}"
+        ) from exc
+
+
+def create_backend(
+    name: str, options: Mapping[str, Any] | BaseModel | None = None
+) -> DescriptorBackend:
+    """Build backend ``name`` with ``options`` (a dict or the backend's options model)."""
+    return _spec(name).factory(backend_options(name, options))
+
+
+def _spec(name: str) -> BackendSpec:
+    try:
+        return BACKENDS[name]
+    except KeyError:
+        valid = ", ".join(backend_names())
+        raise ConfigError(f"unknown descriptor backend {name!r}; valid names: {valid}") from None

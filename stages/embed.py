@@ -1,0 +1,158 @@
+"""Stage ``embed``: catalogue the input images and compute one global descriptor per image.
+
+Reads: the image folder (or a video file, whose frames are extracted into ``embed/frames``).
+Writes: ``embed/catalog.parquet`` (:class:`CatalogRow`) and ``embed/descriptors.zarr``
+(:class:`DescriptorsGroup`, rows = usable images in ``image_id`` order).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from merg3r_flow.descriptors.registry import DEFAULT_BACKEND
+from merg3r_flow.errors import ConfigError, InputError
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+
+
+class EmbedParams(BaseModel):
+    """Parameters of ``merg3r embed``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    images: Path | None = Field(None, description="input image folder or video file")
+    backend: str = Field(DEFAULT_BACKEND, description="global descriptor backend")
+    backend_options: dict[str, Any] = Field(
+        default_factory=dict, description="options of the backend (configuration file only)"
+    )
+    batch_size: int | None = Field(None, ge=1, description="images per batch (backend default)")
+    skip_bad: bool = Field(False, description="skip unreadable files instead of failing")
+    video_fps: float = Field(2.0, gt=0, description="frames per second extracted from a video")
+    max_pixels: int = Field(250_000_000, ge=1, description="largest accepted image (pixels)")
+    min_side: int = Field(16, ge=1, description="smallest accepted image side (pixels)")
+
+    @field_validator("images")
+    @classmethod
+    def _absolute(cls, value: Path | None) -> Path | None:
+        return None if value is None else Path(os.path.abspath(value))
+
+    @model_validator(mode="after")
+    def _check_backend(self) -> EmbedParams:
+        from merg3r_flow.descriptors.registry import backend_options
+
+        backend_options(self.backend, self.backend_options)  # ConfigError when invalid
+        return self
+
+
+def _require_images(params: EmbedParams) -> Path:
+    if params.images is None:
+        raise ConfigError(
+            "embed needs the input images: pass --images FOLDER (or a video file), or set "
+            "embed.images in merg3r.yaml"
+        )
+    if not params.images.exists():
+        raise InputError(f"input {params.images} does not exist; check --images")
+    return params.images
+
+
+def fingerprint_input(params: EmbedParams) -> Mapping[str, str]:
+    """Fingerprint of the input folder (paths, sizes, mtimes of image files) or video file."""
+    from merg3r_flow.hashing import fingerprint_files
+    from merg3r_flow.imageio import is_image_path
+
+    root = _require_images(params)
+    if root.is_file():
+        return {"images": fingerprint_files(root.parent, [root.name])}
+    rels = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = [d for d in dirnames if not d.startswith(".")]
+        for name in filenames:
+            full = Path(dirpath) / name
+            if is_image_path(full) and not name.startswith("."):
+                rels.append(full.relative_to(root).as_posix())
+    return {"images": fingerprint_files(root, rels)}
+
+
+def run(ctx: StageContext) -> StageResult:
+    """Catalogue, then describe the usable images in batches into a Zarr array."""
+    import numpy as np
+
+    from merg3r_flow.catalog import CatalogOptions, catalog_input, resolve_record_path
+    from merg3r_flow.descriptors.driver import compute_descriptors
+    from merg3r_flow.descriptors.registry import backend_options, create_backend
+    from merg3r_flow.progress import progress_bar
+    from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
+    from merg3r_flow.store import write_table, zarr_writer
+
+    params: EmbedParams = ctx.params
+    source = _require_images(params)
+    options = CatalogOptions(
+        skip_bad=params.skip_bad, max_pixels=params.max_pixels, min_side=params.min_side
+    )
+    is_video = source.is_file()
+    frames_dir = ctx.out_dir / "frames"
+    outputs = ["catalog.parquet", "descriptors.zarr"]
+    if is_video:
+        outputs.append("frames")
+    scan = catalog_input(source, frames_dir=frames_dir, options=options, fps=params.video_fps)
+    usable = scan.usable()
+    if not usable:
+        raise InputError(f"{source}: no usable image (found {len(scan.records)} image files)")
+    usable_ids = {r.image_id for r in usable}
+    records = scan.records
+    write_table(
+        ctx.out_dir / "catalog.parquet",
+        CatalogRow,
+        {
+            "image_id": [r.image_id for r in records],
+            "relpath": [r.relpath for r in records],
+            "width": [r.width for r in records],
+            "height": [r.height for r in records],
+            "channels": [r.channels for r in records],
+            "bit_depth": [r.bit_depth for r in records],
+            "size_bytes": [r.size_bytes for r in records],
+            "sha256": [r.sha256 for r in records],
+            "duplicate_of": [r.duplicate_of for r in records],
+            "status": [r.status for r in records],
+            "reason": [r.reason for r in records],
+            "usable": [r.image_id in usable_ids for r in records],
+        },
+    )
+    resolved_options = backend_options(params.backend, params.backend_options)
+    backend = create_backend(params.backend, resolved_options)
+    paths = [resolve_record_path(scan.root, r) for r in usable]
+    attrs = DescriptorsGroup(
+        backend=params.backend,
+        backend_options=resolved_options.model_dump(mode="json"),
+        dimension=int(backend.dimension),
+        image_root=str(scan.root),
+    )
+    n, dim = len(paths), int(backend.dimension)
+    with zarr_writer(ctx.out_dir / "descriptors.zarr", DescriptorsGroup, attrs) as group:
+        group.create_array("image_ids", data=np.array([r.image_id for r in usable], np.int64))
+        out = group.create_array(
+            "descriptors", shape=(n, dim), dtype="float32", chunks=(min(n, 1024), dim)
+        )
+        with progress_bar("embed", n) as update:
+            compute_descriptors(paths, backend, params.batch_size, progress=update, out=out)
+    bad = sum(r.status == "bad" for r in records)
+    dup = sum(r.duplicate_of is not None for r in records)
+    return StageResult(
+        outputs=outputs,
+        summary={"images": len(records), "usable": n, "bad": bad, "duplicates": dup},
+        device=getattr(backend, "device", "cpu"),
+    )
+
+
+SPEC = StageSpec(
+    name="embed",
+    help="Catalogue the input images and compute one global descriptor per image.",
+    params=EmbedParams,
+    upstream=(),
+    run=run,
+    external_inputs=fingerprint_input,
+)

@@ -1,0 +1,81 @@
+"""Stage ``partition``: overlapping subsets of the pseudo-video, small enough for one GPU.
+
+Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
+Writes: ``partition/subsets.parquet`` (:class:`SubsetRow`).
+"""
+
+from __future__ import annotations
+
+from merg3r_flow.partitioning.partition import PartitionOptions
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+
+
+class PartitionParams(PartitionOptions):
+    """Parameters of ``merg3r partition``."""
+
+
+def run(ctx: StageContext) -> StageResult:
+    import numpy as np
+
+    from merg3r_flow.ordering.similarity import TopKGraph
+    from merg3r_flow.partitioning.partition import partition_sequence
+    from merg3r_flow.schemas.artifacts import OrderRow, SimilarityGroup, SubsetRow
+    from merg3r_flow.store import open_zarr, read_table, write_table
+
+    params: PartitionParams = ctx.params
+    order = read_table(ctx.inputs["order"] / "order.parquet", OrderRow)
+    group, _attrs = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
+    image_ids = np.asarray(group["image_ids"][:], np.int64)
+    row_of = {int(v): i for i, v in enumerate(image_ids)}
+    kept = [
+        row_of[int(i)]
+        for i, out in zip(
+            order.column("image_id").to_pylist(),
+            order.column("is_outlier").to_pylist(),
+            strict=True,
+        )
+        if not out
+    ]
+    path = np.asarray(kept, np.int64)  # order.parquet lists the path first, by rank
+    similarity: np.ndarray | TopKGraph | None
+    if "similarity" in group.array_keys():
+        similarity = np.asarray(group["similarity"][:])
+    elif group["neighbors"].shape[1] > 0:
+        similarity = TopKGraph(
+            np.asarray(group["neighbors"][:]), np.asarray(group["neighbor_similarity"][:])
+        )
+    else:
+        similarity = None
+    options = PartitionOptions.model_validate(params.model_dump())
+    partition = partition_sequence(path, options, similarity)
+    rows = partition.records()
+    write_table(
+        ctx.out_dir / "subsets.parquet",
+        SubsetRow,
+        {
+            "subset_id": [r["subset"] for r in rows],
+            "position": [r["position"] for r in rows],
+            "image_id": [int(image_ids[r["image"]]) for r in rows],
+            "is_overlap": [r["is_overlap"] for r in rows],
+        },
+    )
+    sizes = [len(s) for s in partition.subsets]
+    return StageResult(
+        outputs=["subsets.parquet"],
+        summary={
+            "subsets": len(sizes),
+            "images": partition.n_images,
+            "min_size": min(sizes),
+            "max_size": max(sizes),
+            "refined": partition.refined,
+        },
+    )
+
+
+SPEC = StageSpec(
+    name="partition",
+    help="Split the pseudo-video into overlapping interleaved subsets.",
+    params=PartitionParams,
+    upstream=("order",),
+    run=run,
+)

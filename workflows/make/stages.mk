@@ -1,0 +1,25 @@
+# Stage rules. Inputs: WORK, IMAGES, MERG3R, and <STAGE>_ARGS for extra stage options.
+# $(call merg3r_stage,NAME,UPSTREAM STAGES,OPTIONS) defines the stamp and manifest rules.
+
+STAMPS := $(WORK)/.stamps
+
+.PHONY: FORCE all
+FORCE:
+
+define merg3r_stage
+$(STAMPS)/$(1).stamp: FORCE
+	@mkdir -p $(STAMPS)
+	@$(MERG3R) $(1) $(WORK) $(3) --write-stamp $$@
+
+$(WORK)/$(1)/manifest.json: $(STAMPS)/$(1).stamp $(foreach u,$(2),$(WORK)/$(u)/manifest.json)
+	$(MERG3R) $(1) $(WORK) $(3)
+
+.PHONY: $(1)
+$(1): $(WORK)/$(1)/manifest.json
+endef
+
+$(eval $(call merg3r_stage,embed,,--images $(IMAGES) $(EMBED_ARGS)))
+$(eval $(call merg3r_stage,order,embed,$(ORDER_ARGS)))
+$(eval $(call merg3r_stage,partition,order,$(PARTITION_ARGS)))
+
+all: $(WORK)/partition/manifest.json

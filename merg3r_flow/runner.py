@@ -17,9 +17,8 @@ from merg3r_flow.pipeline import Pipeline, StageContext
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
-    StageState,
     external_inputs,
-    last_overrides,
+    pipeline_status,
     resolve_stage_params,
     stage_state,
     tree_size,
@@ -44,17 +43,6 @@ def _now() -> datetime:
     return datetime.now(UTC)
 
 
-def current_states(ws: Workspace, pipeline: Pipeline, upto: str) -> dict[str, StageState]:
-    """States of the stages before ``upto`` (parameters from defaults and the file)."""
-    states: dict[str, StageState] = {}
-    for spec in pipeline.stages:
-        if spec.name == upto:
-            break
-        params = resolve_stage_params(ws, spec, last_overrides(ws, spec))
-        states[spec.name] = stage_state(ws, spec, params, states, external_inputs(spec, params))
-    return states
-
-
 def run_stage(
     ws: Workspace,
     pipeline: Pipeline,
@@ -75,7 +63,7 @@ def run_stage(
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
     params = resolve_stage_params(ws, spec, overrides)
     external = external_inputs(spec, params)
-    upstream = current_states(ws, pipeline, name)
+    upstream = {s.stage: s for s in pipeline_status(ws, pipeline, upto=name)}
     for up in spec.upstream:
         if upstream[up].manifest is None:
             raise StageError(

@@ -142,20 +142,32 @@ def external_inputs(spec: StageSpec, params: BaseModel) -> dict[str, str]:
     return dict(spec.external_inputs(params)) if spec.external_inputs else {}
 
 
-def pipeline_status(ws: Workspace, pipeline: Pipeline) -> list[StageState]:
-    """State of every stage, with parameters from defaults and the configuration file."""
+def pipeline_status(ws: Workspace, pipeline: Pipeline, upto: str | None = None) -> list[StageState]:
+    """State of every stage (or of those before ``upto``).
+
+    Parameters resolve as defaults < configuration file < the last run's command-line options.
+    A stage whose parameters cannot resolve is reported with the reason, not raised.
+    """
     from merg3r_flow.config import check_sections
 
     path = ws.config_path()
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
     states: dict[str, StageState] = {}
     for spec in pipeline.stages:
+        if spec.name == upto:
+            break
+        if not ws.manifest_path(spec.name).is_file():
+            states[spec.name] = StageState(spec.name, "missing", "never run (no manifest)")
+            continue
         try:
             params = resolve_stage_params(ws, spec, last_overrides(ws, spec))
             external = external_inputs(spec, params)
         except UserError as exc:  # reported in the table, not fatal for the other stages
-            state: State = "missing" if not ws.manifest_path(spec.name).is_file() else "stale"
-            states[spec.name] = StageState(spec.name, state, f"cannot resolve: {exc}")
+            try:
+                manifest = read_manifest(ws, spec.name)
+            except ArtifactError:
+                manifest = None
+            states[spec.name] = StageState(spec.name, "stale", f"cannot resolve: {exc}", manifest)
             continue
         states[spec.name] = stage_state(ws, spec, params, states, external)
     return list(states.values())

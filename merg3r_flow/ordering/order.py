@@ -42,7 +42,7 @@ class OrderOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    dense_max_n: int = Field(20_000, ge=1, description="largest N that forms the dense M")
+    dense_max_n: int = Field(5_000, ge=1, description="largest N that forms the dense M")
     k: int = Field(10, ge=2, description="neighbours per image (graph, local search, bound)")
     block_size: int = Field(1024, ge=1, description="rows per block in similarity passes")
     local_search: bool = Field(True, description="run 2-opt / Or-opt after construction")

@@ -1,0 +1,187 @@
+"""embed -> order -> partition end to end from the CLI, on synthetic and real images."""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from merg3r_flow.cli.app import build_app, run_cli
+from merg3r_flow.schemas.artifacts import (
+    CatalogRow,
+    DescriptorsGroup,
+    OrderRow,
+    SimilarityGroup,
+    SubsetRow,
+)
+from merg3r_flow.store import open_zarr, read_table
+
+
+def cli(*argv: str) -> int:
+    return run_cli(build_app(), [str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from merg3r_flow.synth import SynthOptions, generate
+
+    out = tmp_path_factory.mktemp("scene") / "room"
+    generate(
+        SynthOptions(
+            scene="room",
+            num_frames=24,
+            width=96,
+            height=72,
+            texture_size=64,
+            cloud_points=2000,
+            seed=1,
+        ),
+        out,
+    )
+    return out
+
+
+def test_front_half_end_to_end(scene: Path, tmp_path: Path) -> None:
+    w = tmp_path / "w"
+    assert cli("embed", w, "--images", scene / "images", "--backend", "histogram") == 0
+    assert cli("order", w) == 0
+    assert cli("partition", w, "--subset-size", "10", "--overlap", "3") == 0
+
+    catalog = read_table(w / "embed" / "catalog.parquet", CatalogRow)
+    assert catalog.num_rows == 24 and all(catalog.column("usable").to_pylist())
+    group, attrs = open_zarr(w / "embed" / "descriptors.zarr", DescriptorsGroup)
+    desc = group["descriptors"][:]
+    assert desc.shape == (24, attrs.dimension) and attrs.backend == "histogram"
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    assert attrs.image_root == str((scene / "images").resolve())
+
+    order = read_table(w / "order" / "order.parquet", OrderRow)
+    ids = order.column("image_id").to_pylist()
+    assert sorted(ids) == list(range(24))
+    kept = [i for i, o in zip(ids, order.column("is_outlier").to_pylist(), strict=True) if not o]
+    sim, sattrs = open_zarr(w / "order" / "similarity.zarr", SimilarityGroup)
+    assert sim["similarity"].shape == (24, 24)
+    assert sattrs.path_weight <= sattrs.upper_bound + 1e-6
+    assert 0.0 <= sattrs.gap < 0.2
+
+    subsets = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+    members: dict[int, list[int]] = {}
+    for row in subsets:
+        members.setdefault(row["subset_id"], []).append(row["image_id"])
+    assert set().union(*map(set, members.values())) == set(kept)
+    assert all(len(m) <= 10 for m in members.values())
+    for s in range(len(members) - 1):
+        assert len(set(members[s]) & set(members[s + 1])) == 3
+
+
+def test_one_subset_when_n_is_at_most_t(scene: Path, tmp_path: Path) -> None:
+    w = tmp_path / "w"
+    assert cli("embed", w, "--images", scene / "images", "--backend", "tiny") == 0
+    assert cli("order", w) == 0
+    assert cli("partition", w) == 0  # T = 100 > 24 images
+    subsets = read_table(w / "partition" / "subsets.parquet", SubsetRow)
+    assert set(subsets.column("subset_id").to_pylist()) == {0}
+
+
+def test_two_images(scene: Path, tmp_path: Path) -> None:
+    images = tmp_path / "two"
+    images.mkdir()
+    for p in sorted((scene / "images").iterdir())[:2]:
+        shutil.copy(p, images / p.name)
+    w = tmp_path / "w"
+    for argv in (
+        ("embed", w, "--images", images, "--backend", "tiny"),
+        ("order", w),
+        ("partition", w, "--subset-size", "2", "--overlap", "1"),
+    ):
+        assert cli(*argv) == 0
+    order = read_table(w / "order" / "order.parquet", OrderRow)
+    assert order.num_rows == 2
+
+
+def test_bad_inputs_are_one_line_errors(
+    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    w = tmp_path / "w"
+    assert cli("embed", w) == 2
+    assert "embed needs the input images: pass --images" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert cli("embed", w, "--images", empty, "--backend", "tiny") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and str(empty) in err and len(err.strip().splitlines()) == 1
+    assert cli("embed", w, "--images", tmp_path / "absent") == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert cli("embed", w, "--images", empty, "--backend", "nosuch") == 2
+    assert "unknown descriptor backend 'nosuch'" in capsys.readouterr().err
+    assert cli("order", w) == 2
+    assert "needs the output of 'embed'" in capsys.readouterr().err
+    assert not (w / "embed" / "manifest.json").exists()
+
+
+def test_corrupt_files_skip_bad_and_duplicates(
+    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    images = tmp_path / "imgs"
+    shutil.copytree(scene / "images", images)
+    first = sorted(images.iterdir())[0]
+    shutil.copy(first, images / "zz_copy.png")
+    (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    (images / "empty.jpg").write_bytes(b"")
+    w = tmp_path / "w"
+    assert cli("embed", w, "--images", images, "--backend", "tiny") == 2
+    err = capsys.readouterr().err
+    assert "broken.png" in err and "empty.jpg" in err and "--skip-bad" in err
+    assert not (w / "embed" / "manifest.json").exists()
+    assert cli("embed", w, "--images", images, "--backend", "tiny", "--skip-bad") == 0
+    rows = {
+        r["relpath"]: r for r in read_table(w / "embed" / "catalog.parquet", CatalogRow).to_pylist()
+    }
+    assert rows["broken.png"]["status"] == "bad" and not rows["broken.png"]["usable"]
+    assert rows["zz_copy.png"]["duplicate_of"] == rows[first.name]["image_id"]
+    assert not rows["zz_copy.png"]["usable"]
+    group, _ = open_zarr(w / "embed" / "descriptors.zarr", DescriptorsGroup)
+    assert group["descriptors"].shape[0] == 24
+
+
+def test_video_input(scene: Path, tmp_path: Path) -> None:
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (96, 72))
+    for p in sorted((scene / "images").iterdir())[:20]:
+        writer.write(cv2.imread(str(p)))
+    writer.release()
+    w = tmp_path / "w"
+    assert cli("embed", w, "--images", video, "--backend", "tiny", "--video-fps", "5") == 0
+    catalog = read_table(w / "embed" / "catalog.parquet", CatalogRow)
+    assert catalog.num_rows == 10  # 2 s of video at 5 frames/s
+    assert (w / "embed" / "frames").is_dir()
+
+
+@pytest.mark.slow
+def test_default_backend_on_a_real_scene(shared_data: Path, tmp_path: Path) -> None:
+    """temple_ring (16 views on a ring): the default offline backend orders it sensibly."""
+    from merg3r_flow.io.reference import load_reference
+
+    w = tmp_path / "w"
+    assert cli("embed", w, "--images", shared_data / "temple_ring" / "images") == 0
+    assert cli("order", w) == 0
+    ref = load_reference(shared_data / "temple_ring")
+    catalog = read_table(w / "embed" / "catalog.parquet", CatalogRow).to_pylist()
+    name = {r["image_id"]: Path(r["relpath"]).name for r in catalog}
+    order = read_table(w / "order" / "order.parquet", OrderRow).to_pylist()
+    path = [name[r["image_id"]] for r in order if not r["is_outlier"]]
+    centres = dict(zip(ref.cameras.names, ref.cameras.centers(), strict=True))
+    step = np.mean([np.linalg.norm(centres[a] - centres[b]) for a, b in itertools.pairwise(path)])
+    rng = np.random.default_rng(0)
+    names = list(ref.cameras.names)
+    random_steps = []
+    for _ in range(20):
+        perm = rng.permutation(names)
+        random_steps.append(
+            np.mean([np.linalg.norm(centres[a] - centres[b]) for a, b in itertools.pairwise(perm)])
+        )
+    assert step < 0.6 * float(np.mean(random_steps))

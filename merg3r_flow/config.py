@@ -7,7 +7,9 @@ turned into one line that names the file or option, the key, and the valid keys.
 from __future__ import annotations
 
 import difflib
+import typing
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
@@ -33,6 +35,21 @@ def check_sections(config: Mapping[str, Any], valid: Iterable[str], where: str) 
             )
 
 
+def _nested_model(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel]:
+    """The (nested) model that the location ``loc`` (without its last key) points into."""
+    current = model
+    for part in loc:
+        field = current.model_fields.get(str(part))
+        if field is None:
+            break
+        candidates = [field.annotation, *typing.get_args(field.annotation)]
+        nested = [c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)]
+        if not nested:
+            break
+        current = nested[0]
+    return current
+
+
 def format_validation_error(
     exc: ValidationError, model: type[BaseModel], where: str, section: str
 ) -> str:
@@ -40,11 +57,13 @@ def format_validation_error(
     errors = exc.errors()
     first = errors[0]
     key = ".".join(str(p) for p in first["loc"])
-    valid = list(model.model_fields)
     if first["type"] == "extra_forbidden":
+        owner = _nested_model(model, tuple(first["loc"][:-1]))
+        valid = list(owner.model_fields)
+        scope = ".".join([section, *map(str, first["loc"][:-1])])
         msg = (
             f"{where}: unknown key '{section}.{key}'{_suggest(str(first['loc'][-1]), valid)}; "
-            f"valid keys for {section}: {', '.join(valid)}"
+            f"valid keys for {scope}: {', '.join(valid)}"
         )
     elif first["type"] == "missing":
         msg = f"{where}: '{section}.{key}' is required"
@@ -55,6 +74,13 @@ def format_validation_error(
     return msg
 
 
+def _is_path_field(model: type[BaseModel], name: str) -> bool:
+    field = model.model_fields.get(name)
+    if field is None:
+        return False
+    return field.annotation is Path or Path in typing.get_args(field.annotation)
+
+
 def resolve_params(
     model: type[P],
     section: str,
@@ -62,23 +88,34 @@ def resolve_params(
     overrides: Mapping[str, Any] | None,
     *,
     file_name: str = "configuration",
+    base_dir: Path | None = None,
 ) -> P:
-    """Validate file values, then apply non-None overrides, and return the resolved model."""
-    try:
-        base = model.model_validate(dict(file_values or {}))
-    except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, model, file_name, section)) from exc
+    """Merge defaults < file values < non-None overrides, validate once, return the model.
+
+    Relative paths in the file are relative to ``base_dir`` (the file's folder). An error names
+    the command-line option when the failing key was given there, the file otherwise.
+    """
+    values = dict(file_values or {})
+    if base_dir is not None:
+        for name, value in values.items():
+            if isinstance(value, str) and _is_path_field(model, name) and value:
+                values[name] = (
+                    str(Path(base_dir, value)) if not Path(value).is_absolute() else value
+                )
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
-    if not given:
-        return base
-    merged = base.model_dump()
-    merged.update(given)
+    merged = {**values, **given}
     try:
         return model.model_validate(merged)
     except ValidationError as exc:
-        key = str(exc.errors()[0]["loc"][0]) if exc.errors()[0]["loc"] else ""
+        loc = exc.errors()[0]["loc"]
+        key = str(loc[0]) if loc else ""
         where = f"option --{key.replace('_', '-')}" if key in given else file_name
         raise ConfigError(format_validation_error(exc, model, where, section)) from exc
+    except ConfigError as exc:  # a cross-field check of the model
+        sources = " and ".join(
+            x for x in (file_name if values else "", "command-line options" if given else "") if x
+        )
+        raise ConfigError(f"{sources or 'defaults'}: {section}: {exc}") from exc
 
 
 def params_dict(params: BaseModel) -> dict[str, Any]:

@@ -62,6 +62,7 @@ class StageSpec:
         run: the engine entry point.
         external_inputs: fingerprints of user files the stage reads (e.g. the image folder),
             computed from the parameters, so that a changed input makes it stale.
+        uses_device: the stage runs torch models and takes ``--device``.
     """
 
     name: str
@@ -70,6 +71,7 @@ class StageSpec:
     upstream: tuple[str, ...]
     run: Callable[[StageContext], StageResult]
     external_inputs: Callable[[Any], Mapping[str, str]] | None = None
+    uses_device: bool = False
 
     @property
     def section(self) -> str:

@@ -19,6 +19,7 @@ from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
     external_inputs,
     pipeline_status,
+    read_manifest,
     resolve_stage_params,
     stage_state,
     tree_size,
@@ -59,6 +60,8 @@ def run_stage(
     mistaken for a finished one; the new manifest is written last.
     """
     spec = pipeline.get(name)
+    if ws.root.exists() and not ws.root.is_dir():
+        raise StageError(f"workspace {ws.root} is a file, not a directory; choose another path")
     path = ws.config_path()
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
     params = resolve_stage_params(ws, spec, overrides)
@@ -68,6 +71,11 @@ def run_stage(
         if upstream[up].manifest is None:
             raise StageError(
                 f"stage '{name}' needs the output of '{up}': run `merg3r {up} {ws.root}` first"
+            )
+        if upstream[up].broken:
+            raise StageError(
+                f"stage '{name}' cannot use the output of '{up}': {upstream[up].reason}; rerun "
+                f"`merg3r {up} {ws.root}`"
             )
         if upstream[up].state != "fresh":
             log(f"warning: upstream '{up}' is stale ({upstream[up].reason}); using its last output")
@@ -147,7 +155,12 @@ def write_stamp(
         {"params": params_dict(params), "inputs": external_inputs(spec, params)}
     )
     stamp = Path(stamp_path)
-    if stamp.is_file() and stamp.read_text() == content:
+    manifest = read_manifest(ws, name) if ws.manifest_path(name).is_file() else None
+    drifted = manifest is not None and (
+        manifest.params_hash != hash_json(params_dict(params))
+        or any(manifest.inputs.get(k) != v for k, v in external_inputs(spec, params).items())
+    )  # the stage was last run by hand with other parameters: make must rerun it
+    if stamp.is_file() and stamp.read_text() == content and not drifted:
         return False
     with atomic_path(stamp) as tmp:
         tmp.write_text(content)

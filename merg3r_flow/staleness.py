@@ -17,7 +17,7 @@ from pydantic import BaseModel
 
 from merg3r_flow.config import params_dict, resolve_params
 from merg3r_flow.errors import ArtifactError, UserError
-from merg3r_flow.hashing import hash_json
+from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.pipeline import Pipeline, StageSpec
 from merg3r_flow.schemas.manifest import Manifest
 from merg3r_flow.store import read_json
@@ -34,6 +34,7 @@ class StageState:
     state: State
     reason: str
     manifest: Manifest | None = None
+    broken: bool = False  # an output is missing, modified or damaged: unusable downstream
 
 
 def tree_size(path: Path) -> int:
@@ -74,12 +75,17 @@ def stage_state(
     params: BaseModel,
     upstream_states: dict[str, StageState],
     external: dict[str, str] | None = None,
+    *,
+    verify: bool = False,
 ) -> StageState:
-    """State of ``spec`` given its resolved ``params`` and the states of its upstream stages."""
+    """State of ``spec`` given its resolved ``params`` and the states of its upstream stages.
+
+    Outputs are checked for existence and size; ``verify`` also rehashes their content.
+    """
     try:
         manifest = read_manifest(ws, spec.name)
     except ArtifactError as exc:
-        return StageState(spec.name, "stale", f"manifest is damaged: {exc}")
+        return StageState(spec.name, "stale", f"manifest is damaged: {exc}", broken=True)
     if manifest is None:
         return StageState(spec.name, "missing", "never run (no manifest)")
     current = params_dict(params)
@@ -103,10 +109,16 @@ def stage_state(
     for rel, record in manifest.outputs.items():
         path = stage_dir / rel
         if not path.exists():
-            return StageState(spec.name, "stale", f"output {rel} is missing", manifest)
-        if tree_size(path) != record.bytes:
-            return StageState(spec.name, "stale", f"output {rel} was modified", manifest)
-    return StageState(spec.name, "fresh", "up to date", manifest)
+            return StageState(spec.name, "stale", f"output {rel} is missing", manifest, True)
+        if tree_size(path) != record.bytes or (verify and hash_tree(path) != record.hash):
+            return StageState(spec.name, "stale", f"output {rel} was modified", manifest, True)
+    pinned = ", ".join(f"{k}={_short(v)}" for k, v in manifest.cli_overrides.items())
+    return StageState(
+        spec.name,
+        "fresh",
+        f"up to date (last run with {pinned})" if pinned else "up to date",
+        manifest,
+    )
 
 
 def resolve_stage_params(
@@ -121,6 +133,7 @@ def resolve_stage_params(
         config.get(spec.section),
         overrides,
         file_name=str(path) if path else "defaults",
+        base_dir=path.parent if path else None,
     )
 
 
@@ -142,7 +155,9 @@ def external_inputs(spec: StageSpec, params: BaseModel) -> dict[str, str]:
     return dict(spec.external_inputs(params)) if spec.external_inputs else {}
 
 
-def pipeline_status(ws: Workspace, pipeline: Pipeline, upto: str | None = None) -> list[StageState]:
+def pipeline_status(
+    ws: Workspace, pipeline: Pipeline, upto: str | None = None, *, verify: bool = False
+) -> list[StageState]:
     """State of every stage (or of those before ``upto``).
 
     Parameters resolve as defaults < configuration file < the last run's command-line options.
@@ -169,5 +184,5 @@ def pipeline_status(ws: Workspace, pipeline: Pipeline, upto: str | None = None) 
                 manifest = None
             states[spec.name] = StageState(spec.name, "stale", f"cannot resolve: {exc}", manifest)
             continue
-        states[spec.name] = stage_state(ws, spec, params, states, external)
+        states[spec.name] = stage_state(ws, spec, params, states, external, verify=verify)
     return list(states.values())

@@ -40,6 +40,7 @@ Z = TypeVar("Z", bound=ZarrSchema)
 _TMP_PREFIX = ".tmp."
 _OLD_PREFIX = ".old."
 _counter = itertools.count()
+_RERUN = "rerun the stage that wrote it with --force"
 _TMP_RE = re.compile(r"^\.(tmp|old)\..+\.(\d+)\.\d+$")
 
 
@@ -135,14 +136,19 @@ def _check_stamp(
     path: Path, found_name: Any, found_version: Any, schema: type[ArtifactSchema]
 ) -> None:
     if found_name is None:
-        raise ArtifactError(
-            f"{path}: not a merg3r-flow artifact (no schema stamp); rerun the stage that writes it"
-        )
+        raise ArtifactError(f"{path}: not a merg3r-flow artifact (no schema stamp); {_RERUN}")
     if found_name != schema.SCHEMA_NAME:
         raise ArtifactError(
             f"{path}: holds a '{found_name}' artifact where '{schema.SCHEMA_NAME}' was expected"
         )
-    if int(found_version) != schema.SCHEMA_VERSION:
+    try:
+        version = int(found_version)
+    except (TypeError, ValueError):
+        raise ArtifactError(
+            f"{path}: invalid schema version {found_version!r}; rerun the stage that wrote it "
+            "with --force"
+        ) from None
+    if version != schema.SCHEMA_VERSION:
         from merg3r_flow import __version__
 
         raise ArtifactError(
@@ -176,10 +182,12 @@ def read_json(path: Path, schema: type[J]) -> J:
         payload = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ArtifactError(
-            f"{path}: unreadable JSON ({exc}); rerun the stage that writes it"
+            f"{path}: unreadable JSON ({exc}); rerun the stage that wrote it with --force"
         ) from exc
     if not isinstance(payload, dict):
-        raise ArtifactError(f"{path}: expected a JSON object; rerun the stage that writes it")
+        raise ArtifactError(
+            f"{path}: expected a JSON object; rerun the stage that wrote it with --force"
+        )
     _check_stamp(path, payload.pop(SCHEMA_KEY, None), payload.pop(VERSION_KEY, 0), schema)
     try:
         return schema.model_validate(payload)
@@ -261,7 +269,7 @@ def read_table(path: Path, schema: type[TableSchema]) -> pa.Table:
         table = pq.read_table(path)
     except (OSError, pa.ArrowException) as exc:
         raise ArtifactError(
-            f"{path}: unreadable Parquet ({exc}); rerun the stage that writes it"
+            f"{path}: unreadable Parquet ({exc}); rerun the stage that wrote it with --force"
         ) from exc
     meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
     _check_stamp(path, meta.get(SCHEMA_KEY), meta.get(VERSION_KEY, 0), schema)
@@ -269,7 +277,7 @@ def read_table(path: Path, schema: type[TableSchema]) -> pa.Table:
     if set(table.column_names) != set(target.names):
         raise ArtifactError(
             f"{path}: columns {sorted(set(table.column_names) ^ set(target.names))} do not match "
-            f"schema '{schema.SCHEMA_NAME}'; rerun the stage that writes it"
+            f"schema '{schema.SCHEMA_NAME}'; rerun the stage that wrote it with --force"
         )
     for field in target:
         if table.schema.field(field.name).type != field.type:
@@ -363,7 +371,7 @@ def open_zarr(path: Path, schema: type[Z]) -> tuple[Any, Z]:
         attrs = dict(group.attrs)
     except Exception as exc:  # zarr raises a variety of errors for damaged groups
         raise ArtifactError(
-            f"{path}: unreadable Zarr group ({exc}); rerun the stage that writes it"
+            f"{path}: unreadable Zarr group ({exc}); rerun the stage that wrote it with --force"
         ) from exc
     _check_stamp(path, attrs.pop(SCHEMA_KEY, None), attrs.pop(VERSION_KEY, 0), schema)
     _check_arrays(path, schema, group)

@@ -82,6 +82,7 @@ def run(ctx: StageContext) -> StageResult:
     import numpy as np
 
     from merg3r_flow.catalog import CatalogOptions, catalog_input, resolve_record_path
+    from merg3r_flow.descriptors.base import resolve_device
     from merg3r_flow.descriptors.driver import compute_descriptors
     from merg3r_flow.descriptors.registry import backend_options, create_backend
     from merg3r_flow.progress import progress_bar
@@ -123,6 +124,15 @@ def run(ctx: StageContext) -> StageResult:
         },
     )
     resolved_options = backend_options(params.backend, params.backend_options)
+    if ctx.device is not None:
+        if "device" in type(resolved_options).model_fields:
+            resolve_device(ctx.device)  # ConfigError for an unknown or unavailable device
+            resolved_options = resolved_options.model_copy(update={"device": ctx.device})
+        elif ctx.device != "cpu":
+            raise ConfigError(
+                f"descriptor backend '{params.backend}' runs on the CPU only; drop --device "
+                f"{ctx.device}"
+            )
     backend = create_backend(params.backend, resolved_options)
     paths = [resolve_record_path(scan.root, r) for r in usable]
     attrs = DescriptorsGroup(
@@ -155,4 +165,5 @@ SPEC = StageSpec(
     upstream=(),
     run=run,
     external_inputs=fingerprint_input,
+    uses_device=True,
 )

@@ -52,6 +52,9 @@ def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
     def status(
         workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
         as_json: Annotated[bool, typer.Option("--json", help="print JSON for scripts")] = False,
+        verify: Annotated[
+            bool, typer.Option("--verify", help="also rehash every output (slower)")
+        ] = False,
     ) -> None:
         """Show each stage as fresh, stale (with the reason) or missing."""
         from merg3r_flow.staleness import pipeline_status
@@ -60,7 +63,7 @@ def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         ws = Workspace(workspace)
         if not ws.root.is_dir():
             raise UserError(f"{workspace}: no such workspace directory")
-        states = pipeline_status(ws, pipeline())
+        states = pipeline_status(ws, pipeline(), verify=verify)
         if as_json:
             rows = [
                 {

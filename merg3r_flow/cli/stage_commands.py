@@ -76,7 +76,7 @@ def make_stage_command(
 
         ws = Workspace(kwargs.pop("workspace"))
         force = kwargs.pop("force")
-        device = kwargs.pop("device")
+        device = kwargs.pop("device", None)
         stamp = kwargs.pop("write_stamp")
         overrides = {k: v for k, v in kwargs.items() if v is not None}
         if stamp is not None:
@@ -106,14 +106,6 @@ def make_stage_command(
             annotation=Annotated[bool, typer.Option("--force", help="rerun even when fresh")],
         ),
         inspect.Parameter(
-            "device",
-            inspect.Parameter.KEYWORD_ONLY,
-            default=None,
-            annotation=Annotated[
-                str | None, typer.Option("--device", help="torch device, e.g. cpu or cuda:0")
-            ],
-        ),
-        inspect.Parameter(
             "write_stamp",
             inspect.Parameter.KEYWORD_ONLY,
             default=None,
@@ -127,6 +119,17 @@ def make_stage_command(
             ],
         ),
     ]
+    if spec.uses_device:
+        params.append(
+            inspect.Parameter(
+                "device",
+                inspect.Parameter.KEYWORD_ONLY,
+                default=None,
+                annotation=Annotated[
+                    str | None, typer.Option("--device", help="torch device, e.g. cpu or cuda:0")
+                ],
+            )
+        )
     for name, field in spec.params.model_fields.items():
         option = option_for_field(name, field)
         if option is not None:

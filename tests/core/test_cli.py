@@ -22,8 +22,9 @@ def test_stage_command_options_from_params(
 ) -> None:
     assert cli(["a", "--help"]) == 0
     out = capsys.readouterr().out
-    for flag in ("--n", "--scale", "--fail", "--no-fail", "--force", "--device"):
+    for flag in ("--n", "--scale", "--fail", "--no-fail", "--force"):
         assert flag in out
+    assert "--device" not in out  # only stages that run torch models take it
     assert "--write-stamp" not in out  # hidden (Make only)
     assert "number of values [default: 4]" in out
 
@@ -91,3 +92,26 @@ def test_console_script_exit_codes(tmp_path: Path) -> None:
         [str(exe), "status", str(tmp_path / "absent")], capture_output=True, text=True, check=False
     )
     assert bad.returncode == 2 and bad.stderr.startswith("error:")
+
+
+def test_workspace_that_is_a_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert cli(["a", str(f)]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
+
+
+def test_status_verify_detects_same_size_corruption(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    w = tmp_path / "w"
+    assert cli(["a", str(w)]) == 0
+    kept = w / "a" / "values.zarr" / "values" / "zarr.json"
+    text = kept.read_text()
+    kept.write_text(text.replace('"float32"', '"float3X"'))  # same size, other bytes
+    capsys.readouterr()
+    assert cli(["status", str(w), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)[0]["state"] == "fresh"
+    assert cli(["status", str(w), "--json", "--verify"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert (row["state"], row["reason"]) == ("stale", "output values.zarr was modified")

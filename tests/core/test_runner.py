@@ -115,23 +115,52 @@ def test_failed_run_leaves_no_manifest_and_rerun_resumes(ws: Workspace) -> None:
     with pytest.raises(RuntimeError, match="injected"):
         run_stage(ws, pipe, "a", {"fail": True})
     assert not ws.manifest_path("a").exists()  # old manifest removed before the run began
-    assert not (ws.stage_dir("a") / ".lock").exists()
     assert states(ws)["a"][0] == "missing"
     assert run_stage(ws, pipe, "a").ran
 
 
-def test_lock_blocks_a_second_run_and_stale_lock_is_cleared(ws: Workspace) -> None:
+def test_lock_blocks_a_second_run_and_killed_owner_releases_it(ws: Workspace) -> None:
+    import fcntl
+    import subprocess
+    import sys
+    import time
+
     pipe = toy.toy_pipeline()
     lock = ws.stage_dir("a") / ".lock"
     lock.parent.mkdir(parents=True)
-    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "since": 0}))
-    with pytest.raises(StageError, match="already running on this workspace"):
-        run_stage(ws, pipe, "a")
-    # a lock of a process that no longer exists is stale and taken over
-    dead = 2**22 + 12345
-    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": dead, "since": 0}))
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\n"
+            "from pathlib import Path\n"
+            "from merg3r_flow.lock import stage_lock\n"
+            "with stage_lock(Path(sys.argv[1]), 'x'):\n"
+            "    print('held', flush=True); time.sleep(60)\n",
+            str(lock),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        with pytest.raises(
+            StageError,
+            match=rf"already running on this workspace \(host "
+            rf"{socket.gethostname()}, pid {holder.pid}",
+        ):
+            run_stage(ws, pipe, "a")
+    finally:
+        holder.kill()  # SIGKILL: no cleanup code runs in the holder
+        holder.wait()
+    time.sleep(0.05)
+    assert lock.exists()  # the file stays, the kernel released the lock with its owner
     assert run_stage(ws, pipe, "a").ran
-    assert not lock.exists()
+    fd = os.open(lock, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released after the run
+    finally:
+        os.close(fd)
 
 
 def test_config_errors_list_valid_keys(ws: Workspace) -> None:
@@ -175,3 +204,96 @@ def test_stamp_rewritten_only_on_change(ws: Workspace, tmp_path: Path) -> None:
     assert stamp.stat().st_mtime_ns == mtime
     assert write_stamp(ws, pipe, "a", {"n": 9}, stamp)
     assert json.loads(stamp.read_text())["params"]["n"] == 9
+
+
+def test_file_and_cli_values_are_validated_together(tmp_path: Path) -> None:
+    from pydantic import BaseModel, ConfigDict, model_validator
+
+    from merg3r_flow.config import resolve_params
+
+    class Window(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        size: int = 100
+        overlap: int = 5
+
+        @model_validator(mode="after")
+        def _check(self) -> Window:
+            if self.overlap >= self.size:
+                raise ConfigError(f"overlap ({self.overlap}) must be < size ({self.size})")
+            return self
+
+    # the file alone would be invalid with the default overlap; with the CLI values it is fine
+    p = resolve_params(Window, "w", {"size": 4}, {"size": 10, "overlap": 3}, file_name="f.yaml")
+    assert (p.size, p.overlap) == (10, 3)
+    with pytest.raises(ConfigError, match=r"^f.yaml and command-line options: w: overlap \(9\)"):
+        resolve_params(Window, "w", {"size": 4}, {"overlap": 9}, file_name="f.yaml")
+
+
+def test_nested_unknown_key_lists_the_nested_keys() -> None:
+    from pydantic import BaseModel, ConfigDict
+
+    from merg3r_flow.config import resolve_params
+
+    class Inner(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        alpha: float = 0.5
+
+    class Outer(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        inner: Inner = Inner()
+        k: int = 3
+
+    with pytest.raises(ConfigError) as err:
+        resolve_params(Outer, "o", {"inner": {"alpah": 1}}, None, file_name="f.yaml")
+    assert str(err.value) == (
+        "f.yaml: unknown key 'o.inner.alpah' (did you mean 'alpha'?); valid keys for o.inner: alpha"
+    )
+
+
+def test_relative_paths_in_the_file_are_relative_to_it(tmp_path: Path) -> None:
+    from pydantic import BaseModel, ConfigDict
+
+    from merg3r_flow.config import resolve_params
+
+    class WithPath(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        images: Path | None = None
+
+    got = resolve_params(WithPath, "e", {"images": "../data"}, None, base_dir=tmp_path / "w")
+    assert got.images == tmp_path / "w" / ".." / "data"
+    given = resolve_params(WithPath, "e", {}, {"images": Path("rel")}, base_dir=tmp_path)
+    assert given.images == Path("rel")  # command-line paths stay relative to the cwd
+
+
+def test_broken_upstream_is_an_error_not_a_warning(ws: Workspace) -> None:
+    import shutil
+
+    run_all(ws)
+    shutil.rmtree(ws.stage_dir("a") / "values.zarr")
+    with pytest.raises(
+        StageError,
+        match=r"cannot use the output of 'a': output values.zarr is "
+        r"missing; rerun `merg3r a",
+    ):
+        run_stage(ws, toy.toy_pipeline(), "b", force=True)
+
+
+def test_stamp_follows_a_manual_run_with_other_parameters(ws: Workspace, tmp_path: Path) -> None:
+    pipe = toy.toy_pipeline()
+    stamp = tmp_path / "a.stamp"
+    run_stage(ws, pipe, "a")
+    assert write_stamp(ws, pipe, "a", {}, stamp)
+    assert not write_stamp(ws, pipe, "a", {}, stamp)
+    run_stage(ws, pipe, "a", {"n": 9})  # by hand, outside make
+    assert write_stamp(ws, pipe, "a", {}, stamp)  # make must rerun it with its own parameters
+
+
+def test_tampered_schema_version_is_one_clear_error(ws: Workspace) -> None:
+    from merg3r_flow.errors import ArtifactError
+
+    run_all(ws)
+    path = ws.manifest_path("a")
+    path.write_text(path.read_text().replace('"_schema_version": 1', '"_schema_version": "1a"'))
+    with pytest.raises(ArtifactError, match="invalid schema version '1a'"):
+        read_json(path, Manifest)
+    assert states(ws)["a"][0] == "stale"

@@ -185,3 +185,13 @@ def test_default_backend_on_a_real_scene(shared_data: Path, tmp_path: Path) -> N
             np.mean([np.linalg.norm(centres[a] - centres[b]) for a, b in itertools.pairwise(perm)])
         )
     assert step < 0.6 * float(np.mean(random_steps))
+
+
+def test_device_option(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    w = tmp_path / "w"
+    images = scene / "images"
+    assert cli("embed", w, "--images", images, "--backend", "histogram", "--device", "cuda") == 2
+    assert "runs on the CPU only; drop --device cuda" in capsys.readouterr().err
+    assert cli("embed", w, "--images", images, "--backend", "histogram", "--device", "cpu") == 0
+    assert cli("order", w, "--help") == 0
+    assert "--device" not in capsys.readouterr().out

@@ -195,3 +195,42 @@ def test_device_option(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixtur
     assert cli("embed", w, "--images", images, "--backend", "histogram", "--device", "cpu") == 0
     assert cli("order", w, "--help") == 0
     assert "--device" not in capsys.readouterr().out
+
+
+def test_dinov2_with_mnn_rescoring(
+    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The paper's DINO similarity path, with a tiny randomly-initialised DINOv2."""
+    transformers = pytest.importorskip("transformers")
+    import torch
+
+    torch.manual_seed(0)
+    config = transformers.Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=56,
+        patch_size=14,
+    )
+    weights = tmp_path / "dino"
+    transformers.Dinov2Model(config).save_pretrained(weights)
+    w = tmp_path / "w"
+    (tmp_path / "w").mkdir()
+    (w / "merg3r.yaml").write_text(
+        f"embed:\n  backend: dinov2\n  backend_options:\n    weights: {weights}\n"
+        "    image_size: 56\norder:\n  similarity: mnn\n  mnn_candidates: 6\n"
+    )
+    assert cli("embed", w, "--images", scene / "images") == 0
+    assert cli("order", w) == 0
+    group, attrs = open_zarr(w / "order" / "similarity.zarr", SimilarityGroup)
+    assert attrs.representation == "graph" and "similarity" not in group.array_keys()
+    scores = group["neighbor_similarity"][:]
+    assert scores.shape == (24, 6) and np.all(np.diff(scores, axis=1) <= 1e-6)
+    order = read_table(w / "order" / "order.parquet", OrderRow)
+    assert sorted(order.column("image_id").to_pylist()) == list(range(24))
+
+    other = tmp_path / "w2"
+    assert cli("embed", other, "--images", scene / "images", "--backend", "tiny") == 0
+    assert cli("order", other, "--similarity", "mnn") == 2
+    assert "needs patch tokens" in capsys.readouterr().err

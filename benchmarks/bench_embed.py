@@ -115,7 +115,7 @@ def synth_scenes(tmp: Path) -> Iterator[Scene]:
     import pycolmap
 
     out = tmp / "synth"
-    generate(out)
+    generate(synth.SynthOptions(scene="room", num_frames=60, texture_size=256), out)
     scene = json.loads((out / "gt" / "scene.json").read_text())
     rec = pycolmap.Reconstruction(str(out / "gt"))
     centre = {im.name: np.asarray(im.projection_center()) for im in rec.images.values()}
@@ -164,7 +164,7 @@ def evaluate(desc: np.ndarray, scene: Scene) -> dict[str, float]:
         order_images = importlib.import_module("merg3r_flow.ordering").order_images
     except (ImportError, AttributeError):
         return res
-    path = np.asarray(order_images(desc))
+    path = np.asarray(order_images(desc).path)
     step = lambda p: float(np.linalg.norm(np.diff(scene.centers[p], axis=0), axis=1).mean())  # noqa: E731
     rand = np.random.default_rng(0).permutation(n)
     res["path"] = step(path) / consec

@@ -17,7 +17,9 @@ from merg3r_flow.descriptors.base import DescriptorBackend
 from merg3r_flow.errors import ConfigError
 
 DEFAULT_BACKEND = "aliked-vlad"
-"""The offline default, chosen by ordering quality in benchmarks/bench_embed.py."""
+"""The offline default, chosen by measured ordering quality (benchmarks/bench_ordering_quality.py:
+path/random step ratio 0.17 against 0.27 for histogram and 0.37 for tiny, geometric mean over
+10 synthetic and real scenes; see BENCHMARKS.md)."""
 
 
 @dataclass(frozen=True)

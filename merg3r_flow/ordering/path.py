@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from merg3r_flow.ordering.construct import greedy_path
+from merg3r_flow.ordering.eject import eject_segments
 from merg3r_flow.ordering.local_search import local_search
 from merg3r_flow.ordering.oracle import Similarity, as_similarity
 from merg3r_flow.ordering.similarity import TopKGraph
@@ -133,4 +134,15 @@ def solve_path(
             time_limit_s=time_limit_s,
             or_opt=or_opt,
         )
+        path, ejected = eject_segments(path, sim, graph)
+        if ejected:
+            path, more = local_search(
+                path,
+                sim,
+                graph,
+                max_improvements=max_improvements,
+                time_limit_s=time_limit_s,
+                or_opt=or_opt,
+            )
+            moves += ejected + more
     return PathSolution(path, path_weight(path, sim), w0, moves, exact=False)

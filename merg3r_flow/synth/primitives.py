@@ -11,12 +11,42 @@ point cloud.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Self
 
 import numpy as np
 
 #: minimal ray parameter accepted as a hit (metres along a z = 1 ray).
 T_MIN = 1e-4
+#: outward inflation (m) of the culling hulls (``corners``): covers float32 round-off of hits.
+CULL_MARGIN = 1e-3
+#: the 8 sign patterns of a box's corners.
+_SIGNS = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+
+
+class _Batch:
+    """What every primitive batch shares: single-shape views for culled ray casting."""
+
+    def __len__(self) -> int:
+        return int(self.center.shape[0])  # type: ignore[attr-defined]
+
+    @cached_property
+    def singles(self) -> tuple[Self, ...]:
+        """One batch per shape (the same arrays sliced ``[k : k + 1]``), built once."""
+        fields = [f.name for f in dataclasses.fields(self)]  # type: ignore[arg-type]
+        return tuple(
+            type(self)(**{f: getattr(self, f)[k : k + 1] for f in fields})
+            for k in range(len(self))
+        )
+
+
+def _box_corners(center: np.ndarray, Q: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """[K, 8, 3] world corners of oriented boxes (``Q`` [K, 3, 3], ``half`` [K, 3])."""
+    local = _SIGNS[None] * half[:, None, :]
+    return center[:, None, :] + np.einsum("kij,kcj->kci", Q, local)
 
 
 def _local_dirs(D: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -30,12 +60,14 @@ def _local_dirs(D: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
 
 def _argmin_hits(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit over the K axis of ``t`` [M, K]: (t_best [M], k_best [M])."""
+    if t.shape[1] == 1:
+        return t[:, 0], np.zeros(t.shape[0], np.int64)
     k = np.argmin(t, axis=1)
     return np.take_along_axis(t, k[:, None], axis=1)[:, 0], k
 
 
 @dataclass(frozen=True)
-class Rects:
+class Rects(_Batch):
     """K two-sided rectangles ``center + a*u + b*v``, ``|a| <= half[:,0]``, ``|b| <= half[:,1]``.
 
     Attributes:
@@ -49,13 +81,17 @@ class Rects:
     half: np.ndarray
     surface: np.ndarray
 
-    @property
+    @cached_property
     def normal(self) -> np.ndarray:
         """[K, 3] unit front normals ``u x v``."""
         return np.cross(self.u, self.v)
 
-    def __len__(self) -> int:
-        return int(self.center.shape[0])
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """[K, 8, 3] corners of a hull around each shape, inflated by ``CULL_MARGIN``."""
+        Q = np.stack([self.u, self.v, self.normal], axis=2)
+        half = np.concatenate([self.half, np.zeros((len(self), 1))], axis=1) + CULL_MARGIN
+        return _box_corners(self.center, Q, half)
 
     def intersect(self, origin: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hit per ray: ``(t [M], k [M])``; t is inf for a miss."""
@@ -95,7 +131,7 @@ class Rects:
 
 
 @dataclass(frozen=True)
-class Boxes:
+class Boxes(_Batch):
     """K solid oriented boxes.
 
     Attributes:
@@ -109,8 +145,10 @@ class Boxes:
     half: np.ndarray
     surface: np.ndarray
 
-    def __len__(self) -> int:
-        return int(self.center.shape[0])
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """[K, 8, 3] corners of each box, inflated by ``CULL_MARGIN``."""
+        return _box_corners(self.center, self.Q, self.half + CULL_MARGIN)
 
     def intersect(self, origin: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest entering hit per ray (t [M], k [M]); rays starting inside a box miss it."""
@@ -184,7 +222,7 @@ class Boxes:
 
 
 @dataclass(frozen=True)
-class Spheres:
+class Spheres(_Batch):
     """K solid spheres.
 
     Attributes:
@@ -197,8 +235,11 @@ class Spheres:
     Q: np.ndarray
     surface: np.ndarray
 
-    def __len__(self) -> int:
-        return int(self.center.shape[0])
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """[K, 8, 3] corners of each sphere's bounding cube, inflated by ``CULL_MARGIN``."""
+        r = self.radius + CULL_MARGIN
+        return self.center[:, None, :] + _SIGNS[None] * r[:, None, None]
 
     def intersect(self, origin: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest entering hit per ray (t [M], k [M])."""
@@ -251,7 +292,7 @@ class Spheres:
 
 
 @dataclass(frozen=True)
-class Cylinders:
+class Cylinders(_Batch):
     """K solid capped cylinders along their local z axis.
 
     Attributes:
@@ -265,8 +306,11 @@ class Cylinders:
     half_height: np.ndarray
     surface: np.ndarray
 
-    def __len__(self) -> int:
-        return int(self.center.shape[0])
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """[K, 8, 3] corners of each cylinder's bounding box, inflated by ``CULL_MARGIN``."""
+        half = np.stack([self.radius, self.radius, self.half_height], axis=1) + CULL_MARGIN
+        return _box_corners(self.center, self.Q, half)
 
     def intersect(self, origin: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest entering hit per ray (t [M], k [M])."""

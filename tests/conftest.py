@@ -16,3 +16,23 @@ def shared_data() -> Path:
     if not (SHARED_DATA / "README.md").is_file():
         pytest.skip("../shared/data is absent")
     return SHARED_DATA
+
+
+@pytest.fixture()
+def tiny_dinov2(tmp_path: Path) -> Path:
+    """A randomly-initialised 2-layer DINOv2 (hidden 32, 56 px input) saved to a folder."""
+    transformers = pytest.importorskip("transformers")
+    import torch
+
+    torch.manual_seed(0)
+    config = transformers.Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        image_size=56,
+        patch_size=14,
+    )
+    folder = tmp_path / "dino tiny"
+    transformers.Dinov2Model(config).save_pretrained(folder)
+    return folder

@@ -126,23 +126,20 @@ def solve_path(
     w0 = path_weight(path, sim)
     moves = 0
     if local_search_enabled:
-        path, moves = local_search(
-            path,
-            sim,
-            graph,
-            max_improvements=max_improvements,
-            time_limit_s=time_limit_s,
-            or_opt=or_opt,
-        )
-        path, ejected = eject_segments(path, sim, graph)
-        if ejected:
-            path, more = local_search(
-                path,
+
+        def improve(p: np.ndarray) -> tuple[np.ndarray, int]:
+            return local_search(
+                p,
                 sim,
                 graph,
                 max_improvements=max_improvements,
                 time_limit_s=time_limit_s,
                 or_opt=or_opt,
             )
+
+        path, moves = improve(path)
+        path, ejected = eject_segments(path, sim, graph)
+        if ejected:
+            path, more = improve(path)
             moves += ejected + more
     return PathSolution(path, path_weight(path, sim), w0, moves, exact=False)

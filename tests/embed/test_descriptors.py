@@ -142,26 +142,8 @@ def test_dinov2_missing_weights(tmp_path: Path) -> None:
         create_backend("dinov2", {"weights": str(tmp_path / "pickled")})
 
 
-def _tiny_dino(tmp_path: Path) -> Path:
-    transformers = pytest.importorskip("transformers")
-    import torch
-
-    torch.manual_seed(0)
-    config = transformers.Dinov2Config(
-        hidden_size=32,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=64,
-        image_size=56,
-        patch_size=14,
-    )
-    folder = tmp_path / "dino tiny"
-    transformers.Dinov2Model(config).save_pretrained(folder)
-    return folder
-
-
-def test_dinov2_random_init_model(tmp_path: Path) -> None:
-    folder = _tiny_dino(tmp_path)
+def test_dinov2_random_init_model(tmp_path: Path, tiny_dinov2: Path) -> None:
+    folder = tiny_dinov2
     backend = create_backend("dinov2", {"weights": str(folder), "image_size": 56})
     assert backend.dimension == 32
     imgs = [_scene(1), _scene(2, 64, 64)]

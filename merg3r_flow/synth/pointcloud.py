@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from merg3r_flow.synth.primitives import matmul_rows
 from merg3r_flow.synth.render import cast
 from merg3r_flow.synth.scene import Scene
 from merg3r_flow.synth.textures import sample_surfaces
@@ -60,20 +61,22 @@ def mark_visible(
     todo = np.nonzero(~seen)[0]
     if todo.size == 0:
         return
-    facing = ((centre - xyz[todo]) * normals[todo]).sum(1) > 0
-    todo = todo[facing]
-    pc = xyz[todo] @ R.T + t
+    p = xyz[todo]
+    a = (centre - p) * normals[todo]
+    facing = (a[:, 0] + a[:, 1]) + a[:, 2] > 0
+    todo, p = todo[facing], p[facing]
+    pc = matmul_rows(p, R.T) + t
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = K[0, 0] * pc[:, 0] / z + K[0, 1] * pc[:, 1] / z + K[0, 2]
         v = K[1, 1] * pc[:, 1] / z + K[1, 2]
     inside = (z > 1e-3) & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
-    todo, pc, z = todo[inside], pc[inside], z[inside]
+    todo, pc, z, u, v = todo[inside], pc[inside], z[inside], u[inside], v[inside]
     if todo.size > MAX_TESTS_PER_FRAME:
         keep = np.linspace(0, todo.size - 1, MAX_TESTS_PER_FRAME).astype(np.int64)
-        todo, pc, z = todo[keep], pc[keep], z[keep]
+        todo, pc, z, u, v = todo[keep], pc[keep], z[keep], u[keep], v[keep]
     if todo.size == 0:
         return
-    D = ((pc / z[:, None]) @ R).astype(np.float32)
-    t_hit, _, _ = cast(scene, centre, D)
+    D = matmul_rows(pc / z[:, None], R).astype(np.float32)
+    t_hit, _, _ = cast(scene, centre, D, (cam_from_world, K), (u, v))
     seen[todo[t_hit >= z * (1.0 - 1e-4) - 1e-5]] = True

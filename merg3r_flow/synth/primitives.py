@@ -27,6 +27,25 @@ CULL_MARGIN = 1e-3
 _SIGNS = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
 
 
+#: rows per matrix product in ``matmul_rows``.
+MATMUL_ROWS = 32768
+
+
+def matmul_rows(x: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """``x @ A`` for tall x [M, k] and small A [k, n], in row blocks of ``MATMUL_ROWS``.
+
+    The blocks keep BLAS on its single-threaded small-matrix path: the same values per row,
+    without the thread start-up that costs far more than the product on a busy 2-core machine.
+    """
+    A = np.ascontiguousarray(A)
+    if x.shape[0] <= MATMUL_ROWS:
+        return x @ A
+    out = np.empty((x.shape[0], A.shape[1]), np.result_type(x, A))
+    for s in range(0, x.shape[0], MATMUL_ROWS):
+        np.matmul(x[s : s + MATMUL_ROWS], A, out=out[s : s + MATMUL_ROWS])
+    return out
+
+
 class _Batch:
     """What every primitive batch shares: single-shape views for culled ray casting."""
 
@@ -38,8 +57,7 @@ class _Batch:
         """One batch per shape (the same arrays sliced ``[k : k + 1]``), built once."""
         fields = [f.name for f in dataclasses.fields(self)]  # type: ignore[arg-type]
         return tuple(
-            type(self)(**{f: getattr(self, f)[k : k + 1] for f in fields})
-            for k in range(len(self))
+            type(self)(**{f: getattr(self, f)[k : k + 1] for f in fields}) for k in range(len(self))
         )
 
 
@@ -54,7 +72,7 @@ def _local_dirs(D: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     from D [M, 3] and world_from_local rotations Q [K, 3, 3]."""
     K = Q.shape[0]
     W = Q.transpose(1, 2, 0).reshape(3, 3 * K).astype(D.dtype)
-    P = D @ W
+    P = matmul_rows(D, W)
     return P[:, :K], P[:, K : 2 * K], P[:, 2 * K :]
 
 
@@ -98,7 +116,7 @@ class Rects(_Batch):
         c = (self.center - origin).astype(D.dtype)
         n = self.normal.astype(D.dtype)
         A = np.concatenate([n, self.u.astype(D.dtype), self.v.astype(D.dtype)], axis=0).T
-        P = D @ A
+        P = matmul_rows(D, A)
         K = len(self)
         dn, du, dv = P[:, :K], P[:, K : 2 * K], P[:, 2 * K :]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -245,7 +263,8 @@ class Spheres(_Batch):
         """Nearest entering hit per ray (t [M], k [M])."""
         oc = (origin - self.center).astype(D.dtype)
         a = (D * D).sum(1)[:, None]
-        b = D @ oc.T
+        # element-wise, not a matrix product: the same bits for any batching of the rays
+        b = D[:, :1] * oc[:, 0] + D[:, 1:2] * oc[:, 1] + D[:, 2:3] * oc[:, 2]
         c = (oc * oc).sum(1) - self.radius.astype(D.dtype) ** 2
         disc = b * b - a * c
         with np.errstate(invalid="ignore"):

@@ -180,10 +180,11 @@ def _bilinear(level: np.ndarray, image: np.ndarray, x: np.ndarray, y: np.ndarray
     fy = (y - y0).astype(np.float32)[:, None]
     flat = level.reshape(-1, 3)
     base = image * (n * n) + y0 * n + x0
-    p00 = flat[base].astype(np.float32)
-    p01 = flat[base + 1].astype(np.float32)
-    p10 = flat[base + n].astype(np.float32)
-    p11 = flat[base + n + 1].astype(np.float32)
+    # np.take gathers whole rows several times faster than fancy indexing (same values)
+    p00 = np.take(flat, base, axis=0).astype(np.float32)
+    p01 = np.take(flat, base + 1, axis=0).astype(np.float32)
+    p10 = np.take(flat, base + n, axis=0).astype(np.float32)
+    p11 = np.take(flat, base + n + 1, axis=0).astype(np.float32)
     top = p00 + (p01 - p00) * fx
     bottom = p10 + (p11 - p10) * fx
     return top + (bottom - top) * fy

@@ -51,6 +51,23 @@ class StageResult:
 
 
 @dataclass(frozen=True)
+class Unit:
+    """One independently computed piece of a fanned-out stage (e.g. one subset).
+
+    Attributes:
+        index: the unit's number (``--subset K`` selects index K).
+        name: its directory under the stage directory, e.g. ``subset_0003``.
+        fingerprint: hash of everything the unit reads; a change makes only this unit stale.
+        payload: what ``run_unit`` needs (picklable: it may travel to a worker process).
+    """
+
+    index: int
+    name: str
+    fingerprint: str
+    payload: Any = None
+
+
+@dataclass(frozen=True)
 class StageSpec:
     """One stage of the pipeline.
 
@@ -63,15 +80,27 @@ class StageSpec:
         external_inputs: fingerprints of user files the stage reads (e.g. the image folder),
             computed from the parameters, so that a changed input makes it stale.
         uses_device: the stage runs torch models and takes ``--device``.
+        units: for a fanned-out stage, lists its units from the upstream artifacts; each unit
+            then has its own manifest and staleness, and ``run_unit`` computes one of them.
+        run_unit: computes one unit into the given directory (fanned-out stages only).
+        unit_label: the name of the unit selector option (``--subset``).
     """
 
     name: str
     help: str
     params: type[BaseModel]
     upstream: tuple[str, ...]
-    run: Callable[[StageContext], StageResult]
+    run: Callable[[StageContext], StageResult] | None
     external_inputs: Callable[[Any], Mapping[str, str]] | None = None
     uses_device: bool = False
+    units: Callable[[StageContext], list[Unit]] | None = None
+    run_unit: Callable[[StageContext, Unit, Path], StageResult] | None = None
+    unit_label: str = "unit"
+
+    @property
+    def fanned(self) -> bool:
+        """Whether the stage runs as independent units with their own manifests."""
+        return self.units is not None
 
     @property
     def section(self) -> str:

@@ -6,14 +6,17 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
+
+from pydantic import BaseModel
 
 from merg3r_flow import __version__
 from merg3r_flow.config import check_sections, params_dict
 from merg3r_flow.errors import StageError
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.lock import stage_lock
-from merg3r_flow.pipeline import Pipeline, StageContext
+from merg3r_flow.pipeline import Pipeline, StageContext, StageResult
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
@@ -44,6 +47,51 @@ def _now() -> datetime:
     return datetime.now(UTC)
 
 
+def hash_outputs(directory: Path, outputs: list[str], what: str) -> dict[str, OutputRecord]:
+    """Content hash and size of every output (paths relative to ``directory``)."""
+    records = {}
+    for rel in outputs:
+        target = directory / rel
+        if not target.exists():
+            raise RuntimeError(f"{what} reported output {rel} but did not write it")
+        records[rel] = OutputRecord(hash=hash_tree(target), bytes=tree_size(target))
+    return records
+
+
+def build_manifest(
+    stage: str,
+    unit: str | None,
+    params: BaseModel,
+    overrides: dict[str, Any] | None,
+    inputs: dict[str, str],
+    outputs: dict[str, OutputRecord],
+    started: datetime,
+    monitor: ResourceMonitor,
+    result: StageResult,
+) -> Manifest:
+    """The manifest of one finished run of a stage (or of one unit of it)."""
+    current = params_dict(params)
+    given = {k for k, v in (overrides or {}).items() if v is not None}
+    return Manifest(
+        stage=stage,
+        unit=unit,
+        params=current,
+        params_hash=hash_json(current),
+        cli_overrides={k: current[k] for k in sorted(given) if k in current},
+        inputs=inputs,
+        outputs=outputs,
+        output_hash=hash_json({k: v.hash for k, v in sorted(outputs.items())}),
+        package_version=__version__,
+        started_at=started,
+        finished_at=_now(),
+        wall_time_s=monitor.wall_time_s,
+        peak_rss_bytes=monitor.peak_rss_bytes,
+        device=result.device,
+        peak_gpu_bytes=monitor.peak_gpu_bytes,
+        summary=result.summary,
+    )
+
+
 def run_stage(
     ws: Workspace,
     pipeline: Pipeline,
@@ -53,6 +101,8 @@ def run_stage(
     force: bool = False,
     device: str | None = None,
     log: Log = lambda _msg: None,
+    select: list[int] | None = None,
+    devices: list[str] | None = None,
 ) -> RunOutcome:
     """Run stage ``name`` of ``pipeline`` in ``ws`` unless it is fresh (or ``force``).
 
@@ -80,6 +130,21 @@ def run_stage(
         if upstream[up].state != "fresh":
             log(f"warning: upstream '{up}' is stale ({upstream[up].reason}); using its last output")
 
+    if spec.fanned:
+        from merg3r_flow.fanout import run_fanned
+
+        return run_fanned(
+            ws,
+            spec,
+            params,
+            overrides,
+            upstream,
+            external,
+            force=force,
+            select=select,
+            devices=devices or ([device] if device else None),
+            log=log,
+        )
     out_dir = ws.stage_dir(name)
     with stage_lock(out_dir / ".lock", f"stage '{name}'"):
         state = stage_state(ws, spec, params, upstream, external)
@@ -98,34 +163,21 @@ def run_stage(
             inputs={up: ws.stage_dir(up) for up in spec.upstream},
             device=device,
         )
+        assert spec.run is not None
         with ResourceMonitor() as monitor:
             result = spec.run(context)
-        outputs = {}
-        for rel in result.outputs:
-            target = out_dir / rel
-            if not target.exists():
-                raise RuntimeError(f"stage '{name}' reported output {rel} but did not write it")
-            outputs[rel] = OutputRecord(hash=hash_tree(target), bytes=tree_size(target))
         inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
         inputs.update(external)
-        current = params_dict(params)
-        given = {k for k, v in (overrides or {}).items() if v is not None}
-        manifest = Manifest(
-            stage=name,
-            params=current,
-            params_hash=hash_json(current),
-            cli_overrides={k: current[k] for k in sorted(given)},
-            inputs=inputs,
-            outputs=outputs,
-            output_hash=hash_json({k: v.hash for k, v in sorted(outputs.items())}),
-            package_version=__version__,
-            started_at=started,
-            finished_at=_now(),
-            wall_time_s=monitor.wall_time_s,
-            peak_rss_bytes=monitor.peak_rss_bytes,
-            device=result.device,
-            peak_gpu_bytes=monitor.peak_gpu_bytes,
-            summary=result.summary,
+        manifest = build_manifest(
+            name,
+            None,
+            params,
+            overrides,
+            inputs,
+            hash_outputs(out_dir, result.outputs, name),
+            started,
+            monitor,
+            result,
         )
         write_json(ws.manifest_path(name), manifest)
     return RunOutcome(name, True, reason, manifest)

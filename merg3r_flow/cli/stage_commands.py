@@ -8,6 +8,7 @@ Fields of types a command line cannot express (lists, nested models) are configu
 from __future__ import annotations
 
 import inspect
+import os
 import types
 import typing
 from collections.abc import Callable
@@ -65,6 +66,33 @@ def cli_fields(model: type[BaseModel]) -> list[str]:
     return [n for n, f in model.model_fields.items() if option_for_field(n, f) is not None]
 
 
+def parse_selection(text: str | None, label: str) -> list[int] | None:
+    """``--subset`` value -> indices (None = all); defaults to $SLURM_ARRAY_TASK_ID."""
+    from merg3r_flow.errors import ConfigError
+
+    if text is None:
+        text = os.environ.get("SLURM_ARRAY_TASK_ID")
+        if text is None:
+            return None
+    if text.strip() == "all":
+        return None
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"--{label} {text!r}: expected K, K,L,... or 'all'") from None
+    if not values or min(values) < 0:
+        raise ConfigError(f"--{label} {text!r}: expected non-negative numbers or 'all'")
+    return values
+
+
+def parse_devices(text: str | None) -> list[str] | None:
+    """``--devices cuda:0,cuda:1`` -> ['cuda:0', 'cuda:1'] (None when not given)."""
+    if text is None:
+        return None
+    devices = [d.strip() for d in text.split(",") if d.strip()]
+    return devices or None
+
+
 def make_stage_command(
     spec: StageSpec, pipeline: Callable[[], Pipeline], on_outcome: Callable[..., None]
 ) -> Callable[..., None]:
@@ -78,6 +106,8 @@ def make_stage_command(
         force = kwargs.pop("force")
         device = kwargs.pop("device", None)
         stamp = kwargs.pop("write_stamp")
+        select = parse_selection(kwargs.pop("select", None), spec.unit_label)
+        devices = parse_devices(kwargs.pop("devices", None))
         overrides = {k: v for k, v in kwargs.items() if v is not None}
         if stamp is not None:
             write_stamp(ws, pipeline(), spec.name, overrides, stamp)
@@ -90,6 +120,8 @@ def make_stage_command(
             force=force,
             device=device,
             log=lambda msg: on_outcome(None, msg),
+            select=select,
+            devices=devices,
         )
         on_outcome(outcome, None)
 
@@ -127,6 +159,38 @@ def make_stage_command(
                 default=None,
                 annotation=Annotated[
                     str | None, typer.Option("--device", help="torch device, e.g. cpu or cuda:0")
+                ],
+            )
+        )
+    if spec.fanned:
+        label = spec.unit_label
+        params.append(
+            inspect.Parameter(
+                "select",
+                inspect.Parameter.KEYWORD_ONLY,
+                default=None,
+                annotation=Annotated[
+                    str | None,
+                    typer.Option(
+                        f"--{label}",
+                        help=f"which {label}s: K, K,L,..., or 'all' (default: "
+                        f"$SLURM_ARRAY_TASK_ID when set, else all)",
+                    ),
+                ],
+            )
+        )
+        params.append(
+            inspect.Parameter(
+                "devices",
+                inspect.Parameter.KEYWORD_ONLY,
+                default=None,
+                annotation=Annotated[
+                    str | None,
+                    typer.Option(
+                        "--devices",
+                        help=f"comma-separated devices (e.g. cuda:0,cuda:1): one worker process "
+                        f"per device, each {label} exactly once",
+                    ),
                 ],
             )
         )

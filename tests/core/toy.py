@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec
+from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec, Unit
 from merg3r_flow.schemas.base import ArraySpec, TableSchema, ZarrSchema
 from merg3r_flow.store import open_zarr, read_table, write_table, write_zarr
 
@@ -97,3 +98,46 @@ def toy_pipeline() -> Pipeline:
             StageSpec("c", "threshold values", CParams, ("b",), run_c),
         )
     )
+
+
+class DParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    factor: float = Field(2.0, description="multiplies each value")
+    fail_unit: int = Field(-1, description="this unit raises (tests failure isolation)")
+
+
+def units_d(ctx: StageContext) -> list[Unit]:
+    from merg3r_flow.hashing import hash_json
+
+    group, _attrs = open_zarr(ctx.inputs["a"] / "values.zarr", ValuesGroup)
+    values = group["values"][:].tolist()
+    return [Unit(i, f"part_{i:04d}", hash_json(v), payload=v) for i, v in enumerate(values)]
+
+
+def run_unit_d(ctx: StageContext, unit: Unit, out: Path) -> StageResult:
+    import os
+
+    CALLS.append(f"d{unit.index}")
+    marker = os.environ.get("TOY_UNIT_LOG")
+    if marker:
+        with open(marker, "a") as f:
+            f.write(f"{unit.index} {os.getpid()} {ctx.device}\n")
+    if unit.index == ctx.params.fail_unit:
+        raise RuntimeError(f"injected failure in unit {unit.index}")
+    (out / "value.txt").write_text(str(unit.payload * ctx.params.factor))
+    return StageResult(outputs=["value.txt"], summary={"values": 1})
+
+
+def fanned_pipeline() -> Pipeline:
+    a = StageSpec("a", "make values", AParams, (), run_a)
+    d = StageSpec(
+        "d",
+        "per-value units",
+        DParams,
+        ("a",),
+        None,
+        units=units_d,
+        run_unit=run_unit_d,
+        unit_label="part",
+    )
+    return Pipeline((a, d))

@@ -1,0 +1,1 @@
+"""Geometry backends of ``infer-subset``: one registry and one contract (``base.py``)."""

@@ -1,0 +1,80 @@
+"""The one explicit registry of geometry backends: name -> (options model, factory).
+
+Backend modules are imported only when their backend is created (torch models are heavy, and
+optional packages such as vggt are imported with an install hint).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from merg3r_flow.backends.base import GeometryBackend
+from merg3r_flow.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BackendEntry:
+    """Where a backend lives: ``module`` defines ``Options`` (pydantic) and ``Backend``."""
+
+    module: str
+    help: str
+
+    def load(self) -> tuple[type[BaseModel], Callable[[Any], GeometryBackend]]:
+        mod = importlib.import_module(self.module)
+        return mod.Options, mod.Backend
+
+
+BACKENDS: dict[str, BackendEntry] = {
+    "colmap": BackendEntry(
+        "merg3r_flow.backends.colmap_sfm",
+        "local structure-from-motion with pycolmap (offline, CPU, no weights; the default)",
+    ),
+    "simulated": BackendEntry(
+        "merg3r_flow.backends.simulated",
+        "ground truth of a synthetic scene in a random Sim(3) gauge with realistic errors "
+        "(benchmarks and tests only)",
+    ),
+    "vggt": BackendEntry("merg3r_flow.backends.vggt", "VGGT (facebookresearch/vggt)"),
+    "pi3": BackendEntry("merg3r_flow.backends.pi3", "Pi3 / Pi3X (yyfz/Pi3)"),
+}
+"""Every backend, by name. Add a backend here and nowhere else."""
+
+
+def backend_names() -> list[str]:
+    return sorted(BACKENDS)
+
+
+def _entry(name: str) -> BackendEntry:
+    try:
+        return BACKENDS[name]
+    except KeyError:
+        valid = ", ".join(backend_names()) or "(none)"
+        raise ConfigError(f"unknown geometry backend {name!r}; valid names: {valid}") from None
+
+
+def backend_options(name: str, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
+    """Validated options of backend ``name`` (ConfigError naming the bad option)."""
+    model, _factory = _entry(name).load()
+    if isinstance(options, model):
+        return options
+    try:
+        return model.model_validate(dict(options or {}))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "options"
+        raise ConfigError(
+            f"invalid option {where!r} for geometry backend {name!r}: {first['msg']}"
+        ) from exc
+
+
+def create_backend(
+    name: str, options: Mapping[str, Any] | BaseModel | None = None
+) -> GeometryBackend:
+    """Build backend ``name`` with validated ``options``."""
+    _model, factory = _entry(name).load()
+    return factory(backend_options(name, options))

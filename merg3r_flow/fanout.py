@@ -1,0 +1,282 @@
+"""Fanned-out stages: independent units (subsets) with their own manifests and staleness.
+
+Layout of a fanned-out stage ``S``::
+
+    W/S/<unit>/manifest.json   one per unit: parameters, the unit's input fingerprint, outputs
+    W/S/<unit>/...             the unit's artifacts
+    W/S/manifest.json          written once every unit is fresh; its outputs are the units'
+
+A unit is fresh when its manifest exists, its parameter hash and input fingerprint match, and its
+outputs are intact, so rerunning redoes only missing or stale units. Units run in this process
+or, with several devices, in one worker process per device (each unit exactly once). Each unit
+holds its own lock, so job-array tasks computing different units never interfere. A failed unit
+is reported; the others still finish.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import shutil
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel
+
+from merg3r_flow.errors import StageError, UserError
+from merg3r_flow.hashing import hash_json
+from merg3r_flow.lock import stage_lock
+from merg3r_flow.pipeline import StageContext, StageSpec, Unit
+from merg3r_flow.resources import ResourceMonitor
+from merg3r_flow.schemas.manifest import Manifest, OutputRecord
+from merg3r_flow.staleness import StageState, read_manifest, stage_state, tree_size
+from merg3r_flow.store import clean_temporaries, write_json
+from merg3r_flow.workspace import Workspace
+
+Log = Callable[[str], None]
+
+
+def unit_state(ws: Workspace, stage: str, unit: Unit, params_hash: str) -> str | None:
+    """None when the unit is fresh, else why it is not."""
+    try:
+        manifest = read_manifest(ws, stage, unit.name)
+    except UserError as exc:
+        return f"manifest damaged ({exc})"
+    if manifest is None:
+        return "never run"
+    if manifest.params_hash != params_hash:
+        return "parameters changed"
+    if manifest.inputs.get("unit") != unit.fingerprint:
+        return "inputs changed"
+    unit_dir = ws.stage_dir(stage, unit.name)
+    for rel, record in manifest.outputs.items():
+        path = unit_dir / rel
+        if not path.exists() or tree_size(path) != record.bytes:
+            return f"output {rel} missing or modified"
+    return None
+
+
+def _run_one(
+    ws_root: str,
+    spec_run_unit: Callable[..., Any],
+    stage: str,
+    params: BaseModel,
+    overrides: dict[str, Any] | None,
+    upstream_dirs: dict[str, str],
+    unit: Unit,
+    device: str | None,
+) -> Manifest:
+    """Compute one unit under its lock and write its manifest last (also a worker entry)."""
+    from merg3r_flow.runner import _now, build_manifest, hash_outputs
+
+    ws = Workspace(Path(ws_root))
+    unit_dir = ws.stage_dir(stage, unit.name)
+    unit_dir.mkdir(parents=True, exist_ok=True)
+    with stage_lock(unit_dir / ".lock", f"stage '{stage}' {unit.name}"):
+        ws.manifest_path(stage, unit.name).unlink(missing_ok=True)
+        clean_temporaries(unit_dir)
+        ctx = StageContext(
+            workspace=ws,
+            params=params,
+            out_dir=unit_dir,
+            inputs={k: Path(v) for k, v in upstream_dirs.items()},
+            device=device,
+        )
+        started = _now()
+        with ResourceMonitor() as monitor:
+            result = spec_run_unit(ctx, unit, unit_dir)
+        outputs = hash_outputs(unit_dir, result.outputs, f"{stage} {unit.name}")
+        manifest = build_manifest(
+            stage,
+            unit.name,
+            params,
+            overrides,
+            {"unit": unit.fingerprint},
+            outputs,
+            started,
+            monitor,
+            result,
+        )
+        write_json(ws.manifest_path(stage, unit.name), manifest)
+    return manifest
+
+
+_worker_device: dict[str, str | None] = {"device": None}
+
+
+def _init_worker(devices: Any) -> None:
+    _worker_device["device"] = devices.get()
+
+
+def _run_in_worker(*args: Any) -> Manifest:
+    return _run_one(*args, device=_worker_device["device"])
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, UserError):
+        return " ".join(str(exc).split())
+    last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+    return " ".join(last.split())
+
+
+def run_fanned(
+    ws: Workspace,
+    spec: StageSpec,
+    params: BaseModel,
+    overrides: dict[str, Any] | None,
+    upstream: dict[str, StageState],
+    external: dict[str, str],
+    *,
+    force: bool = False,
+    select: list[int] | None = None,
+    devices: list[str] | None = None,
+    log: Log = lambda _msg: None,
+) -> Any:
+    """Run the selected (default: all) stale units, then write the stage manifest if complete."""
+    from merg3r_flow.runner import RunOutcome, _now, build_manifest
+
+    assert spec.units is not None and spec.run_unit is not None
+    name = spec.name
+    out_dir = ws.stage_dir(name)
+    upstream_dirs = {up: str(ws.stage_dir(up)) for up in spec.upstream}
+    ctx = StageContext(ws, params, out_dir, {k: Path(v) for k, v in upstream_dirs.items()})
+    units = spec.units(ctx)
+    by_index = {u.index: u for u in units}
+    if select is not None:
+        missing = sorted(set(select) - set(by_index))
+        if missing:
+            raise StageError(
+                f"{spec.unit_label} {', '.join(map(str, missing))} does not exist: this workspace "
+                f"has {len(units)} {spec.unit_label}s (0-{len(units) - 1})"
+            )
+        chosen = [by_index[i] for i in sorted(set(select))]
+    else:
+        chosen = units
+    state = stage_state(ws, spec, params, upstream, external)
+    if state.state == "fresh" and not force and select is None:
+        assert state.manifest is not None
+        os.utime(ws.manifest_path(name))
+        return RunOutcome(name, False, "fresh", state.manifest)
+
+    params_hash = hash_json(params.model_dump(mode="json"))
+    todo = [u for u in chosen if force or unit_state(ws, name, u, params_hash) is not None]
+    ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing
+    failures: dict[str, str] = {}
+    started = _now()
+    with ResourceMonitor() as monitor:
+        if devices and len(devices) > 1 and len(todo) > 1:
+            ctx_mp = multiprocessing.get_context("spawn")
+            queue = ctx_mp.Manager().Queue()
+            for dev in devices:
+                queue.put(dev)
+            with ProcessPoolExecutor(
+                len(devices), mp_context=ctx_mp, initializer=_init_worker, initargs=(queue,)
+            ) as pool:
+                futures = {
+                    pool.submit(
+                        _run_in_worker,
+                        str(ws.root),
+                        spec.run_unit,
+                        name,
+                        params,
+                        overrides,
+                        upstream_dirs,
+                        u,
+                    ): u
+                    for u in todo
+                }
+                for fut in as_completed(futures):
+                    u = futures[fut]
+                    try:
+                        fut.result()
+                        log(f"{name} {u.name}: done")
+                    except Exception as exc:  # reported per unit; the others still finish
+                        failures[u.name] = _one_line(exc)
+                        log(f"{name} {u.name}: failed: {failures[u.name]}")
+        else:
+            device = devices[0] if devices else None
+            for u in todo:
+                try:
+                    _run_one(
+                        str(ws.root),
+                        spec.run_unit,
+                        name,
+                        params,
+                        overrides,
+                        upstream_dirs,
+                        u,
+                        device,
+                    )
+                    log(f"{name} {u.name}: done")
+                except Exception as exc:  # reported per unit; the others still finish
+                    failures[u.name] = _one_line(exc)
+                    log(f"{name} {u.name}: failed: {failures[u.name]}")
+
+    with stage_lock(out_dir / ".lock", f"stage '{name}'"):
+        current = {u.name for u in units}
+        for entry in out_dir.iterdir() if out_dir.is_dir() else []:
+            if (
+                entry.is_dir()
+                and entry.name.startswith(f"{spec.unit_label}_")
+                and (entry.name not in current)
+            ):
+                shutil.rmtree(entry)  # a unit of an earlier partition
+        incomplete = [u.name for u in units if unit_state(ws, name, u, params_hash) is not None]
+        if failures:
+            first = "; ".join(f"{k}: {v}" for k, v in list(failures.items())[:3])
+            raise StageError(
+                f"{len(failures)} of {len(todo)} {spec.unit_label}s failed ({first}); the others "
+                f"are done; rerun `merg3r {name} {ws.root}` to retry only the failed ones"
+            )
+        if incomplete:
+            manifest = Manifest(
+                stage=name,
+                params=params.model_dump(mode="json"),
+                params_hash=params_hash,
+                inputs={},
+                outputs={},
+                output_hash="",
+                package_version="",
+                started_at=started,
+                finished_at=_now(),
+                wall_time_s=monitor.wall_time_s,
+                peak_rss_bytes=monitor.peak_rss_bytes,
+                device="-",
+                summary={"done": len(units) - len(incomplete), "of": len(units)},
+            )
+            return RunOutcome(
+                name,
+                bool(todo),
+                f"{len(units) - len(incomplete)} of {len(units)} {spec.unit_label}s done",
+                manifest,
+            )
+        outputs: dict[str, OutputRecord] = {}
+        summary: dict[str, Any] = {spec.unit_label + "s": len(units)}
+        for u in units:
+            m = read_manifest(ws, name, u.name)
+            assert m is not None
+            for rel, rec in m.outputs.items():
+                outputs[f"{u.name}/{rel}"] = rec
+            for key, value in m.summary.items():
+                if isinstance(value, int | float) and not isinstance(value, bool):
+                    summary[key] = summary.get(key, 0) + value
+        inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
+        inputs.update(external)
+        from merg3r_flow.pipeline import StageResult
+
+        manifest = build_manifest(
+            name,
+            None,
+            params,
+            overrides,
+            inputs,
+            outputs,
+            started,
+            monitor,
+            StageResult(outputs=list(outputs), summary=summary, device=",".join(devices or ["-"])),
+        )
+        write_json(ws.manifest_path(name), manifest)
+    return RunOutcome(name, True, f"{len(todo)} of {len(units)} {spec.unit_label}s ran", manifest)

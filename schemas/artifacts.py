@@ -107,10 +107,43 @@ class SubsetRow(TableSchema):
     is_overlap: bool = Field(description="shared with the previous or the next subset")
 
 
+class SubsetPredictionGroup(ZarrSchema):
+    """``infer-subset/subset_KKKK/prediction.zarr``: one subset reconstructed on its own.
+
+    Poses are in the subset's own frame and scale (OpenCV axes); intrinsics, depth and
+    confidence are at the prediction resolution (h x w); ``pred_from_orig`` maps original-image
+    pixels (OpenCV centres) to prediction pixels, and ``K_original`` are the intrinsics at each
+    image's original resolution. Depth is z-depth in subset units; confidence 0 = no estimate.
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "subset_prediction"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "image_ids": ArraySpec(dtype="int64", dims=("T",), description="catalogue image ids"),
+        "cam_from_world": ArraySpec(dtype="float64", dims=("T", 3, 4)),
+        "K": ArraySpec(dtype="float64", dims=("T", 3, 3), description="at prediction size"),
+        "K_original": ArraySpec(dtype="float64", dims=("T", 3, 3)),
+        "pred_from_orig": ArraySpec(dtype="float64", dims=("T", 2, 3)),
+        "original_size": ArraySpec(dtype="int64", dims=("T", 2), description="(width, height)"),
+        "depth": ArraySpec(dtype="float32", dims=("T", "h", "w")),
+        "confidence": ArraySpec(dtype="float32", dims=("T", "h", "w")),
+        "registered": ArraySpec(dtype="bool", dims=("T",)),
+    }
+
+    subset_id: int
+    backend: str
+    backend_options: dict[str, Any]
+    model: str = Field(description="model name (and variant)")
+    version: str = Field(description="model or library version")
+    weights_hash: str = Field(description="hash of the weights file, '' when none")
+    info: dict[str, Any] = Field(description="backend-specific facts (timings, counts)")
+
+
 ALL: list[type[ArtifactSchema]] = [
     CatalogRow,
     DescriptorsGroup,
     OrderRow,
     SimilarityGroup,
     SubsetRow,
+    SubsetPredictionGroup,
 ]

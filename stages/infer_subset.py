@@ -1,0 +1,157 @@
+"""Stage ``infer-subset``: reconstruct every subset independently with a geometry backend.
+
+One unit per subset (``--subset K``, ``--subset all``, or ``$SLURM_ARRAY_TASK_ID``), each with
+its own manifest, so subsets fan out over devices (``--devices``) and cluster job arrays. A unit
+loads only its subset's images: memory depends on the subset size and resolution, never on N.
+
+Reads: ``partition/subsets.parquet``, ``embed/catalog.parquet``, ``embed/descriptors.zarr``
+(for the image root). Writes: ``infer-subset/subset_KKKK/prediction.zarr``
+(:class:`SubsetPredictionGroup`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec, Unit
+
+DEFAULT_BACKEND = "colmap"
+
+
+class InferSubsetParams(BaseModel):
+    """Parameters of ``merg3r infer-subset``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    backend: str = Field(DEFAULT_BACKEND, description="geometry backend")
+    backend_options: dict[str, Any] = Field(
+        default_factory=dict, description="options of the backend (configuration file only)"
+    )
+
+    @model_validator(mode="after")
+    def _check_backend(self) -> InferSubsetParams:
+        from merg3r_flow.backends.registry import backend_options
+
+        backend_options(self.backend, self.backend_options)  # ConfigError when invalid
+        return self
+
+
+def list_units(ctx: StageContext) -> list[Unit]:
+    """One unit per subset, fingerprinted by its images' ids and content hashes."""
+    from merg3r_flow.backends.base import SubsetInput
+    from merg3r_flow.catalog import check_relpath
+    from merg3r_flow.hashing import hash_json
+    from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup, SubsetRow
+    from merg3r_flow.store import open_zarr, read_table
+
+    embed = ctx.inputs["embed"]
+    _group, attrs = open_zarr(embed / "descriptors.zarr", DescriptorsGroup)
+    catalog = {
+        r["image_id"]: r for r in read_table(embed / "catalog.parquet", CatalogRow).to_pylist()
+    }
+    rows = read_table(ctx.inputs["partition"] / "subsets.parquet", SubsetRow).to_pylist()
+    members: dict[int, list[dict[str, Any]]] = {}
+    for row in rows:
+        members.setdefault(row["subset_id"], []).append(row)
+    root = Path(attrs.image_root)
+    units = []
+    for sid in sorted(members):
+        entries = sorted(members[sid], key=lambda r: r["position"])
+        ids = [int(r["image_id"]) for r in entries]
+        recs = [catalog[i] for i in ids]
+        subset = SubsetInput(
+            subset_id=sid,
+            image_ids=np.array(ids, np.int64),
+            paths=tuple(root / check_relpath(r["relpath"]) for r in recs),
+            sizes=np.array([[r["width"], r["height"]] for r in recs], np.int64),
+            names=tuple(r["relpath"] for r in recs),
+            dataset_root=root,
+        )
+        fingerprint = hash_json(
+            {"images": [[i, r["sha256"]] for i, r in zip(ids, recs, strict=True)]}
+        )
+        units.append(Unit(sid, f"subset_{sid:04d}", fingerprint, payload=subset))
+    return units
+
+
+def sanitize(pred: Any) -> int:
+    """Unregister frames whose pose or intrinsics are not finite; zero non-finite depth and
+    confidence. Returns how many frames were unregistered here."""
+    finite = (
+        np.isfinite(pred.cam_from_world).all(axis=(1, 2))
+        & np.isfinite(pred.K).all(axis=(1, 2))
+        & np.isfinite(pred.pred_from_orig).all(axis=(1, 2))
+    )
+    dropped = int((pred.registered.astype(bool) & ~finite).sum())
+    pred.registered = pred.registered.astype(bool) & finite
+    bad = ~(np.isfinite(pred.depth) & np.isfinite(pred.confidence)) | (pred.depth <= 0)
+    pred.depth = np.where(bad, 0.0, pred.depth).astype(np.float32)
+    pred.confidence = np.where(bad, 0.0, np.maximum(pred.confidence, 0.0)).astype(np.float32)
+    pred.depth[~pred.registered] = 0.0
+    pred.confidence[~pred.registered] = 0.0
+    return dropped
+
+
+def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
+    """Reconstruct one subset and write its prediction group."""
+    from merg3r_flow.backends.base import intrinsics_to_original
+    from merg3r_flow.backends.registry import backend_options, create_backend
+    from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
+    from merg3r_flow.store import write_zarr
+
+    params: InferSubsetParams = ctx.params
+    subset = unit.payload
+    options = backend_options(params.backend, params.backend_options)
+    backend = create_backend(params.backend, options)
+    pred = backend.predict(subset, device=ctx.device)
+    dropped = sanitize(pred)
+    pred.validate(len(subset))
+    t, h, w = pred.depth.shape
+    k_orig = np.full((t, 3, 3), np.nan)
+    reg = pred.registered
+    if reg.any():
+        k_orig[reg] = intrinsics_to_original(pred.K[reg], pred.pred_from_orig[reg])
+    attrs = SubsetPredictionGroup(
+        subset_id=subset.subset_id,
+        backend=params.backend,
+        backend_options=options.model_dump(mode="json"),
+        model=pred.model,
+        version=pred.version,
+        weights_hash=pred.weights_hash,
+        info={**pred.info, "non_finite_frames": dropped},
+    )
+    arrays = {
+        "image_ids": subset.image_ids,
+        "cam_from_world": pred.cam_from_world.astype(np.float64),
+        "K": pred.K.astype(np.float64),
+        "K_original": k_orig,
+        "pred_from_orig": pred.pred_from_orig.astype(np.float64),
+        "original_size": subset.sizes,
+        "depth": pred.depth,
+        "confidence": pred.confidence,
+        "registered": pred.registered.astype(bool),
+    }
+    chunks = {"depth": (1, h, w), "confidence": (1, h, w)} if t and h and w else {}
+    write_zarr(out_dir / "prediction.zarr", SubsetPredictionGroup, attrs, arrays, chunks=chunks)
+    return StageResult(
+        outputs=["prediction.zarr"],
+        summary={"frames": t, "registered": int(pred.registered.sum())},
+        device=ctx.device or "cpu",
+    )
+
+
+SPEC = StageSpec(
+    name="infer-subset",
+    help="Reconstruct each subset independently with a geometry backend (one unit per subset).",
+    params=InferSubsetParams,
+    upstream=("embed", "partition"),
+    run=None,
+    uses_device=True,
+    units=list_units,
+    run_unit=run_unit,
+    unit_label="subset",
+)

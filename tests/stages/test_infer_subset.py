@@ -1,0 +1,121 @@
+"""infer-subset: one unit per subset, the prediction contract, faults of a backend."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from merg3r_flow.backends import registry
+from merg3r_flow.cli.app import build_app, run_cli
+from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
+from merg3r_flow.store import open_zarr
+
+
+def cli(*argv: object) -> int:
+    return run_cli(build_app(), [str(a) for a in argv])
+
+
+@pytest.fixture()
+def fake_backend(monkeypatch: pytest.MonkeyPatch) -> None:
+    entry = registry.BackendEntry("tests.stages.fake_backend", "test backend")
+    monkeypatch.setitem(registry.BACKENDS, "fake", entry)
+
+
+@pytest.fixture(scope="module")
+def partitioned(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from merg3r_flow.synth import SynthOptions, generate
+
+    root = tmp_path_factory.mktemp("infer")
+    generate(
+        SynthOptions(
+            scene="turntable",
+            num_frames=20,
+            width=64,
+            height=48,
+            texture_size=32,
+            cloud_points=1000,
+            seed=2,
+        ),
+        root / "data",
+    )
+    w = root / "w"
+    assert cli("embed", w, "--images", root / "data" / "images", "--backend", "tiny") == 0
+    assert cli("order", w) == 0
+    assert cli("partition", w, "--subset-size", "8", "--overlap", "2") == 0
+    return w
+
+
+def _copy(w: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    dst = tmp_path / "w"
+    shutil.copytree(w, dst)
+    return dst
+
+
+def test_units_contract_and_noop(
+    partitioned: Path, tmp_path: Path, fake_backend: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    w = _copy(partitioned, tmp_path)
+    assert cli("infer-subset", w, "--backend", "fake") == 0
+    subsets = sorted(p.name for p in (w / "infer-subset").iterdir() if p.is_dir())
+    assert subsets == ["subset_0000", "subset_0001", "subset_0002"]
+    group, attrs = open_zarr(
+        w / "infer-subset" / "subset_0001" / "prediction.zarr", SubsetPredictionGroup
+    )
+    assert attrs.subset_id == 1 and attrs.model == "fake"
+    t = group["image_ids"].shape[0]
+    assert group["depth"].shape == (t, 24, 32)
+    # intrinsics at original resolution undo the 0.5 resize exactly (OpenCV pixel centres)
+    np.testing.assert_allclose(group["K_original"][0], [[50, 0, 31.5], [0, 50, 23.5], [0, 0, 1]])
+    np.testing.assert_array_equal(group["original_size"][0], [64, 48])
+    capsys.readouterr()
+    assert cli("infer-subset", w, "--backend", "fake") == 0
+    assert "fresh, nothing to do" in capsys.readouterr().out
+
+
+def test_non_finite_outputs_unregister_frames(
+    partitioned: Path, tmp_path: Path, fake_backend: None
+) -> None:
+    w = _copy(partitioned, tmp_path)
+    (w / "merg3r.yaml").write_text(
+        "infer-subset:\n  backend: fake\n  backend_options:\n    nan_frames: [1, 3]\n"
+    )
+    assert cli("infer-subset", w, "--subset", "0") == 0
+    group, attrs = open_zarr(
+        w / "infer-subset" / "subset_0000" / "prediction.zarr", SubsetPredictionGroup
+    )
+    reg = group["registered"][:]
+    assert not reg[1] and not reg[3] and reg[0] and reg[2]
+    assert attrs.info["non_finite_frames"] == 2
+    assert np.all(group["depth"][1] == 0) and np.all(group["confidence"][3] == 0)
+    assert np.all(np.isnan(group["K_original"][1]))
+
+
+def test_failed_subset_is_reported(
+    partitioned: Path, tmp_path: Path, fake_backend: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    w = _copy(partitioned, tmp_path)
+    (w / "merg3r.yaml").write_text(
+        "infer-subset:\n  backend: fake\n  backend_options:\n    fail: true\n"
+    )
+    assert cli("infer-subset", w) == 2
+    err = capsys.readouterr().err
+    assert "3 of 3 subsets failed" in err and "fake backend failure" in err
+    assert cli("infer-subset", w, "--subset", "7") == 2
+    assert "subset 7 does not exist" in capsys.readouterr().err
+
+
+def test_unknown_backend_and_options(
+    partitioned: Path, tmp_path: Path, fake_backend: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    w = _copy(partitioned, tmp_path)
+    assert cli("infer-subset", w, "--backend", "nosuch") == 2
+    assert "unknown geometry backend 'nosuch'; valid names:" in capsys.readouterr().err
+    (w / "merg3r.yaml").write_text(
+        "infer-subset:\n  backend: fake\n  backend_options:\n    colour: red\n"
+    )
+    assert cli("infer-subset", w) == 2
+    assert "invalid option 'colour' for geometry backend 'fake'" in capsys.readouterr().err

@@ -14,7 +14,7 @@ from tests.conftest import REPO_ROOT
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="GNU make not installed")
 
-STAGES = ("embed", "order", "partition")
+STAGES = ("embed", "order", "partition", "infer-subset")
 
 
 @pytest.fixture(scope="module")
@@ -85,12 +85,12 @@ def test_make_runs_stale_stages_only(dataset: Path, tmp_path: Path) -> None:
 
     # one stage's parameter: that stage and what depends on it
     out = make(dataset, work, ORDER_ARGS="--k 4")
-    assert ran(out) == ["order", "partition"]
+    assert ran(out) == ["order", "partition", "infer-subset"]
     assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == []
 
     # a configuration-file change is a parameter change too
     (work / "merg3r.yaml").write_text("partition:\n  seed: 1\n")
-    assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == ["partition"]
+    assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == ["partition", "infer-subset"]
 
     # an input image changed: everything reruns from embed
     image = sorted((dataset / "images").iterdir())[0]

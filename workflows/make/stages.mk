@@ -21,5 +21,6 @@ endef
 $(eval $(call merg3r_stage,embed,,--images $(IMAGES) $(EMBED_ARGS)))
 $(eval $(call merg3r_stage,order,embed,$(ORDER_ARGS)))
 $(eval $(call merg3r_stage,partition,order,$(PARTITION_ARGS)))
+$(eval $(call merg3r_stage,infer-subset,embed partition,$(INFER_ARGS)))
 
-all: $(WORK)/partition/manifest.json
+all: $(WORK)/infer-subset/manifest.json

@@ -1,0 +1,342 @@
+"""The ``colmap`` backend: classical local structure-from-motion of one subset with pycolmap.
+
+Runs offline on a CPU with no weights (the default backend and what the demo uses). Steps, in
+a temporary folder removed afterwards:
+
+1. load each image EXIF-oriented, downscaled to ``sfm_max_side``, and write it as PNG;
+2. SIFT features (one shared camera when all images have the same size, else one per image);
+3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
+   or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
+4. incremental (default) or global mapping; the reconstruction with most registered images
+   wins, images outside it are unregistered;
+5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
+   prediction resolution and sparse z-depth/confidence maps from the triangulated points
+   (each point observed by a frame is projected into its nearest pixel, the nearest depth wins;
+   confidence from track length and reprojection error).
+
+A subset where no model can be built returns :func:`empty_prediction` (all unregistered).
+With SIMPLE_RADIAL cameras the contract's K is the pinhole part and the distortion is recorded
+in ``info`` (``k1_max_abs``: largest |k1|; ``k1_max_disp_px``: the largest radial displacement
+it causes at the image corner, in prediction pixels).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.backends.base import (
+    SubsetInput,
+    SubsetPrediction,
+    empty_prediction,
+    resize_crop_affine,
+)
+from merg3r_flow.backends.colmap_convert import (
+    compose_affine,
+    invert_affine,
+    prediction_layout,
+    radial_corner_displacement,
+    read_sparse_model,
+    sparse_depth_maps,
+    transfer_intrinsics,
+)
+from merg3r_flow.backends.colmap_pairs import select_pairs, write_pairs_file
+from merg3r_flow.errors import UserError
+
+if TYPE_CHECKING:
+    import pycolmap
+
+NAME = "colmap"
+
+
+class Options(BaseModel):
+    """Options of the ``colmap`` backend."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sfm_max_side: int = Field(
+        1600, ge=64, le=8192, description="longest side (px) of the images given to COLMAP"
+    )
+    max_num_features: int = Field(8192, ge=64, le=65536, description="most SIFT features per image")
+    camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL"] = Field(
+        "SIMPLE_PINHOLE",
+        description="COLMAP camera model estimated (the contract is pinhole; with SIMPLE_RADIAL "
+        "K is its pinhole part and k1 goes to info)",
+    )
+    shared_camera: Literal["auto", "single", "per_image"] = Field(
+        "auto",
+        description="one camera for the subset (auto: when all images have the same size) "
+        "or one per image",
+    )
+    pairing: Literal["auto", "exhaustive", "window"] = Field(
+        "auto",
+        description="pairs to match: all, a window along the subset order (plus 2^k "
+        "long-range pairs), or auto (all when T <= exhaustive_max_images)",
+    )
+    exhaustive_max_images: int = Field(
+        40, ge=2, description="auto pairing matches all pairs up to this many images"
+    )
+    window: int = Field(
+        10, ge=1, description="window pairing: match each image with the next `window` ones"
+    )
+    min_num_inliers: int = Field(
+        15, ge=5, description="fewest verified inlier matches for a pair to be used"
+    )
+    mapper: Literal["incremental", "global"] = Field(
+        "incremental", description="COLMAP incremental mapping or global (GLOMAP) mapping"
+    )
+    min_model_size: int = Field(
+        3, ge=2, description="fewest registered images for a reconstruction to count"
+    )
+    depth_max_side: int = Field(
+        384, ge=16, le=4096, description="longest side (px) of the sparse depth maps"
+    )
+    confidence_sigma_px: float = Field(
+        1.0,
+        gt=0.0,
+        description="reprojection error (px) at which a point's confidence drops to "
+        "exp(-1/2) of that of an error-free point",
+    )
+    seed: int = Field(0, ge=0, description="random seed of RANSAC and the mapper")
+    num_threads: int = Field(
+        1,
+        ge=-1,
+        description="CPU threads for COLMAP; 1 (default) is bitwise reproducible, <= 0 (all "
+        "cores) is faster but not bitwise reproducible",
+    )
+    max_runtime_seconds: float | None = Field(
+        None, gt=0.0, description="stop incremental mapping after this long (None: no limit)"
+    )
+    colmap_log: bool = Field(
+        False, description="show COLMAP's own progress log (otherwise only its errors)"
+    )
+
+
+def _pycolmap() -> ModuleType:
+    """The pycolmap module (imported lazily: it is only needed when this backend runs)."""
+    try:
+        import pycolmap
+    except ImportError as exc:  # pragma: no cover - pycolmap is a core dependency
+        raise UserError(
+            "the colmap backend needs pycolmap; install it with `pip install pycolmap`"
+        ) from exc
+    return pycolmap
+
+
+def _version() -> str:
+    return f"pycolmap {_pycolmap().__version__}"
+
+
+class Backend:
+    """Local SfM of one subset with pycolmap (see the module docstring)."""
+
+    name = NAME
+
+    def __init__(self, options: Options) -> None:
+        self.options = options
+
+    def predict(self, subset: SubsetInput, device: str | None = None) -> SubsetPrediction:
+        """Reconstruct ``subset``; never raises because no model could be built (all frames
+        are then unregistered). ``device`` ``cuda*`` uses COLMAP's GPU SIFT when pycolmap was
+        built with CUDA; otherwise everything runs on the CPU."""
+        t = len(subset)
+        h, w, pred_from_orig = prediction_layout(subset.sizes, self.options.depth_max_side)
+        if t < 2:
+            return self._empty(t, h, w, pred_from_orig, "fewer than 2 images")
+        pycolmap = _pycolmap()
+        previous_level = pycolmap.logging.minloglevel
+        if not self.options.colmap_log:
+            pycolmap.logging.minloglevel = 2  # errors only
+        tmp = Path(tempfile.mkdtemp(prefix="merg3r-colmap-"))
+        try:
+            return self._run(subset, device, tmp, h, w, pred_from_orig)
+        finally:
+            pycolmap.logging.minloglevel = previous_level
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def _empty(
+        self, t: int, h: int, w: int, pred_from_orig: np.ndarray, reason: str
+    ) -> SubsetPrediction:
+        pred = empty_prediction(t, h, w, NAME, _version())
+        pred.pred_from_orig = pred_from_orig
+        pred.info = {"num_registered": 0, "failure": reason}
+        return pred
+
+    def _run(
+        self,
+        subset: SubsetInput,
+        device: str | None,
+        tmp: Path,
+        h: int,
+        w: int,
+        pred_from_orig: np.ndarray,
+    ) -> SubsetPrediction:
+        pycolmap = _pycolmap()
+        opt = self.options
+        t = len(subset)
+        start = time.perf_counter()
+        pycolmap.set_random_seed(opt.seed)
+        image_dir = tmp / "images"
+        image_dir.mkdir()
+        names, sfm_sizes = _write_sfm_images(subset, image_dir, opt.sfm_max_side)
+        orig = np.asarray(subset.sizes, np.float64).reshape(t, 2)
+        sfm_from_orig = np.stack(
+            [
+                resize_crop_affine(sw / ow, sh / oh)
+                for (ow, oh), (sw, sh) in zip(orig.tolist(), sfm_sizes.tolist(), strict=True)
+            ]
+        )
+        database = tmp / "database.db"
+        use_gpu = bool(device and device.startswith("cuda") and pycolmap.has_cuda)
+        same_size = bool(np.all(sfm_sizes == sfm_sizes[0]))
+        single = opt.shared_camera == "single" or (opt.shared_camera == "auto" and same_size)
+        if opt.shared_camera == "single" and not same_size:
+            raise UserError(
+                f"colmap backend: shared_camera='single' but subset {subset.subset_id} has "
+                "images of different sizes; use shared_camera='auto' or 'per_image'"
+            )
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = opt.camera_model
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = opt.num_threads
+        extraction.use_gpu = use_gpu
+        extraction.max_image_size = int(sfm_sizes.max())
+        extraction.sift.max_num_features = opt.max_num_features
+        pycolmap.extract_features(
+            database,
+            image_dir,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
+        )
+        extract_s = time.perf_counter() - start
+        pairs = select_pairs(t, opt.pairing, opt.exhaustive_max_images, opt.window)
+        pairs_path = tmp / "pairs.txt"
+        write_pairs_file(pairs_path, names, pairs)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = opt.num_threads
+        matching.use_gpu = use_gpu
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pairs_path)
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.min_num_inliers = opt.min_num_inliers
+        verification.ransac.random_seed = opt.seed
+        pycolmap.match_image_pairs(
+            database,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
+        )
+        num_verified = _num_verified_pairs(pycolmap, database)
+        features_s = time.perf_counter() - start
+        if num_verified == 0:
+            return self._empty(t, h, w, pred_from_orig, "no image pair passed verification")
+        out_dir = tmp / "sparse"
+        out_dir.mkdir()
+        models = self._map(pycolmap, database, image_dir, out_dir)
+        models = {k: r for k, r in models.items() if r.num_reg_images() >= opt.min_model_size}
+        if not models:
+            return self._empty(t, h, w, pred_from_orig, "mapping built no model")
+        rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+        index_of_name = {name: i for i, name in enumerate(names)}
+        sparse = read_sparse_model(rec, index_of_name, t, opt.confidence_sigma_px)
+        reg = sparse.registered
+        pred_from_sfm = compose_affine(pred_from_orig, invert_affine(sfm_from_orig))
+        K_pred = np.full((t, 3, 3), np.nan)
+        K_pred[reg] = transfer_intrinsics(sparse.K_sfm[reg], pred_from_sfm[reg])
+        depth, conf = sparse_depth_maps(sparse, K_pred, h, w)
+        k1 = sparse.k1[reg]
+        disp_px = radial_corner_displacement(k1, K_pred[reg], h, w)
+        prediction = SubsetPrediction(
+            cam_from_world=sparse.cam_from_world,
+            K=K_pred,
+            pred_from_orig=pred_from_orig,
+            depth=depth,
+            confidence=conf,
+            registered=reg,
+            model=NAME,
+            version=_version(),
+            info={
+                "num_registered": int(reg.sum()),
+                "num_points": len(sparse.points),
+                "num_pairs": len(pairs),
+                "num_verified_pairs": int(num_verified),
+                "num_models": len(models),
+                "mean_reprojection_error_px": float(sparse.mean_reprojection_error),
+                "camera_model": opt.camera_model,
+                "mapper": opt.mapper,
+                "k1_max_abs": float(np.max(np.abs(k1))),
+                "k1_max_disp_px": float(np.max(disp_px)),
+                "extract_seconds": float(extract_s),
+                "match_seconds": float(features_s - extract_s),
+                "seconds": float(time.perf_counter() - start),
+            },
+        )
+        return prediction
+
+    def _map(
+        self, pycolmap: ModuleType, database: Path, image_dir: Path, out_dir: Path
+    ) -> dict[int, pycolmap.Reconstruction]:
+        """Run the chosen mapper; returns COLMAP's reconstructions by index (maybe none)."""
+        opt = self.options
+        if opt.mapper == "global":
+            options = pycolmap.GlobalPipelineOptions()
+            options.num_threads = opt.num_threads
+            options.random_seed = opt.seed
+            options.min_model_size = opt.min_model_size
+            options.mapper.num_threads = opt.num_threads
+            options.mapper.random_seed = opt.seed
+            options.mapper.rotation_averaging.random_seed = opt.seed
+            options.mapper.global_positioning.random_seed = opt.seed
+            options.mapper.global_positioning.use_gpu = False
+            options.mapper.bundle_adjustment.ceres.use_gpu = False
+            return pycolmap.global_mapping(database, image_dir, out_dir, options=options)
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = opt.num_threads
+        options.random_seed = opt.seed
+        options.min_model_size = opt.min_model_size
+        options.extract_colors = False
+        options.mapper.num_threads = opt.num_threads
+        options.mapper.random_seed = opt.seed
+        options.triangulation.random_seed = opt.seed
+        if opt.max_runtime_seconds is not None:
+            options.max_runtime_seconds = opt.max_runtime_seconds
+        return pycolmap.incremental_mapping(database, image_dir, out_dir, options=options)
+
+
+def _num_verified_pairs(pycolmap: ModuleType, database: Path) -> int:
+    db = pycolmap.Database.open(str(database))
+    try:
+        return int(db.num_verified_image_pairs())
+    finally:
+        db.close()
+
+
+def _write_sfm_images(
+    subset: SubsetInput, image_dir: Path, max_side: int
+) -> tuple[list[str], np.ndarray]:
+    """Write the subset's images (EXIF-oriented, downscaled to ``max_side``) as PNGs named by
+    subset position; returns the names and the [T, 2] (width, height) written."""
+    from PIL import Image
+
+    from merg3r_flow.imageio import load_rgb
+
+    names: list[str] = []
+    sizes: list[tuple[int, int]] = []
+    for i, path in enumerate(subset.paths):
+        rgb = load_rgb(path, max_side=max_side)
+        name = f"{i:06d}.png"
+        Image.fromarray(rgb).save(image_dir / name, compress_level=1)
+        names.append(name)
+        sizes.append((rgb.shape[1], rgb.shape[0]))
+    return names, np.asarray(sizes, np.int64)

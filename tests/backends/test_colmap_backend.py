@@ -1,0 +1,421 @@
+"""The ``colmap`` backend: pure conversions with known answers, then local SfM of tiny scenes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from merg3r_flow.backends.base import (  # noqa: E402
+    SubsetInput,
+    SubsetPrediction,
+    intrinsics_to_original,
+)
+from merg3r_flow.backends.colmap_convert import (  # noqa: E402
+    colmap_camera_intrinsics,
+    point_confidence,
+    prediction_layout,
+    radial_corner_displacement,
+    read_sparse_model,
+    sparse_depth_maps,
+    splat_sparse_depth,
+    transfer_intrinsics,
+)
+from merg3r_flow.backends.colmap_pairs import (  # noqa: E402
+    exhaustive_pairs,
+    select_pairs,
+    window_pairs,
+    write_pairs_file,
+)
+from merg3r_flow.backends.colmap_sfm import Backend, Options  # noqa: E402
+from merg3r_flow.backends.registry import backend_options, create_backend  # noqa: E402
+from merg3r_flow.errors import ConfigError  # noqa: E402
+from merg3r_flow.geometry.cameras import CameraSet  # noqa: E402
+from merg3r_flow.geometry.rotations import rotation_about_axis, rotation_angle  # noqa: E402
+from merg3r_flow.geometry.sim3 import umeyama  # noqa: E402
+from merg3r_flow.synth import SynthOptions  # noqa: E402
+
+#: (dataset folder, subset, true cameras in subset order, synth options, prediction)
+RoomCase = tuple[Path, SubsetInput, CameraSet, SynthOptions, SubsetPrediction]
+
+# ------------------------------------------------------------------------------------------
+# pairs
+# ------------------------------------------------------------------------------------------
+
+
+def test_exhaustive_pairs_lists_every_pair_once() -> None:
+    pairs = exhaustive_pairs(5)
+    assert pairs.shape == (10, 2)
+    assert np.all(pairs[:, 0] < pairs[:, 1])
+    assert len({tuple(p) for p in pairs.tolist()}) == 10
+    assert exhaustive_pairs(1).shape == (0, 2)
+
+
+def test_window_pairs_cover_the_window_and_long_range_steps() -> None:
+    pairs = {tuple(p) for p in window_pairs(20, window=3).tolist()}
+    assert {(0, 1), (0, 2), (0, 3), (16, 19), (0, 4), (0, 8), (0, 16), (3, 19)} <= pairs
+    assert (0, 5) not in pairs and (0, 12) not in pairs
+    assert all(j - i in (1, 2, 3, 4, 8, 16) for i, j in pairs)
+    no_long = window_pairs(20, window=3, long_range=False)
+    assert np.all(no_long[:, 1] - no_long[:, 0] <= 3)
+    assert len(no_long) == 19 + 18 + 17
+    with pytest.raises(ValueError, match="window"):
+        window_pairs(5, window=0)
+
+
+def test_select_pairs_switches_to_a_window_above_the_exhaustive_limit(tmp_path: Path) -> None:
+    assert len(select_pairs(10, "auto", 10, 2)) == 45
+    assert len(select_pairs(11, "auto", 10, 2)) == len(window_pairs(11, 2))
+    assert len(select_pairs(11, "exhaustive", 10, 2)) == 55
+    assert len(select_pairs(5, "window", 10, 1)) == len(window_pairs(5, 1))
+    path = tmp_path / "pairs.txt"
+    write_pairs_file(path, ["a.png", "b.png", "c.png"], np.array([[0, 2], [1, 2]]))
+    assert path.read_text() == "a.png c.png\nb.png c.png\n"
+
+
+# ------------------------------------------------------------------------------------------
+# conversions
+# ------------------------------------------------------------------------------------------
+
+
+def test_prediction_layout_uniform_sizes_scales_exactly() -> None:
+    h, w, A = prediction_layout(np.array([[640, 480], [640, 480]]), 320)
+    assert (h, w) == (240, 320)
+    np.testing.assert_allclose(A[0], [[0.5, 0, -0.25], [0, 0.5, -0.25]])
+    # never upscales
+    h, w, A = prediction_layout(np.array([[200, 150]]), 384)
+    assert (h, w) == (150, 200)
+    np.testing.assert_allclose(A[0], [[1, 0, 0], [0, 1, 0]])
+
+
+def test_prediction_layout_mixed_sizes_pads_right_and_bottom() -> None:
+    h, w, A = prediction_layout(np.array([[400, 300], [300, 400]]), 100)
+    assert (h, w) == (100, 100)
+    # the portrait image fills 75 x 100 at the top-left: its corners map inside the grid
+    corner = A[1] @ np.array([299.5, 399.5, 1.0])
+    np.testing.assert_allclose(corner, [74.5, 99.5])
+    np.testing.assert_allclose(A[0] @ np.array([-0.5, -0.5, 1.0]), [-0.5, -0.5])
+
+
+def test_colmap_camera_intrinsics_shift_pixel_centres() -> None:
+    K, k1 = colmap_camera_intrinsics("SIMPLE_RADIAL", np.array([100.0, 50.0, 40.0, 0.01]))
+    np.testing.assert_allclose(K, [[100, 0, 49.5], [0, 100, 39.5], [0, 0, 1]])
+    assert k1 == 0.01
+    K, k1 = colmap_camera_intrinsics("PINHOLE", np.array([100.0, 110.0, 50.0, 40.0]))
+    np.testing.assert_allclose(K, [[100, 0, 49.5], [0, 110, 39.5], [0, 0, 1]])
+    assert k1 == 0.0
+    with pytest.raises(ValueError, match="OPENCV"):
+        colmap_camera_intrinsics("OPENCV", np.zeros(8))
+
+
+def test_transfer_intrinsics_round_trips_through_the_original_resolution() -> None:
+    K_orig = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    _h, _w, A = prediction_layout(np.array([[640, 480]]), 160)
+    K_pred = transfer_intrinsics(K_orig, A[0])
+    np.testing.assert_allclose(K_pred, [[125, 0, 79.5], [0, 125, 59.5], [0, 0, 1]])
+    np.testing.assert_allclose(intrinsics_to_original(K_pred, A[0]), K_orig)
+
+
+def test_point_confidence_grows_with_views_and_falls_with_error() -> None:
+    c = point_confidence(np.array([2, 3, 10, 3]), np.array([0.0, 0.0, 0.0, 1.0]), 1.0)
+    np.testing.assert_allclose(c[0], 1 - np.exp(-0.5))
+    assert c[0] < c[1] < c[2] < 1.0
+    np.testing.assert_allclose(c[3], c[1] * np.exp(-0.5))
+    assert np.all(c > 0)
+
+
+def test_radial_corner_displacement_known_value() -> None:
+    K = np.array([[[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]]])
+    # corner at (50, 50) px from the centre: r = 0.5 * sqrt(2); displacement f k1 r^3
+    d = radial_corner_displacement(np.array([0.1]), K, 100, 100)
+    np.testing.assert_allclose(d, [100 * 0.1 * (0.5 * np.sqrt(2)) ** 3])
+
+
+def test_splat_sparse_depth_nearest_pixel_and_nearest_depth_win() -> None:
+    uv = np.array([[1.4, 0.6], [1.0, 1.0], [3.49, 2.0], [-0.6, 0.0], [4.6, 0.0], [2.0, 2.0]])
+    z = np.array([5.0, 3.0, 2.0, 1.0, 1.0, -1.0])
+    conf = np.array([0.9, 0.4, 0.7, 0.5, 0.5, 0.5])
+    depth, c = splat_sparse_depth(uv, z, conf, h=3, w=4)
+    expected = np.zeros((3, 4), np.float32)
+    expected[1, 1] = 3.0  # 5.0 and 3.0 land in (1, 1): the nearest wins
+    expected[2, 3] = 2.0
+    np.testing.assert_array_equal(depth, expected)
+    assert c[1, 1] == np.float32(0.4) and c[2, 3] == np.float32(0.7)
+    np.testing.assert_array_equal(c > 0, depth > 0)
+
+
+def _hand_built_reconstruction() -> tuple[pycolmap.Reconstruction, np.ndarray, np.ndarray]:
+    """Two PINHOLE cameras (f 100, 100 x 80 px) looking at 5 points; returns the model, the
+    points [5, 3] and the cam_from_world [2, 3, 4]."""
+    rng = np.random.default_rng(3)
+    points = np.column_stack([rng.uniform(-0.5, 0.5, (5, 2)), rng.uniform(3.0, 5.0, 5)])
+    poses = np.zeros((2, 3, 4))
+    poses[0, :, :3] = np.eye(3)
+    poses[1, :, :3] = rotation_about_axis(np.array([0.0, 1.0, 0.0]), 0.1)
+    poses[1, :, 3] = [-0.4, 0.0, 0.1]
+    K_colmap = np.array([[100.0, 0, 50.0], [0, 100.0, 40.0], [0, 0, 1]])
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(
+        model="PINHOLE", width=100, height=80, params=[100.0, 100.0, 50.0, 40.0], camera_id=1
+    )
+    rec.add_camera(camera)
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(camera.sensor_id)
+    rec.add_rig(rig)
+    for i in range(2):
+        frame = pycolmap.Frame(frame_id=i + 1, rig_id=1)
+        frame.rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(np.ascontiguousarray(poses[i, :, :3])),
+            np.ascontiguousarray(poses[i, :, 3]),
+        )
+        image = pycolmap.Image(name=f"{i:06d}.png", camera_id=1, image_id=i + 1, frame_id=i + 1)
+        x = (points @ poses[i, :, :3].T + poses[i, :, 3]) @ K_colmap.T
+        image.points2D = [pycolmap.Point2D(xy) for xy in x[:, :2] / x[:, 2:]]
+        frame.add_data_id(image.data_id)
+        rec.add_frame(frame)
+        rec.add_image(image)
+    for p in range(5):
+        track = pycolmap.Track()
+        # point 4 is seen by image 1 only (plus image 2 for points 0..3)
+        for image_id in (1, 2) if p < 4 else (1,):
+            track.add_element(image_id, p)
+        rec.add_point3D(points[p], track, np.array([128, 128, 128], np.uint8))
+    return rec, points, poses
+
+
+def test_read_sparse_model_and_depth_maps_reproduce_a_known_model() -> None:
+    rec, points, poses = _hand_built_reconstruction()
+    index = {"000000.png": 0, "000001.png": 2}  # subset positions; position 1 is not in it
+    model = read_sparse_model(rec, index, t=3, sigma_px=1.0)
+    np.testing.assert_array_equal(model.registered, [True, False, True])
+    np.testing.assert_allclose(model.cam_from_world[[0, 2]], poses, atol=1e-12)
+    assert np.all(np.isnan(model.cam_from_world[1]))
+    np.testing.assert_allclose(model.K_sfm[0], [[100, 0, 49.5], [0, 100, 39.5], [0, 0, 1]])
+    assert len(model.points) == 5 and len(model.obs_frame) == 9
+    # prediction grid at half resolution
+    _h, _w, A = prediction_layout(np.array([[100, 80]] * 3), 50)
+    K_pred = np.full((3, 3, 3), np.nan)
+    K_pred[[0, 2]] = transfer_intrinsics(model.K_sfm[[0, 2]], A[[0, 2]])
+    depth, conf = sparse_depth_maps(model, K_pred, 40, 50)
+    for pos, view in ((0, 0), (2, 1)):
+        x_cam = points @ poses[view, :, :3].T + poses[view, :, 3]
+        uv = x_cam @ K_pred[pos].T
+        uv = uv[:, :2] / uv[:, 2:]
+        cols = np.floor(uv[:, 0] + 0.5).astype(int)
+        rows = np.floor(uv[:, 1] + 0.5).astype(int)
+        # points 0..3 are seen twice; point 4 has a one-view track: confidence 0, not written
+        np.testing.assert_allclose(depth[pos, rows[:4], cols[:4]], x_cam[:4, 2], rtol=1e-6)
+        assert np.count_nonzero(depth[pos]) == 4
+    assert not depth[1].any() and not conf[1].any()
+    np.testing.assert_array_equal(conf > 0, depth > 0)
+
+
+# ------------------------------------------------------------------------------------------
+# options
+# ------------------------------------------------------------------------------------------
+
+
+def test_options_are_validated() -> None:
+    assert Options().camera_model == "SIMPLE_PINHOLE"
+    with pytest.raises(ValueError):
+        Options(unknown=1)  # type: ignore[call-arg]
+    with pytest.raises(ValueError):
+        Options(camera_model="OPENCV")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        Options(depth_max_side=4)
+    with pytest.raises(ConfigError, match="mapper"):
+        backend_options("colmap", {"mapper": "hierarchical"})
+    backend = create_backend("colmap", {"window": 5})
+    assert isinstance(backend, Backend) and backend.name == "colmap"
+    assert backend.options.window == 5
+
+
+# ------------------------------------------------------------------------------------------
+# end to end
+# ------------------------------------------------------------------------------------------
+
+
+def _subset(root: Path, names: list[str]) -> SubsetInput:
+    from PIL import Image
+
+    paths = tuple(root / "images" / n for n in names)
+    sizes = []
+    for p in paths:
+        with Image.open(p) as im:
+            sizes.append(im.size)
+    return SubsetInput(
+        subset_id=0,
+        image_ids=np.arange(len(names)),
+        paths=paths,
+        sizes=np.asarray(sizes, np.int64),
+        names=tuple(names),
+        dataset_root=root / "images",
+    )
+
+
+def _aligned_errors(
+    pred: SubsetPrediction, cameras: CameraSet
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Per registered frame: rotation error (deg) and centre error after a Sim(3) fit of the
+    predicted centres to the truth; the Sim(3) scale; the truth's centre spread."""
+    reg = pred.registered
+    R = pred.cam_from_world[reg, :, :3]
+    C = -np.einsum("nji,nj->ni", R, pred.cam_from_world[reg, :, 3])
+    C_gt = cameras.centers()[reg]
+    s, Ra, ta = umeyama(C, C_gt)
+    rot_err = np.degrees(rotation_angle(R @ Ra.T @ np.transpose(cameras.R[reg], (0, 2, 1))))
+    centre_err = np.linalg.norm(s * C @ Ra.T + ta - C_gt, axis=1)
+    spread = float(np.linalg.norm(C_gt - C_gt.mean(axis=0), axis=1).mean())
+    return rot_err, centre_err, s, spread
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory: pytest.TempPathFactory) -> RoomCase:
+    """A 24-frame room orbit at 200 x 150 and the backend's prediction of it (depth grid
+    128 x 96, smaller than the images, so the intrinsics go through a resize)."""
+    from merg3r_flow.io.reference import load_reference
+    from merg3r_flow.synth import generate
+
+    root = tmp_path_factory.mktemp("colmap") / "room"
+    options = SynthOptions(
+        scene="room", num_frames=24, width=200, height=150, texture_size=256, cloud_points=2000
+    )
+    generate(options, root)
+    ref = load_reference(root)
+    names = list(ref.video_order or ref.cameras.names)
+    subset = _subset(root, names)
+    pred = Backend(Options(depth_max_side=128)).predict(subset)
+    return root, subset, ref.cameras.select(names), options, pred
+
+
+def test_room_registers_most_frames_with_small_pose_errors(room: RoomCase) -> None:
+    _root, subset, cameras, _options, pred = room
+    pred.validate(len(subset))
+    assert pred.registered.mean() >= 0.8
+    rot_err, centre_err, _s, spread = _aligned_errors(pred, cameras)
+    assert np.median(rot_err) < 1.0 and rot_err.max() < 3.0
+    assert np.max(centre_err) < 0.03 * spread
+    assert pred.info["num_registered"] == pred.registered.sum()
+    assert pred.info["mean_reprojection_error_px"] < 1.0
+
+
+def test_room_intrinsics_match_the_truth_at_original_resolution(room: RoomCase) -> None:
+    _root, _subset, _cameras, options, pred = room
+    assert pred.depth.shape[1:] == (96, 128)
+    reg = pred.registered
+    K_orig = intrinsics_to_original(pred.K[reg], pred.pred_from_orig[reg])
+    K_true = options.intrinsics()
+    np.testing.assert_allclose(K_orig[:, 0, 0], K_true[0, 0], rtol=0.03)
+    np.testing.assert_allclose(K_orig[:, 1, 1], K_true[1, 1], rtol=0.03)
+    np.testing.assert_allclose(K_orig[:, :2, 2], np.tile(K_true[:2, 2], (reg.sum(), 1)))
+
+
+def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
+    import zarr
+
+    root, subset, cameras, _options, pred = room
+    _rot, _centre, s, _spread = _aligned_errors(pred, cameras)
+    group = zarr.open_group(str(root / "gt" / "depth.zarr"), mode="r")
+    row_of = {n: i for i, n in enumerate(group.attrs["image_names"])}
+    ratios = []
+    for i in np.flatnonzero(pred.registered):
+        rows, cols = np.nonzero(pred.depth[i])
+        assert len(rows) >= 20
+        orig_from_pred = np.linalg.inv(np.vstack([pred.pred_from_orig[i], [0, 0, 1]]))
+        xy = orig_from_pred[:2] @ np.stack([cols, rows, np.ones_like(cols)])
+        gt = np.asarray(group["depth"][row_of[subset.names[i]]])
+        c = np.clip(np.round(xy[0]).astype(int), 0, gt.shape[1] - 1)
+        r = np.clip(np.round(xy[1]).astype(int), 0, gt.shape[0] - 1)
+        ok = gt[r, c] > 0
+        ratios.append(s * pred.depth[i, rows, cols][ok] / gt[r, c][ok])
+    ratio = np.concatenate(ratios)
+    assert abs(np.median(ratio) - 1.0) < 0.01
+    assert np.mean(np.abs(ratio - 1.0) < 0.05) > 0.9
+    np.testing.assert_array_equal(pred.confidence > 0, pred.depth > 0)
+    assert pred.confidence.max() < 1.0
+
+
+def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
+    _root, subset, _cameras, _options, pred = room
+    again = Backend(Options(depth_max_side=128)).predict(subset)
+    for key in ("cam_from_world", "K", "pred_from_orig", "depth", "confidence", "registered"):
+        np.testing.assert_array_equal(getattr(again, key), getattr(pred, key), err_msg=key)
+
+
+def test_room_global_mapper(room: RoomCase) -> None:
+    _root, subset, cameras, _options, _pred = room
+    pred = Backend(Options(mapper="global", depth_max_side=64)).predict(subset)
+    pred.validate(len(subset))
+    assert pred.registered.mean() >= 0.8
+    rot_err, centre_err, _s, spread = _aligned_errors(pred, cameras)
+    assert np.median(rot_err) < 1.0 and rot_err.max() < 3.0
+    assert np.max(centre_err) < 0.03 * spread
+
+
+@pytest.mark.parametrize("mapper", ["incremental", "global"])
+def test_unrelated_noise_images_leave_every_frame_unregistered(tmp_path: Path, mapper: str) -> None:
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    (tmp_path / "images").mkdir()
+    names = [f"noise_{i}.png" for i in range(3)]
+    for n in names:
+        Image.fromarray(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)).save(
+            tmp_path / "images" / n
+        )
+    subset = _subset(tmp_path, names)
+    pred = Backend(Options(mapper=mapper)).predict(subset)
+    pred.validate(3)
+    assert not pred.registered.any()
+    assert not pred.depth.any() and not pred.confidence.any()
+    assert pred.info["num_registered"] == 0 and "failure" in pred.info
+    np.testing.assert_allclose(pred.pred_from_orig[0], [[1, 0, 0], [0, 1, 0]])
+
+
+def test_a_single_image_is_unregistered(room: RoomCase) -> None:
+    root, subset, _cameras, _options, _pred = room
+    pred = Backend(Options()).predict(_subset(root, [subset.names[0]]))
+    pred.validate(1)
+    assert not pred.registered.any()
+
+
+def test_temple_ring(shared_data: Path) -> None:
+    """16 Middlebury views on a ring (640 x 480): most register with small pose errors."""
+    from merg3r_flow.io.reference import load_reference
+
+    root = shared_data / "temple_ring"
+    ref = load_reference(root)
+    names = sorted(ref.cameras.names)
+    pred = Backend(Options(depth_max_side=256)).predict(_subset(root, names))
+    pred.validate(len(names))
+    assert pred.registered.sum() >= 12
+    rot_err, centre_err, _s, spread = _aligned_errors(pred, ref.cameras.select(names))
+    assert np.median(rot_err) < 2.0 and rot_err.max() < 4.0
+    assert np.max(centre_err) < 0.05 * spread
+
+
+def test_mixed_image_sizes_get_per_image_cameras(room: RoomCase, tmp_path: Path) -> None:
+    """Every other frame enlarged to 240 x 180: one camera per image, a padded common grid,
+    and intrinsics that map back to each image's own resolution."""
+    from PIL import Image
+
+    root, subset, _cameras, options, _pred = room
+    (tmp_path / "images").mkdir()
+    for k, name in enumerate(subset.names):
+        with Image.open(root / "images" / name) as im:
+            (im.resize((240, 180), Image.BILINEAR) if k % 2 == 0 else im.copy()).save(
+                tmp_path / "images" / name
+            )
+    mixed = _subset(tmp_path, list(subset.names))
+    pred = Backend(Options(depth_max_side=128)).predict(mixed)
+    pred.validate(len(mixed))
+    assert pred.depth.shape[1:] == (96, 128)
+    assert pred.registered.mean() >= 0.8
+    K_orig = intrinsics_to_original(pred.K, pred.pred_from_orig)
+    f_true = options.intrinsics()[0, 0] * np.where(np.arange(len(mixed)) % 2 == 0, 1.2, 1.0)
+    reg = pred.registered
+    np.testing.assert_allclose(K_orig[reg, 0, 0], f_true[reg], rtol=0.04)
+    np.testing.assert_allclose(K_orig[reg, 0, 2], (mixed.sizes[reg, 0] - 1) / 2)

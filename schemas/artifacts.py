@@ -139,6 +139,59 @@ class SubsetPredictionGroup(ZarrSchema):
     info: dict[str, Any] = Field(description="backend-specific facts (timings, counts)")
 
 
+class AlignedSubsetRow(TableSchema):
+    """``align/subsets.parquet``: ``world_from_subset`` of every subset, ``x_w = s R x_s + t``."""
+
+    SCHEMA_NAME: ClassVar[str] = "aligned_subsets"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    subset_id: int
+    aligned: bool = Field(description="placed in the world frame (its component is kept)")
+    scale: float | None
+    rotation: list[float] | None = Field(description="R, 9 values, row-major")
+    translation: list[float] | None = Field(description="t, 3 values")
+    is_reference: bool
+    component: int = Field(description="connected component of the subset graph (0 = kept)")
+    registered_frames: int
+
+
+class AlignedPairRow(TableSchema):
+    """``align/pairs.parquet``: the pairwise ``b_from_a`` alignments and their residuals."""
+
+    SCHEMA_NAME: ClassVar[str] = "aligned_pairs"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    subset_a: int
+    subset_b: int
+    shared_frames: int = Field(description="images registered in both subsets")
+    correspondences: int = Field(description="3D point pairs kept after the confidence filter")
+    inlier_fraction: float | None
+    median_residual: float | None = Field(description="in subset b's units")
+    iterations: int
+    fallback: bool = Field(description="solved from the shared cameras, not dense points")
+    method: str = Field(description="'dense-irls', 'cameras' or 'failed'")
+    reason: str | None = Field(description="why the fallback was used or the pair failed")
+    scale: float | None
+    rotation: list[float] | None
+    translation: list[float] | None
+
+
+class AlignedCameraRow(TableSchema):
+    """``align/cameras.parquet``: one global camera per image (world frame, original pixels)."""
+
+    SCHEMA_NAME: ClassVar[str] = "aligned_cameras"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_id: int
+    registered: bool
+    cam_from_world: list[float] | None = Field(description="3x4 row-major, world frame")
+    K: list[float] | None = Field(description="3x3 row-major, pixels of the original image")
+    width: int
+    height: int
+    source_subsets: list[int] = Field(description="subsets whose estimates were fused")
+    primary_subset: int | None = Field(description="the subset whose depth/scale it follows")
+
+
 ALL: list[type[ArtifactSchema]] = [
     CatalogRow,
     DescriptorsGroup,
@@ -146,4 +199,7 @@ ALL: list[type[ArtifactSchema]] = [
     SimilarityGroup,
     SubsetRow,
     SubsetPredictionGroup,
+    AlignedSubsetRow,
+    AlignedPairRow,
+    AlignedCameraRow,
 ]

@@ -8,6 +8,7 @@ and a non-zero exit.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import traceback
 from collections.abc import Callable
@@ -161,7 +162,13 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point."""
+    """Console-script entry point.
+
+    Arrow's default mimalloc pool keeps freed memory resident, which made a stage's peak memory
+    grow with the size of tables it only read; the system allocator returns it (unless the user
+    chose a pool). Set before pyarrow is first imported.
+    """
+    os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
     code = run_cli(build_app(), argv)
     if argv is None:
         sys.exit(code)

@@ -7,6 +7,12 @@ Stages that do not exist yet are simply not listed.
 from __future__ import annotations
 
 from merg3r_flow.pipeline import StageSpec
-from merg3r_flow.stages import embed, infer_subset, order, partition
+from merg3r_flow.stages import align, embed, infer_subset, order, partition
 
-STAGES: tuple[StageSpec, ...] = (embed.SPEC, order.SPEC, partition.SPEC, infer_subset.SPEC)
+STAGES: tuple[StageSpec, ...] = (
+    embed.SPEC,
+    order.SPEC,
+    partition.SPEC,
+    infer_subset.SPEC,
+    align.SPEC,
+)

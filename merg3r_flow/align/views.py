@@ -87,7 +87,7 @@ class SubsetView:
         Small arrays are read eagerly; ``depth`` and ``confidence`` stay lazy (one frame is
         read per ``[i]``).
         """
-        k_orig = group["K_original"] if "K_original" in group else None
+        k_orig = group.get("K_original", None)
         return cls(
             subset_id=int(subset_id),
             image_ids=np.asarray(group["image_ids"][...]),
@@ -180,7 +180,8 @@ def sample_frame(
         pixels: [N, 2] prediction-pixel positions (x, y), OpenCV centres.
         interpolation: ``bilinear`` needs all 4 neighbours valid (depth > 0 and confidence > 0)
             and their depths within a factor ``max_depth_ratio`` of each other (so a sample that
-            straddles a depth edge is rejected, not blended); ``nearest`` takes the nearest pixel.
+            straddles a depth edge is rejected, not blended), and interpolates inverse depth
+            (exact on planes); ``nearest`` takes the nearest pixel.
         max_depth_ratio: see ``interpolation``.
 
     Returns:
@@ -222,7 +223,9 @@ def sample_frame(
     dmin = ds.min(axis=0)
     ok &= dmax <= max_depth_ratio * np.where(dmin > 0, dmin, np.inf)
     W = np.stack(wts)
-    d = np.sum(W * ds, axis=0)
+    # interpolate inverse depth: it is affine in pixel coordinates over a plane, so planar
+    # surfaces are sampled exactly (depth itself is not)
+    d = 1.0 / np.sum(W / np.where(ds > 0, ds, np.inf), axis=0).clip(1e-300)
     c = np.sum(W * cs, axis=0)
     out_d[ok] = d[ok]
     out_c[ok] = c[ok]

@@ -73,7 +73,8 @@ def eval_command(
         typer.Option(
             "--prediction",
             "-p",
-            help="predicted COLMAP model folder (default: WORKSPACE/export/sparse)",
+            help="predicted COLMAP model folder (default: the workspace's export/sparse "
+            "model, else its aligned cameras)",
         ),
     ] = None,
     points: Annotated[
@@ -125,20 +126,16 @@ def eval_command(
         raise UserError(f"--icp-max-distance {icp_max_distance}: must be positive")
 
     if prediction is None:
-        default = workspace / "export" / "sparse"
-        model = find_colmap_model(default) if default.is_dir() else None
-        if model is None:
-            raise InputError(
-                f"{default}: no exported model; run `merg3r export {workspace}` first or "
-                "pass --prediction MODEL_DIR"
-            )
+        from merg3r_flow.results import workspace_cameras
+
+        predicted, _source = workspace_cameras(workspace)
     else:
         model = find_colmap_model(Path(prediction))
         if model is None:
             raise InputError(
                 f"{prediction}: no COLMAP model (cameras/images .txt or .bin, or sparse/0)"
             )
-    predicted, _ = read_colmap_model(model)
+        predicted, _ = read_colmap_model(model)
     ref = load_reference(Path(reference))
 
     pred_points = pred_normals = None

@@ -70,7 +70,7 @@ def test_missing_export_and_bad_options(tmp_path: Path) -> None:
     ws, data = make_case(tmp_path)
     empty = tmp_path / "empty_ws"
     empty.mkdir()
-    with pytest.raises(UserError, match="merg3r export"):
+    with pytest.raises(UserError, match=r"no cameras yet .* run the pipeline up to `merg3r align`"):
         eval_command(empty, data)
     with pytest.raises(UserError, match="thresholds"):
         eval_command(ws, data, thresholds="5,abc")

@@ -1,0 +1,189 @@
+"""Stage ``align``: bring every subset into one world frame, and one camera per image.
+
+For each pair of subsets sharing registered images, a Sim(3) ``a_from_b`` is fitted by IRLS
+(Huber, scale-aware) on the shared frames' lifted pixels, or from the shared cameras when the
+dense correspondences are too few or too inconsistent. The pairwise transforms are combined
+into ``world_from_subset`` per subset: chained along a maximum-weight spanning tree from the
+best-connected reference subset, then refined by a robust Sim(3) pose graph when the subset
+graph has cycles. Disconnected components: the largest is kept, the others are reported.
+Images in several subsets get one fused camera; images no subset registered stay unregistered.
+
+Reads: ``infer-subset/subset_KKKK/prediction.zarr``, ``embed/catalog.parquet``.
+Writes: ``align/subsets.parquet``, ``align/pairs.parquet``, ``align/cameras.parquet``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.align.fuse import FusionOptions
+from merg3r_flow.align.graph import PoseGraphOptions
+from merg3r_flow.align.pairwise import PairOptions
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+
+
+class AlignParams(BaseModel):
+    """Parameters of ``merg3r align`` (nested sections are configuration-file only)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    solver: Literal["pose_graph", "chain"] = Field(
+        "pose_graph",
+        description="'pose_graph': robust Sim(3) pose graph over all overlaps; 'chain': naive "
+        "chaining along a spanning tree (the official code's method, for comparison)",
+    )
+    reference: int | None = Field(None, description="reference subset (default: best connected)")
+    pair: PairOptions = Field(default_factory=PairOptions)
+    pose_graph: PoseGraphOptions = Field(default_factory=PoseGraphOptions)
+    fusion: FusionOptions = Field(default_factory=FusionOptions)
+
+
+def _flat(values: object) -> list[float]:
+    import numpy as np
+
+    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
+
+
+def run(ctx: StageContext) -> StageResult:
+    import numpy as np
+
+    from merg3r_flow.align.fuse import CameraEstimates, fuse_cameras, subset_cameras_to_world
+    from merg3r_flow.align.graph import (
+        Edge,
+        chain,
+        overlap_pairs,
+        solve_world_frames,
+        spanning_tree,
+    )
+    from merg3r_flow.align.pairwise import align_pair
+    from merg3r_flow.align.views import SubsetView, frame_scores
+    from merg3r_flow.errors import InputError
+    from merg3r_flow.schemas.artifacts import (
+        AlignedCameraRow,
+        AlignedPairRow,
+        AlignedSubsetRow,
+        CatalogRow,
+        SubsetPredictionGroup,
+    )
+    from merg3r_flow.store import open_zarr, read_table, write_table
+
+    params: AlignParams = ctx.params
+    views: dict[int, SubsetView] = {}
+    for unit_dir in sorted(ctx.inputs["infer-subset"].glob("subset_*")):
+        group, attrs = open_zarr(unit_dir / "prediction.zarr", SubsetPredictionGroup)
+        views[attrs.subset_id] = SubsetView.from_group(attrs.subset_id, group)
+    if not views:
+        raise InputError(f"{ctx.inputs['infer-subset']}: no subset predictions")
+    registered = {s: v.image_ids[v.registered] for s, v in views.items()}
+    if not any(len(r) for r in registered.values()):
+        raise InputError("no subset registered any frame: nothing to align")
+
+    pairs = []
+    for a, b, _n in overlap_pairs(registered):
+        pairs.append(align_pair(views[a], views[b], params.pair))
+    edges = [
+        Edge(p.subset_a, p.subset_b, p.a_from_b, p.weight, p.scale_a or 1.0, p.scale_b or 1.0)
+        for p in pairs
+        if p.a_from_b is not None
+    ]
+    nodes = [s for s, r in registered.items() if len(r)]
+    results = solve_world_frames(nodes, edges, params.pose_graph, reference=params.reference)
+    kept = results[0]
+    world = dict(kept.world_from_subset)
+    if params.solver == "chain" and len(world) > 1:
+        comp_edges = [e for e in edges if e.a in world and e.b in world]
+        world = chain(kept.reference, spanning_tree(kept.reference, comp_edges, "bfs"))
+    component = {s: c for c, res in enumerate(results) for s in res.world_from_subset}
+
+    subset_rows = []
+    for s in sorted(views):
+        sim = world.get(s)
+        subset_rows.append({
+            "subset_id": s, "aligned": sim is not None,
+            "scale": None if sim is None else float(sim[0]),
+            "rotation": None if sim is None else _flat(sim[1]),
+            "translation": None if sim is None else _flat(sim[2]),
+            "is_reference": s == kept.reference, "component": component.get(s, -1),
+            "registered_frames": len(registered[s]),
+        })  # fmt: skip
+    write_table(
+        ctx.out_dir / "subsets.parquet",
+        AlignedSubsetRow,
+        {k: [r[k] for r in subset_rows] for k in AlignedSubsetRow.model_fields},
+    )
+
+    pair_rows = []
+    for p in pairs:
+        sim = p.a_from_b
+        pair_rows.append({
+            "subset_a": p.subset_a, "subset_b": p.subset_b, "shared_frames": p.n_shared,
+            "correspondences": p.n_points,
+            "inlier_fraction": None if p.fit is None else float(p.fit.inlier_fraction),
+            "median_residual": None if p.fit is None else float(p.fit.median_residual),
+            "iterations": 0 if p.fit is None else int(p.fit.iterations),
+            "fallback": p.method == "cameras",
+            "method": {"dense": "dense-irls"}.get(p.method, p.method),
+            "reason": p.reason or None,
+            "scale": None if sim is None else float(sim[0]),
+            "rotation": None if sim is None else _flat(sim[1]),
+            "translation": None if sim is None else _flat(sim[2]),
+        })  # fmt: skip
+    write_table(
+        ctx.out_dir / "pairs.parquet",
+        AlignedPairRow,
+        {k: [r[k] for r in pair_rows] for k in AlignedPairRow.model_fields},
+    )
+
+    parts = []
+    for s, view in views.items():
+        if s not in world:
+            continue
+        reg = view.registered
+        k_orig = view.K_original if view.K_original is not None else np.full_like(view.K, np.nan)
+        parts.append(CameraEstimates(
+            image_ids=view.image_ids[reg], subset_ids=np.full(int(reg.sum()), s, np.int64),
+            cam_from_world=subset_cameras_to_world(view.cam_from_world[reg], world[s]),
+            K_original=k_orig[reg], score=frame_scores(view)[reg],
+        ))  # fmt: skip
+    catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow).to_pylist()
+    usable = [r for r in catalog if r["usable"]]
+    all_ids = np.array([r["image_id"] for r in usable], np.int64)
+    fused = fuse_cameras(CameraEstimates.concatenate(parts), all_ids, params.fusion)
+    size = {r["image_id"]: (r["width"], r["height"]) for r in usable}
+    cam_rows = []
+    for i, image_id in enumerate(fused.image_ids.tolist()):
+        ok = bool(fused.registered[i])
+        cam_rows.append({
+            "image_id": image_id, "registered": ok,
+            "cam_from_world": _flat(fused.cam_from_world[i]) if ok else None,
+            "K": _flat(fused.K_original[i]) if ok else None,
+            "width": size[image_id][0], "height": size[image_id][1],
+            "source_subsets": list(fused.source_subsets[i]),
+            "primary_subset": int(fused.chosen_subset[i]) if ok else None,
+        })  # fmt: skip
+    write_table(
+        ctx.out_dir / "cameras.parquet",
+        AlignedCameraRow,
+        {k: [r[k] for r in cam_rows] for k in AlignedCameraRow.model_fields},
+    )
+    return StageResult(
+        outputs=["subsets.parquet", "pairs.parquet", "cameras.parquet"],
+        summary={
+            "subsets": len(views), "aligned_subsets": len(world), "pairs": len(pairs),
+            "fallbacks": sum(p.method == "cameras" for p in pairs),
+            "failed_pairs": sum(p.method == "failed" for p in pairs),
+            "components": len(results), "registered_images": int(fused.registered.sum()),
+            "images": len(all_ids), "method": "chain" if params.solver == "chain" else kept.method,
+        },
+    )  # fmt: skip
+
+
+SPEC = StageSpec(
+    name="align",
+    help="Align all subsets into one world frame (IRLS Huber Sim(3), robust pose graph).",
+    params=AlignParams,
+    upstream=("embed", "infer-subset"),
+    run=run,
+)

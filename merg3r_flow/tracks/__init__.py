@@ -1,0 +1,29 @@
+"""The engine of the ``track`` stage: union-find tracks, their 3D positions and confidences."""
+
+from __future__ import annotations
+
+from merg3r_flow.tracks.positions import (
+    TrackPoints,
+    lift_observations,
+    locate_tracks,
+    sample_colours,
+)
+from merg3r_flow.tracks.triangulate import (
+    Triangulation,
+    TriangulationOptions,
+    triangulate_tracks,
+)
+from merg3r_flow.tracks.unionfind import TrackGraph, build_tracks, connected_components
+
+__all__ = [
+    "TrackGraph",
+    "TrackPoints",
+    "Triangulation",
+    "TriangulationOptions",
+    "build_tracks",
+    "connected_components",
+    "lift_observations",
+    "locate_tracks",
+    "sample_colours",
+    "triangulate_tracks",
+]

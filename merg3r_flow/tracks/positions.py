@@ -1,0 +1,157 @@
+"""3D position, confidence and colour of every track (MERG3R Sec. 3.4, eqs. for x_l and C_l).
+
+``x_l = sum_k C_k X_k / sum_k C_k`` over the track's observations with depth (``X_k`` the
+observation lifted with its image's world-scaled depth and aligned camera, ``C_k`` the
+confidence at that pixel) and ``C_l = sum_k C_k / K_l`` (``K_l`` all observations of the track;
+those without depth count with confidence 0). Tracks none of whose observations has depth are
+triangulated (multi-view DLT) and take the triangulation's quality as confidence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from merg3r_flow.tracks.triangulate import TriangulationOptions, triangulate_tracks
+
+#: per-track method codes in :attr:`TrackPoints.method`.
+FROM_DEPTH = 0
+FROM_TRIANGULATION = 1
+FAILED = -1
+
+
+@dataclass(frozen=True)
+class TrackPoints:
+    """Per-track geometry.
+
+    Attributes:
+        xyz: [L, 3] float64 world points (NaN where ``valid`` is False).
+        confidence: [L] float32 (mean observation confidence, or triangulation quality).
+        length: [L] int64 observations per track.
+        colour: [L, 3] uint8 mean RGB of the observations (zeros without colours).
+        method: [L] int8 FROM_DEPTH, FROM_TRIANGULATION or FAILED.
+        valid: [L] bool a position was obtained.
+    """
+
+    xyz: np.ndarray
+    confidence: np.ndarray
+    length: np.ndarray
+    colour: np.ndarray
+    method: np.ndarray
+    valid: np.ndarray
+
+
+def lift_observations(
+    xy: np.ndarray, z: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray
+) -> np.ndarray:
+    """[O, 3] world points of observations with per-observation cameras.
+
+    Args:
+        xy: [O, 2] pixels (original resolution, OpenCV centres).
+        z: [O] world-unit z-depth (0 = none: the row is NaN).
+        cam_from_world: [O, 3, 4] world-to-camera of each observation's image.
+        K: [O, 3, 3] intrinsics at original resolution.
+    """
+    xy = np.asarray(xy, np.float64)
+    z = np.asarray(z, np.float64)
+    h = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    ray = np.einsum("oij,oj->oi", np.linalg.inv(np.asarray(K, np.float64)), h)
+    x_cam = ray * z[:, None]
+    R = np.asarray(cam_from_world, np.float64)[:, :, :3]
+    t = np.asarray(cam_from_world, np.float64)[:, :, 3]
+    out = np.einsum("oji,oj->oi", R, x_cam - t)
+    out[~(z > 0)] = np.nan
+    return out
+
+
+def sample_colours(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """[M, 3] uint8 RGB of ``image`` [H, W, 3] at the nearest pixels of ``xy`` [M, 2]."""
+    h, w = image.shape[:2]
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    u = np.clip(np.rint(xy[:, 0]), 0, w - 1).astype(np.int64)
+    v = np.clip(np.rint(xy[:, 1]), 0, h - 1).astype(np.int64)
+    return image[v, u]
+
+
+def locate_tracks(
+    track: np.ndarray,
+    num_tracks: int,
+    xy: np.ndarray,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    z: np.ndarray,
+    confidence: np.ndarray,
+    colour: np.ndarray | None = None,
+    triangulation: TriangulationOptions | None = None,
+) -> TrackPoints:
+    """Positions, confidences and colours of all tracks (see the module docstring).
+
+    Args:
+        track: [O] int track id per observation (0..L-1), e.g. ``TrackGraph.track``.
+        num_tracks: L.
+        xy: [O, 2] observed keypoints (original pixels, OpenCV centres).
+        cam_from_world: [O, 3, 4] aligned world-to-camera of each observation's image.
+        K: [O, 3, 3] intrinsics at original resolution.
+        z: [O] world-unit z-depth at the observation (``depth * s``; 0 = none).
+        confidence: [O] depth confidence at the observation (>= 0; 0 = none).
+        colour: optional [O, 3] uint8 RGB at the observation (see :func:`sample_colours`).
+        triangulation: DLT options for tracks without depth.
+
+    Returns:
+        the per-track geometry.
+    """
+    track = np.asarray(track, np.int64)
+    L = int(num_tracks)
+    z = np.asarray(z, np.float64)
+    c = np.where(z > 0, np.maximum(np.asarray(confidence, np.float64), 0.0), 0.0)
+    length = np.bincount(track, minlength=L).astype(np.int64)
+    X = lift_observations(xy, z, cam_from_world, K)
+    has = c > 0
+    wsum = np.bincount(track, weights=c, minlength=L)
+    xyz = np.full((L, 3), np.nan)
+    ok = wsum > 0
+    for d in range(3):
+        num = np.bincount(track[has], weights=c[has] * X[has, d], minlength=L)
+        xyz[ok, d] = num[ok] / wsum[ok]
+    conf = np.where(length > 0, wsum / np.maximum(length, 1), 0.0)
+    method = np.where(ok, FROM_DEPTH, FAILED).astype(np.int8)
+
+    need = ~ok & (length >= 2)
+    if need.any():
+        obs = need[track]
+        remap = np.cumsum(need) - 1
+        tri = triangulate_tracks(
+            remap[track[obs]],
+            np.asarray(xy)[obs],
+            np.asarray(cam_from_world)[obs],
+            np.asarray(K)[obs],
+            int(need.sum()),
+            triangulation,
+        )
+        ids = np.nonzero(need)[0]
+        good = ids[tri.valid]
+        xyz[good] = tri.xyz[tri.valid]
+        conf[good] = tri.confidence[tri.valid]
+        method[good] = FROM_TRIANGULATION
+    valid = method != FAILED
+    xyz[~valid] = np.nan
+    conf[~valid] = 0.0
+    if colour is None:
+        rgb = np.zeros((L, 3), np.uint8)
+    else:
+        col = np.asarray(colour, np.float64)
+        sums = np.stack([np.bincount(track, weights=col[:, d], minlength=L) for d in range(3)], 1)
+        rgb = np.clip(np.rint(sums / np.maximum(length, 1)[:, None]), 0, 255).astype(np.uint8)
+    return TrackPoints(xyz, conf.astype(np.float32), length, rgb, method, valid)
+
+
+__all__ = [
+    "FAILED",
+    "FROM_DEPTH",
+    "FROM_TRIANGULATION",
+    "TrackPoints",
+    "lift_observations",
+    "locate_tracks",
+    "sample_colours",
+]

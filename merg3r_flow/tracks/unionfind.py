@@ -1,0 +1,187 @@
+"""Multi-view tracks from verified pairwise matches: vectorised union-find over
+(image, keypoint) nodes, then splitting of tracks that hold two keypoints of one image.
+
+Components are found by repeated hooking (every edge links the larger root to the smaller) and
+pointer jumping, all in numpy, so millions of matches take seconds. A component with two
+different keypoints of one image is inconsistent; it is rebuilt by a greedy union over its own
+edges in decreasing match score that refuses any union joining two keypoints of one image (the
+weakest conflicting edges are dropped). Only conflicting components go through this slower
+step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TrackGraph:
+    """Tracks as observations.
+
+    Attributes:
+        track: [O] int64 track id of each observation (0..L-1); observations are sorted by
+            (image, keypoint) and tracks numbered by their representative node.
+        image: [O] int64 image index of each observation.
+        keypoint: [O] int64 keypoint index (into that image's features).
+        num_tracks: L.
+        conflicting: components that held two keypoints of one image (before splitting).
+        removed_edges: match edges dropped while splitting them.
+        dropped_singletons: observations left alone by splitting (not in any track).
+    """
+
+    track: np.ndarray
+    image: np.ndarray
+    keypoint: np.ndarray
+    num_tracks: int
+    conflicting: int
+    removed_edges: int
+    dropped_singletons: int
+
+    def lengths(self) -> np.ndarray:
+        """[L] observations per track."""
+        return np.bincount(self.track, minlength=self.num_tracks)
+
+
+def connected_components(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[num_nodes] int64 component label (the smallest node id of the component) per node.
+
+    Vectorised union-find: hook every edge's larger root onto its smaller root (``minimum.at``)
+    and compress paths by pointer jumping until no edge joins two roots.
+    """
+    parent = np.arange(num_nodes, dtype=np.int64)
+    u = np.asarray(u, np.int64)
+    v = np.asarray(v, np.int64)
+    while True:
+        ru, rv = parent[u], parent[v]
+        diff = ru != rv
+        if not diff.any():
+            break
+        lo = np.minimum(ru[diff], rv[diff])
+        hi = np.maximum(ru[diff], rv[diff])
+        np.minimum.at(parent, hi, lo)
+        while True:  # pointer jumping to full compression
+            nxt = parent[parent]
+            if np.array_equal(nxt, parent):
+                break
+            parent = nxt
+        keep = parent[u] != parent[v]
+        u, v = u[keep], v[keep]
+    return parent
+
+
+def _split_component(
+    nodes: np.ndarray, node_image: np.ndarray, eu: np.ndarray, ev: np.ndarray, w: np.ndarray
+) -> tuple[dict[int, int], int]:
+    """Greedy conflict-free union of one component's edges (strongest first).
+
+    Returns:
+        node -> local root, and the number of edges refused.
+    """
+    parent = {int(n): int(n) for n in nodes}
+    images = {int(n): {int(node_image[n])} for n in nodes}
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    refused = 0
+    for k in np.argsort(-w, kind="stable"):
+        a, b = find(int(eu[k])), find(int(ev[k]))
+        if a == b:
+            continue
+        if images[a] & images[b]:
+            refused += 1
+            continue
+        if len(images[a]) < len(images[b]):
+            a, b = b, a
+        parent[b] = a
+        images[a] |= images.pop(b)
+    return {int(n): find(int(n)) for n in nodes}, refused
+
+
+def build_tracks(
+    image0: np.ndarray,
+    keypoint0: np.ndarray,
+    image1: np.ndarray,
+    keypoint1: np.ndarray,
+    score: np.ndarray | None = None,
+) -> TrackGraph:
+    """Tracks from verified matches given as flat edge arrays.
+
+    Args:
+        image0, keypoint0: [E] int image and keypoint index of every match's first end.
+        image1, keypoint1: [E] int the second end.
+        score: [E] match confidence (larger is stronger), used to decide which edges to drop
+            in conflicting tracks; uniform when None.
+
+    Returns:
+        the observations of every track of two or more observations (see :class:`TrackGraph`).
+    """
+    i0 = np.asarray(image0, np.int64)
+    k0 = np.asarray(keypoint0, np.int64)
+    i1 = np.asarray(image1, np.int64)
+    k1 = np.asarray(keypoint1, np.int64)
+    e = i0.size
+    w = np.ones(e) if score is None else np.asarray(score, np.float64)
+    if e == 0:
+        z = np.zeros(0, np.int64)
+        return TrackGraph(z, z, z, 0, 0, 0, 0)
+    if not (i0.size == k0.size == i1.size == k1.size == w.size):
+        raise ValueError("build_tracks: edge arrays must all have the same length")
+    images = np.concatenate([i0, i1])
+    kps = np.concatenate([k0, k1])
+    if images.min() < 0 or kps.min() < 0 or kps.max() >= 2**31 or images.max() >= 2**31:
+        raise ValueError("build_tracks: image and keypoint indices must be in [0, 2^31)")
+    uniq, inv = np.unique((images << 31) | kps, return_inverse=True)
+    inv = inv.reshape(-1)
+    node_image, node_kp = uniq >> 31, uniq & (2**31 - 1)
+    eu, ev = inv[:e], inv[e:]
+    self_loop = eu == ev
+    eu, ev, w = eu[~self_loop], ev[~self_loop], w[~self_loop]
+    label = connected_components(len(uniq), eu, ev)
+
+    # conflicts: a component holding two nodes of the same image
+    order = np.lexsort((node_image, label))
+    same = (label[order][1:] == label[order][:-1]) & (
+        node_image[order][1:] == node_image[order][:-1]
+    )
+    bad_labels = np.unique(label[order][1:][same])
+    removed = 0
+    if bad_labels.size:
+        bad = np.isin(label, bad_labels)
+        edge_bad = bad[eu]
+        bu, bv, bw = eu[edge_bad], ev[edge_bad], w[edge_bad]
+        comp_of_edge = label[bu]
+        eorder = np.argsort(comp_of_edge, kind="stable")
+        bu, bv, bw, comp_of_edge = bu[eorder], bv[eorder], bw[eorder], comp_of_edge[eorder]
+        starts = np.searchsorted(comp_of_edge, bad_labels, side="left")
+        ends = np.searchsorted(comp_of_edge, bad_labels, side="right")
+        nodes_sorted = np.argsort(label, kind="stable")
+        lab_sorted = label[nodes_sorted]
+        for c, s, t in zip(bad_labels, starts, ends, strict=True):
+            lo, hi = np.searchsorted(lab_sorted, [c, c + 1])
+            nodes = nodes_sorted[lo:hi]
+            roots, refused = _split_component(nodes, node_image, bu[s:t], bv[s:t], bw[s:t])
+            removed += refused
+            for n, r in roots.items():
+                label[n] = r
+    # tracks of length >= 2, renumbered densely in node order
+    _, dense, counts = np.unique(label, return_inverse=True, return_counts=True)
+    dense = dense.reshape(-1)
+    keep = counts[dense] >= 2
+    singletons = int((~keep).sum())
+    new_id = np.cumsum(np.concatenate([[0], (counts >= 2).astype(np.int64)]))[:-1]
+    track = new_id[dense[keep]]
+    return TrackGraph(
+        track=track.astype(np.int64),
+        image=node_image[keep],
+        keypoint=node_kp[keep],
+        num_tracks=int((counts >= 2).sum()),
+        conflicting=int(bad_labels.size),
+        removed_edges=int(removed),
+        dropped_singletons=singletons,
+    )

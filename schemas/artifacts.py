@@ -166,7 +166,7 @@ class AlignedPairRow(TableSchema):
     shared_frames: int = Field(description="images registered in both subsets")
     correspondences: int = Field(description="3D point pairs kept after the confidence filter")
     inlier_fraction: float | None
-    median_residual: float | None = Field(description="in subset b's units")
+    median_residual: float | None = Field(description="in subset a's units")
     iterations: int
     fallback: bool = Field(description="solved from the shared cameras, not dense points")
     method: str = Field(description="'dense-irls', 'cameras' or 'failed'")

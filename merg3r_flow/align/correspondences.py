@@ -49,7 +49,11 @@ class CorrespondenceOptions(BaseModel):
     )
     interpolation: Literal["bilinear", "nearest"] = "bilinear"
     max_depth_ratio: float = Field(
-        1.05, ge=1.0, description="bilinear: largest max/min depth ratio of the 4 neighbours"
+        1.15,
+        ge=1.0,
+        description="bilinear: largest max/min depth ratio of the 4 neighbours (a depth edge; "
+        "must stay above the per-pixel depth noise: 1.05 rejected 55% of the samples at 2% "
+        "per-pixel noise, 89% at 3%)",
     )
 
 
@@ -73,6 +77,8 @@ class Correspondences:
             scale of ``a_from_b`` as seen by the depth maps.
         depth_scale_a, depth_scale_b: median z-depth of the candidates on each side (subset
             units; ``None`` without candidates) — a characteristic length of each subset.
+        depth_a, depth_b: [N] z-depth of each kept pair on each side (subset units), the
+            per-point length that makes residuals relative; ``None`` when not recorded.
     """
 
     subset_a: int
@@ -91,6 +97,8 @@ class Correspondences:
     depth_ratio: float | None
     depth_scale_a: float | None
     depth_scale_b: float | None
+    depth_a: np.ndarray | None = None
+    depth_b: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
@@ -206,6 +214,7 @@ def shared_correspondences(
         return Correspondences(
             a.subset_id, b.subset_id, empty3, empty3.copy(), empty, empty.copy(), empty.copy(),
             np.zeros(0, np.int64), shared, cfw_a, cfw_b, n_samples, 0, None, None, None,
+            empty.copy(), empty.copy(),
         )  # fmt: skip
     points_a = np.concatenate(pa)
     points_b = np.concatenate(pb)
@@ -238,4 +247,6 @@ def shared_correspondences(
         depth_ratio=depth_ratio,
         depth_scale_a=depth_scale_a,
         depth_scale_b=depth_scale_b,
+        depth_a=cda[keep, 1],
+        depth_b=cdb[keep, 1],
     )

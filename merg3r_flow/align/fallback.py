@@ -80,9 +80,25 @@ class DecisionOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    min_points: int = Field(100, ge=3, description="fewest kept correspondences for a dense fit")
+    min_points: int = Field(
+        30,
+        ge=3,
+        description="fewest kept correspondences for a dense fit (the 70th percentile on both "
+        "sides keeps ~9% of the samples: ~130 at 160x120 with 5 shared frames)",
+    )
     min_inliers: float = Field(
-        0.5, ge=0.0, le=1.0, description="smallest inlier fraction of a trusted dense fit"
+        0.3,
+        ge=0.0,
+        le=1.0,
+        description="smallest inlier fraction (relative residual <= irls.inlier_rel) of a "
+        "trusted dense fit",
+    )
+    min_inlier_frames: int = Field(
+        2,
+        ge=1,
+        description="the inliers must come from at least this many shared frames (capped by "
+        "the frames that have points): one frame's points are always consistent among "
+        "themselves, even when its pose is catastrophically wrong",
     )
 
 
@@ -118,9 +134,17 @@ def choose(
     """
     opts = options or DecisionOptions()
     if fit is not None and corr.n_points >= opts.min_points:
-        if fit.inlier_fraction >= opts.min_inliers:
+        frames_ok, n_frames, need = True, 0, 0
+        if fit.inliers is not None and fit.inliers.shape == corr.frame.shape:
+            n_frames = int(np.unique(corr.frame[fit.inliers]).size)
+            need = min(opts.min_inlier_frames, int(np.unique(corr.frame).size))
+            frames_ok = n_frames >= need
+        if fit.inlier_fraction >= opts.min_inliers and frames_ok:
             return Decision(fit.sim3, "dense", "")
-        why = f"inlier fraction {fit.inlier_fraction:.2f} < {opts.min_inliers:.2f}"
+        if not frames_ok:
+            why = f"inliers in {n_frames} shared frame(s) < {need}"
+        else:
+            why = f"inlier fraction {fit.inlier_fraction:.2f} < {opts.min_inliers:.2f}"
     elif corr.n_points < opts.min_points:
         why = f"{corr.n_points} correspondences < {opts.min_points}"
     else:

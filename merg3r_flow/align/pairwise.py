@@ -79,7 +79,12 @@ def align_correspondences(
     if corr.n_points >= max(3, opts.decision.min_points):
         try:
             fit = irls_sim3(
-                corr.points_b, corr.points_a, corr.weights, opts.irls, scale=corr.depth_scale_a
+                corr.points_b,
+                corr.points_a,
+                corr.weights,
+                opts.irls,
+                scale=corr.depth_scale_a,
+                point_scale=corr.depth_a,  # relative residuals, in the destination's depth
             )
         except DegenerateAlignmentError as exc:
             error = str(exc)

@@ -79,7 +79,9 @@ def test_low_confidence_garbage_is_filtered_by_the_percentile() -> None:
     everything = PairOptions(correspondences=CorrespondenceOptions(percentile=0.0))
     unfiltered = align_pair(a, bad, everything)
     assert unfiltered.n_points > 2 * kept.n_points
-    assert unfiltered.fit is not None and unfiltered.fit.inlier_fraction < 0.6
+    # the garbage (depth x 1.5 about each camera, 60% of the points) is itself nearly
+    # Sim(3)-consistent, so a consensus fit may lock onto it: never a clean (> 0.6) fit
+    assert unfiltered.fit is not None and unfiltered.fit.inlier_fraction <= 0.6 + 1e-9
 
 
 def _fields(v: SubsetView) -> dict:

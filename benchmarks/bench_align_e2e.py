@@ -1,0 +1,177 @@
+"""End to end `align` on synthetic house walk-throughs with the `simulated` backend.
+
+synth -> embed (histogram) -> order -> partition -> infer-subset (simulated, noise levels) ->
+align (pose_graph / chain / cameras-only decision) -> eval. Reports, per configuration, the ATE
+of the aligned cameras (Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames
+the backend made catastrophically wrong) against the injected translation noise ``sigma_t``
+(RMS camera-centre error per frame), the RRE (deg) and AUC@30 of `merg3r eval`, the fallback
+and pair counts, and the align time. Prints a table and writes
+benchmarks/results/bench_align_e2e.json.
+
+    .venv/bin/python benchmarks/bench_align_e2e.py [--sizes 200 2000] [--width 160 --height 120]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from merg3r_flow.cli.app import build_app, run_cli
+from merg3r_flow.geometry.sim3 import umeyama
+from merg3r_flow.io.reference import load_reference
+from merg3r_flow.schemas.artifacts import (
+    AlignedCameraRow,
+    AlignedPairRow,
+    CatalogRow,
+    SubsetPredictionGroup,
+)
+from merg3r_flow.store import open_zarr, read_table
+
+NOISE = {
+    "mild": {},  # backend defaults: 1 deg, 0.01 scene scales, depth 2% smooth + 1% per pixel
+    "medium": {
+        "rotation_noise_deg": 2.0,
+        "translation_noise": 0.02,
+        "depth_noise_lowfreq": 0.04,
+        "depth_noise_pixel": 0.02,
+    },
+    "outliers": {"outlier_rate": 0.1, "confidence_floor": 1.0},  # hidden from the confidence
+}
+ALIGN = {
+    "pose_graph": ([], {}),
+    "chain": (["--solver", "chain"], {}),
+    "cameras-only": ([], {"pair": {"decision": {"min_points": 10**9}}}),
+}
+
+
+def cli(*argv: object) -> None:
+    rc = run_cli(build_app(), [str(a) for a in argv])
+    if rc != 0:
+        raise SystemExit(f"command failed ({rc}): {argv}")
+
+
+def ate(w: Path, data: Path, exclude: set[int]) -> float:
+    cams = read_table(w / "align" / "cameras.parquet", AlignedCameraRow).to_pylist()
+    names = {
+        r["image_id"]: r["relpath"]
+        for r in read_table(w / "embed" / "catalog.parquet", CatalogRow).to_pylist()
+    }
+    ref = load_reference(data).cameras
+    index = ref.index()
+    pred, true = [], []
+    for r in cams:
+        if r["registered"] and r["image_id"] not in exclude:
+            P = np.array(r["cam_from_world"]).reshape(3, 4)
+            T = ref.cam_from_world[index[names[r["image_id"]]]]
+            pred.append(-P[:, :3].T @ P[:, 3])
+            true.append(-T[:, :3].T @ T[:, 3])
+    p, t = np.array(pred), np.array(true)
+    s, R, tr = umeyama(p, t)
+    return float(np.sqrt(np.mean(np.sum((s * p @ R.T + tr - t) ** 2, axis=1))))
+
+
+def infos(w: Path) -> list[dict]:
+    out = []
+    for unit in sorted((w / "infer-subset").glob("subset_*")):
+        _, attrs = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
+        out.append(dict(attrs.info))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
+    ap.add_argument("--width", type=int, default=160)
+    ap.add_argument("--height", type=int, default=120)
+    ap.add_argument("--subset-size", type=int, default=40)
+    ap.add_argument("--overlap", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_align_e2e.json"))
+    args = ap.parse_args()
+    rows = []
+    root = Path(tempfile.mkdtemp(prefix="bench_align_e2e_"))
+    try:
+        for n in args.sizes:
+            data = root / f"data_{n}"
+            t0 = time.perf_counter()
+            cli("synth", data, "--scene", "house", "--frames", n, "--width", args.width,
+                "--height", args.height, "--overwrite")  # fmt: skip
+            base = root / f"w_{n}"
+            cli("embed", base, "--images", data / "images", "--backend", "histogram")
+            cli("order", base)
+            t_prep = time.perf_counter() - t0
+            partitions = {
+                f"interleave T={args.subset_size} O={args.overlap}": [
+                    "--subset-size", args.subset_size, "--overlap", args.overlap],
+                f"sliding T={args.subset_size} O={args.subset_size // 2}": [
+                    "--strategy", "sliding", "--subset-size", args.subset_size,
+                    "--overlap", args.subset_size // 2],
+            }  # fmt: skip
+            for pname, pargs in partitions.items():
+                pw = root / f"p_{n}_{len(rows)}"
+                shutil.copytree(base, pw)
+                cli("partition", pw, *pargs)
+                for noise, opts in NOISE.items():
+                    if pname.startswith("sliding") and noise != "mild":
+                        continue
+                    nw = root / f"n_{n}_{len(rows)}"
+                    shutil.copytree(pw, nw)
+                    cfg = {"infer-subset": {"backend_options": opts}}
+                    (nw / "merg3r.yaml").write_text(json.dumps(cfg))
+                    t1 = time.perf_counter()
+                    cli("infer-subset", nw, "--backend", "simulated")
+                    t_infer = time.perf_counter() - t1
+                    inf = infos(nw)
+                    outliers = {int(i) for x in inf for i in json.loads(x["outlier_image_ids"])}
+                    sigma_t = opts.get("translation_noise", 0.01) * float(inf[0]["scene_scale"])
+                    for aname, (aargs, acfg) in ALIGN.items():
+                        (nw / "merg3r.yaml").write_text(json.dumps({**cfg, "align": acfg}))
+                        t2 = time.perf_counter()
+                        cli("align", nw, *aargs)
+                        t_align = time.perf_counter() - t2
+                        cli("eval", nw, "-r", data)
+                        m = json.loads((nw / "eval" / "metrics.json").read_text())["cameras"]
+                        pairs = read_table(nw / "align" / "pairs.parquet", AlignedPairRow)
+                        pairs = pairs.to_pylist()
+                        rows.append({
+                            "frames": n, "partition": pname, "noise": noise, "align": aname,
+                            "subsets": len(inf), "pairs": len(pairs),
+                            "fallbacks": sum(p["method"] == "cameras" for p in pairs),
+                            "failed": sum(p["method"] == "failed" for p in pairs),
+                            "sigma_t": sigma_t, "ate": m["trajectory"]["ate"],
+                            "ate_inliers": ate(nw, data, outliers),
+                            "rre_deg": m["trajectory"]["rre"], "auc30": m["auc"]["AUC@30"],
+                            "outlier_frames": len(outliers), "align_s": t_align,
+                            "infer_s": t_infer, "prep_s": t_prep,
+                        })  # fmt: skip
+                        r = rows[-1]
+                        print(
+                            f"{n:5d} {pname:24s} {noise:8s} {aname:12s} pairs={r['pairs']:3d} "
+                            f"fb={r['fallbacks']:3d} ATE={r['ate']:.4f} ATE*={r['ate_inliers']:.4f}"
+                            f" ({r['ate_inliers'] / sigma_t:.2f} sigma_t) RRE={r['rre_deg']:.2f} "
+                            f"AUC30={r['auc30']:.1f} t={t_align:.1f}s",
+                            flush=True,
+                        )
+                    shutil.rmtree(nw)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    print("\n| frames | partition | noise | align | pairs | fallbacks | sigma_t | ATE | ATE* | "
+          "ATE*/sigma_t | RRE (deg) | AUC@30 | align (s) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['frames']} | {r['partition']} | {r['noise']} | {r['align']} | {r['pairs']} | "
+              f"{r['fallbacks']} | {r['sigma_t']:.3f} | {r['ate']:.3f} | {r['ate_inliers']:.3f} | "
+              f"{r['ate_inliers'] / r['sigma_t']:.2f} | {r['rre_deg']:.2f} | {r['auc30']:.1f} | "
+              f"{r['align_s']:.1f} |")  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                    "rows": rows}, indent=1))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

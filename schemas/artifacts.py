@@ -12,6 +12,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field
 
 from merg3r_flow.schemas.base import ArraySpec, ArtifactSchema, TableSchema, ZarrSchema
+from merg3r_flow.schemas.matching import ALL as MATCHING_SCHEMAS
 
 
 class CatalogRow(TableSchema):
@@ -202,4 +203,5 @@ ALL: list[type[ArtifactSchema]] = [
     AlignedSubsetRow,
     AlignedPairRow,
     AlignedCameraRow,
+    *MATCHING_SCHEMAS,
 ]

@@ -7,7 +7,7 @@ Stages that do not exist yet are simply not listed.
 from __future__ import annotations
 
 from merg3r_flow.pipeline import StageSpec
-from merg3r_flow.stages import align, embed, infer_subset, order, partition
+from merg3r_flow.stages import align, embed, infer_subset, match, order, partition, track
 
 STAGES: tuple[StageSpec, ...] = (
     embed.SPEC,
@@ -15,4 +15,6 @@ STAGES: tuple[StageSpec, ...] = (
     partition.SPEC,
     infer_subset.SPEC,
     align.SPEC,
+    match.SPEC,
+    track.SPEC,
 )

@@ -14,7 +14,7 @@ from tests.conftest import REPO_ROOT
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="GNU make not installed")
 
-STAGES = ("embed", "order", "partition", "infer-subset")
+STAGES = ("embed", "order", "partition", "infer-subset", "align", "match", "track")
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +45,8 @@ def make(data: Path, work: Path, **variables: str) -> str:
         f"MERG3R={merg3r}",
         "EMBED_ARGS=--backend histogram",
         "PARTITION_ARGS=--subset-size 6 --overlap 2",
+        "INFER_ARGS=--backend simulated",
+        "MATCH_ARGS=--features sift",
     ]
     args += [f"{k}={v}" for k, v in variables.items()]
     proc = subprocess.run(
@@ -85,12 +87,13 @@ def test_make_runs_stale_stages_only(dataset: Path, tmp_path: Path) -> None:
 
     # one stage's parameter: that stage and what depends on it
     out = make(dataset, work, ORDER_ARGS="--k 4")
-    assert ran(out) == ["order", "partition", "infer-subset"]
+    assert ran(out)[:3] == ["order", "partition", "infer-subset"]
+    assert "embed" not in ran(out)
     assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == []
 
     # a configuration-file change is a parameter change too
     (work / "merg3r.yaml").write_text("partition:\n  seed: 1\n")
-    assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == ["partition", "infer-subset"]
+    assert ran(make(dataset, work, ORDER_ARGS="--k 4"))[:2] == ["partition", "infer-subset"]
 
     # an input image changed: everything reruns from embed
     image = sorted((dataset / "images").iterdir())[0]

@@ -22,5 +22,8 @@ $(eval $(call merg3r_stage,embed,,--images $(IMAGES) $(EMBED_ARGS)))
 $(eval $(call merg3r_stage,order,embed,$(ORDER_ARGS)))
 $(eval $(call merg3r_stage,partition,order,$(PARTITION_ARGS)))
 $(eval $(call merg3r_stage,infer-subset,embed partition,$(INFER_ARGS)))
+$(eval $(call merg3r_stage,align,embed infer-subset,$(ALIGN_ARGS)))
+$(eval $(call merg3r_stage,match,embed order partition infer-subset align,$(MATCH_ARGS)))
+$(eval $(call merg3r_stage,track,embed infer-subset align match,$(TRACK_ARGS)))
 
-all: $(WORK)/infer-subset/manifest.json
+all: $(WORK)/track/manifest.json

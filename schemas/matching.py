@@ -1,0 +1,138 @@
+"""Artifact contracts of the ``match`` and ``track`` stages.
+
+Images are named by catalogue ``image_id`` (see :mod:`merg3r_flow.schemas.artifacts`); keypoint
+ids index the image's keypoints in ``match/features.zarr`` (0 .. its count - 1). Pixels are in
+the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (0, 0)).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field
+
+from merg3r_flow.schemas.base import ArraySpec, TableSchema, ZarrSchema
+
+
+class FeaturesGroup(ZarrSchema):
+    """``match/features.zarr``: the local features of every matched image, ragged.
+
+    Image ``i`` (``image_ids[i]``) owns rows ``offsets[i]:offsets[i + 1]`` of ``keypoints``,
+    ``descriptors`` and ``scores``; its keypoint id ``k`` is row ``offsets[i] + k``.
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "match_features"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARRAYS: ClassVar[dict[str, ArraySpec]] = {
+        "image_ids": ArraySpec(dtype="int64", dims=("N",), description="catalogue image ids"),
+        "offsets": ArraySpec(
+            dtype="int64", dims=("N1",), description="N + 1 row offsets into the keypoint arrays"
+        ),
+        "sizes": ArraySpec(
+            dtype="int64", dims=("N", 2), description="(width, height) of the original image"
+        ),
+        "keypoints": ArraySpec(
+            dtype="float32", dims=("P", 2), description="(x, y), original pixels, OpenCV centres"
+        ),
+        "descriptors": ArraySpec(dtype="float32", dims=("P", "D")),
+        "scores": ArraySpec(dtype="float32", dims=("P",), description="detection scores"),
+    }
+
+    extractor: str = Field(description="feature extractor: aliked, disk, sift or superpoint")
+    extractor_options: dict[str, Any] = Field(description="the extractor's resolved options")
+    descriptor_dim: int = Field(description="descriptor length D")
+    max_keypoints: int = Field(description="most keypoints kept per image")
+    resize_max_side: int | None = Field(description="extraction resolution (longest side)")
+
+
+class MatchPairRow(TableSchema):
+    """``match/pairs.parquet``: one row per matched image pair, ``image_a < image_b``."""
+
+    SCHEMA_NAME: ClassVar[str] = "match_pairs"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_a: int
+    image_b: int
+    subset: int | None = Field(description="subset whose k-NN rule chose the pair (null: video)")
+    raw_matches: int = Field(description="matches from the descriptor matcher")
+    verified_matches: int = Field(description="matches kept by geometric verification")
+    bidirectional: int = Field(description="verified with both depths (two-way reprojection)")
+    one_way: int = Field(description="verified with the depth of one image only")
+    epipolar: int = Field(description="verified with the epipolar (Sampson) distance")
+    median_error: float | None = Field(description="median error of the raw matches, pixels")
+
+
+#: :attr:`MatchRow.method` codes (those of ``merg3r_flow.matching.verify``).
+MATCH_METHODS: dict[int, str] = {0: "epipolar", 1: "one_way", 2: "bidirectional"}
+
+
+class MatchRow(TableSchema):
+    """``match/matches.parquet``: the verified matches, grouped by pair (``image_a < image_b``)."""
+
+    SCHEMA_NAME: ClassVar[str] = "matches"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARROW_TYPES: ClassVar[dict[str, str]] = {
+        "kp_a": "int32",
+        "kp_b": "int32",
+        "score": "float32",
+        "error": "float32",
+        "method": "int8",
+    }
+
+    image_a: int
+    kp_a: int = Field(description="keypoint id in image_a (match/features.zarr)")
+    image_b: int
+    kp_b: int = Field(description="keypoint id in image_b")
+    score: float = Field(description="matcher confidence in [0, 1]")
+    error: float = Field(description="verification error, original pixels")
+    method: int = Field(description="verification: 0 epipolar, 1 one-way, 2 bidirectional")
+
+
+class ObservationRow(TableSchema):
+    """``track/observations.parquet``: the observations of every track, by track id."""
+
+    SCHEMA_NAME: ClassVar[str] = "track_observations"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARROW_TYPES: ClassVar[dict[str, str]] = {
+        "keypoint_id": "int32",
+        "x": "float32",
+        "y": "float32",
+    }
+
+    track_id: int
+    image_id: int
+    keypoint_id: int = Field(description="keypoint id in match/features.zarr")
+    x: float = Field(description="original pixels, OpenCV centres")
+    y: float
+
+
+class TrackRow(TableSchema):
+    """``track/tracks.parquet``: one 3D point per track (world frame of ``align``)."""
+
+    SCHEMA_NAME: ClassVar[str] = "tracks"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARROW_TYPES: ClassVar[dict[str, str]] = {
+        "confidence": "float32",
+        "r": "uint8",
+        "g": "uint8",
+        "b": "uint8",
+    }
+
+    track_id: int
+    x: float
+    y: float
+    z: float
+    confidence: float = Field(
+        description="mean observation confidence (depth), or triangulation quality in [0, 1]"
+    )
+    length: int = Field(description="observations (images) of the track")
+    r: int
+    g: int
+    b: int
+    method: Literal["depth", "triangulation"] = Field(
+        description="'depth': confidence-weighted mean of lifted observations; "
+        "'triangulation': multi-view DLT (no observation had depth)"
+    )
+
+
+ALL = [FeaturesGroup, MatchPairRow, MatchRow, ObservationRow, TrackRow]

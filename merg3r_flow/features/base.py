@@ -111,6 +111,25 @@ def downscale(image: np.ndarray, max_side: int | None) -> tuple[np.ndarray, floa
     return small, nw / w, nh / h
 
 
+def prepare(
+    image: np.ndarray,
+    options: FeatureOptions,
+    max_keypoints: int | None,
+    resize_max_side: int | None,
+) -> tuple[np.ndarray, float, float, tuple[int, int], int]:
+    """The common start of every extractor: check the image, resolve the keypoint budget and
+    the extraction size (call arguments over options), downscale.
+
+    Returns:
+        (image to extract from, sx, sy, original (w, h), keypoint budget).
+    """
+    image = check_image(image)
+    h, w = image.shape[:2]
+    k = max_keypoints or options.max_keypoints
+    small, sx, sy = downscale(image, resize_max_side or options.resize_max_side)
+    return small, sx, sy, (w, h), k
+
+
 def to_original(keypoints: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Map [K, 2] keypoints from resized-image pixels to original pixels (OpenCV centres)."""
     kp = np.asarray(keypoints, np.float64)

@@ -15,9 +15,8 @@ from merg3r_flow.errors import ConfigError
 from merg3r_flow.features.base import (
     FeatureOptions,
     Features,
-    check_image,
-    downscale,
     keep_strongest,
+    prepare,
     resolve_torch_device,
     to_original,
 )
@@ -72,11 +71,7 @@ class AlikedExtractor:
         """Features of one RGB uint8 [H, W, 3] image (see :class:`Features`)."""
         import torch
 
-        image = check_image(image)
-        h, w = image.shape[:2]
-        k = max_keypoints or self.options.max_keypoints
-        side = resize_max_side or self.options.resize_max_side
-        small, sx, sy = downscale(image, side)
+        small, sx, sy, (w, h), k = prepare(image, self.options, max_keypoints, resize_max_side)
         self._model.dkd.top_k = int(min(k, small.shape[0] * small.shape[1]))
         with torch.inference_mode():
             out = self._model({"image": image_tensor(small, self.device)})
@@ -111,11 +106,7 @@ class DiskExtractor:
         """Features of one RGB uint8 [H, W, 3] image (see :class:`Features`)."""
         import torch
 
-        image = check_image(image)
-        h, w = image.shape[:2]
-        k = max_keypoints or self.options.max_keypoints
-        side = resize_max_side or self.options.resize_max_side
-        small, sx, sy = downscale(image, side)
+        small, sx, sy, (w, h), k = prepare(image, self.options, max_keypoints, resize_max_side)
         self._model.conf.max_num_keypoints = int(k)
         with torch.inference_mode():
             out = self._model({"image": image_tensor(small, self.device)})

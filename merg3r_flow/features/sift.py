@@ -7,9 +7,8 @@ import numpy as np
 from merg3r_flow.features.base import (
     FeatureOptions,
     Features,
-    check_image,
-    downscale,
     keep_strongest,
+    prepare,
     to_original,
 )
 
@@ -39,11 +38,7 @@ class SiftExtractor:
         """Features of one RGB uint8 [H, W, 3] image (see :class:`Features`)."""
         import cv2
 
-        image = check_image(image)
-        h, w = image.shape[:2]
-        k = max_keypoints or self.options.max_keypoints
-        side = resize_max_side or self.options.resize_max_side
-        small, sx, sy = downscale(image, side)
+        small, sx, sy, (w, h), k = prepare(image, self.options, max_keypoints, resize_max_side)
         gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
         sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=0.01)
         cv_kp, desc = sift.detectAndCompute(gray, None)

@@ -19,9 +19,8 @@ from merg3r_flow.errors import ConfigError, InputError
 from merg3r_flow.features.base import (
     FeatureOptions,
     Features,
-    check_image,
-    downscale,
     keep_strongest,
+    prepare,
     resolve_torch_device,
     to_original,
 )
@@ -126,10 +125,7 @@ class SuperPointExtractor:
         import cv2
         import torch
 
-        image = check_image(image)
-        h, w = image.shape[:2]
-        k = max_keypoints or self.options.max_keypoints
-        small, sx, sy = downscale(image, resize_max_side or self.options.resize_max_side)
+        small, sx, sy, (w, h), k = prepare(image, self.options, max_keypoints, resize_max_side)
         gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
         hs, ws = gray.shape
         hp, wp = -(-hs // 8) * 8, -(-ws // 8) * 8

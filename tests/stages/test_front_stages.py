@@ -198,23 +198,10 @@ def test_device_option(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def test_dinov2_with_mnn_rescoring(
-    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    scene: Path, tmp_path: Path, tiny_dinov2: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The paper's DINO similarity path, with a tiny randomly-initialised DINOv2."""
-    transformers = pytest.importorskip("transformers")
-    import torch
-
-    torch.manual_seed(0)
-    config = transformers.Dinov2Config(
-        hidden_size=32,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        intermediate_size=64,
-        image_size=56,
-        patch_size=14,
-    )
-    weights = tmp_path / "dino"
-    transformers.Dinov2Model(config).save_pretrained(weights)
+    weights = tiny_dinov2
     w = tmp_path / "w"
     (tmp_path / "w").mkdir()
     (w / "merg3r.yaml").write_text(

@@ -118,6 +118,21 @@ def resolve_params(
         raise ConfigError(f"{sources or 'defaults'}: {section}: {exc}") from exc
 
 
+def validate_options(model: type[P], options: Mapping[str, Any] | BaseModel | None, what: str) -> P:
+    """``options`` (a mapping, or any options model) validated as ``model``; ConfigError naming
+    the bad option and ``what`` they are for (e.g. "descriptor backend 'tiny'")."""
+    if isinstance(options, model):
+        return options
+    if isinstance(options, BaseModel):
+        options = options.model_dump()
+    try:
+        return model.model_validate(dict(options or {}))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "options"
+        raise ConfigError(f"invalid option {where!r} for {what}: {first['msg']}") from exc
+
+
 def params_dict(params: BaseModel) -> dict[str, Any]:
     """The JSON form of resolved parameters, as recorded in manifests and stamps."""
     return params.model_dump(mode="json")

@@ -11,7 +11,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from merg3r_flow.backends.base import GeometryBackend
 from merg3r_flow.errors import ConfigError
@@ -59,17 +59,10 @@ def _entry(name: str) -> BackendEntry:
 
 def backend_options(name: str, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
     """Validated options of backend ``name`` (ConfigError naming the bad option)."""
+    from merg3r_flow.config import validate_options
+
     model, _factory = _entry(name).load()
-    if isinstance(options, model):
-        return options
-    try:
-        return model.model_validate(dict(options or {}))
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "options"
-        raise ConfigError(
-            f"invalid option {where!r} for geometry backend {name!r}: {first['msg']}"
-        ) from exc
+    return validate_options(model, options, f"geometry backend {name!r}")
 
 
 def create_backend(

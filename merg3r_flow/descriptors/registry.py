@@ -11,7 +11,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from merg3r_flow.descriptors.base import DescriptorBackend
 from merg3r_flow.errors import ConfigError
@@ -101,20 +101,9 @@ def backend_names() -> list[str]:
 
 def backend_options(name: str, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
     """Validated options object of backend ``name`` (ConfigError on unknown name/bad options)."""
-    spec = _spec(name)
-    model = spec.options()
-    if isinstance(options, model):
-        return options
-    if isinstance(options, BaseModel):
-        options = options.model_dump()
-    try:
-        return model.model_validate(dict(options or {}))
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "options"
-        raise ConfigError(
-            f"invalid option {where!r} for descriptor backend {name!r}: {first['msg']}"
-        ) from exc
+    from merg3r_flow.config import validate_options
+
+    return validate_options(_spec(name).options(), options, f"descriptor backend {name!r}")
 
 
 def create_backend(

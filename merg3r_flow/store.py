@@ -15,7 +15,7 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -259,6 +259,13 @@ def write_table(
     with atomic_path(Path(path)) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return table
+
+
+def write_rows(
+    path: Path, schema: type[TableSchema], rows: Sequence[Mapping[str, Any]]
+) -> pa.Table:
+    """Write a Parquet table from row mappings (one per row, keyed by the schema's columns)."""
+    return write_table(path, schema, {k: [r[k] for r in rows] for k in schema.model_fields})
 
 
 def read_table(path: Path, schema: type[TableSchema]) -> pa.Table:

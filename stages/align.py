@@ -67,7 +67,7 @@ def run(ctx: StageContext) -> StageResult:
         CatalogRow,
         SubsetPredictionGroup,
     )
-    from merg3r_flow.store import open_zarr, read_table, write_table
+    from merg3r_flow.store import open_zarr, read_table, write_rows
 
     params: AlignParams = ctx.params
     views: dict[int, SubsetView] = {}
@@ -108,11 +108,7 @@ def run(ctx: StageContext) -> StageResult:
             "is_reference": s == kept.reference, "component": component.get(s, -1),
             "registered_frames": len(registered[s]),
         })  # fmt: skip
-    write_table(
-        ctx.out_dir / "subsets.parquet",
-        AlignedSubsetRow,
-        {k: [r[k] for r in subset_rows] for k in AlignedSubsetRow.model_fields},
-    )
+    write_rows(ctx.out_dir / "subsets.parquet", AlignedSubsetRow, subset_rows)
 
     pair_rows = []
     for p in pairs:
@@ -130,11 +126,7 @@ def run(ctx: StageContext) -> StageResult:
             "rotation": None if sim is None else _flat(sim[1]),
             "translation": None if sim is None else _flat(sim[2]),
         })  # fmt: skip
-    write_table(
-        ctx.out_dir / "pairs.parquet",
-        AlignedPairRow,
-        {k: [r[k] for r in pair_rows] for k in AlignedPairRow.model_fields},
-    )
+    write_rows(ctx.out_dir / "pairs.parquet", AlignedPairRow, pair_rows)
 
     parts = []
     for s, view in views.items():
@@ -163,11 +155,7 @@ def run(ctx: StageContext) -> StageResult:
             "source_subsets": list(fused.source_subsets[i]),
             "primary_subset": int(fused.chosen_subset[i]) if ok else None,
         })  # fmt: skip
-    write_table(
-        ctx.out_dir / "cameras.parquet",
-        AlignedCameraRow,
-        {k: [r[k] for r in cam_rows] for k in AlignedCameraRow.model_fields},
-    )
+    write_rows(ctx.out_dir / "cameras.parquet", AlignedCameraRow, cam_rows)
     return StageResult(
         outputs=["subsets.parquet", "pairs.parquet", "cameras.parquet"],
         summary={

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -10,21 +11,60 @@ from merg3r_flow.errors import InputError
 from merg3r_flow.geometry.cameras import CameraSet
 
 
-def aligned_cameras(workspace: Path) -> CameraSet:
-    """The registered global cameras of ``align/cameras.parquet``, named by catalogue path."""
-    from merg3r_flow.schemas.artifacts import AlignedCameraRow, CatalogRow
+@dataclass(frozen=True)
+class AlignedImages:
+    """The registered images of ``align/cameras.parquet`` with their cameras.
+
+    Attributes:
+        image_ids: [N] catalogue ids, ascending.
+        cam_from_world: [N, 3, 4] world frame.
+        K: [N, 3, 3] original pixels.
+        width, height: [N] original image sizes.
+        primary_subset: [N] subset whose depth and scale each image follows.
+    """
+
+    image_ids: np.ndarray
+    cam_from_world: np.ndarray
+    K: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    primary_subset: np.ndarray
+
+    def index(self) -> dict[int, int]:
+        return {int(i): n for n, i in enumerate(self.image_ids)}
+
+
+def read_aligned(align_dir: Path) -> AlignedImages:
+    """The registered cameras of ``align/cameras.parquet``, by ascending image id."""
+    from merg3r_flow.schemas.artifacts import AlignedCameraRow
     from merg3r_flow.store import read_table
 
-    rows = read_table(workspace / "align" / "cameras.parquet", AlignedCameraRow).to_pylist()
-    catalog = read_table(workspace / "embed" / "catalog.parquet", CatalogRow).to_pylist()
-    name = {r["image_id"]: r["relpath"] for r in catalog}
-    reg = [r for r in rows if r["registered"]]
-    return CameraSet(
-        names=tuple(name[r["image_id"]] for r in reg),
+    rows = read_table(align_dir / "cameras.parquet", AlignedCameraRow).to_pylist()
+    reg = sorted((r for r in rows if r["registered"]), key=lambda r: r["image_id"])
+    return AlignedImages(
+        image_ids=np.array([r["image_id"] for r in reg], np.int64),
         cam_from_world=np.array([r["cam_from_world"] for r in reg], np.float64).reshape(-1, 3, 4),
         K=np.array([r["K"] for r in reg], np.float64).reshape(-1, 3, 3),
         width=np.array([r["width"] for r in reg], np.int64),
         height=np.array([r["height"] for r in reg], np.int64),
+        primary_subset=np.array([r["primary_subset"] for r in reg], np.int64),
+    )
+
+
+def aligned_cameras(workspace: Path) -> CameraSet:
+    """The registered global cameras of ``align/cameras.parquet``, named by catalogue path."""
+    from merg3r_flow.schemas.artifacts import CatalogRow
+    from merg3r_flow.store import read_table
+
+    images = read_aligned(workspace / "align")
+    catalog = read_table(workspace / "embed" / "catalog.parquet", CatalogRow).to_pylist()
+    name = {r["image_id"]: r["relpath"] for r in catalog}
+    return CameraSet(
+        names=tuple(name[int(i)] for i in images.image_ids),
+        cam_from_world=images.cam_from_world,
+        K=images.K,
+        width=images.width,
+        height=images.height,
     )
 
 

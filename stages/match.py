@@ -22,7 +22,6 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, Literal, TypeVar
 
@@ -31,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from merg3r_flow.matching.matchers import MatcherOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.results import AlignedImages, read_aligned
 
 V = TypeVar("V")
 
@@ -119,41 +119,6 @@ class LRU(Generic[V]):
         if len(self._items) > self._size:
             self._items.popitem(last=False)
         return value
-
-
-@dataclass(frozen=True)
-class AlignedImages:
-    """The registered images with their aligned cameras and primary subsets.
-
-    Attributes:
-        image_ids: [N] catalogue ids, ascending.
-        cam_from_world: [N, 3, 4] world frame.
-        K: [N, 3, 3] original pixels.
-        primary_subset: [N] subset whose depth and scale each image follows.
-    """
-
-    image_ids: np.ndarray
-    cam_from_world: np.ndarray
-    K: np.ndarray
-    primary_subset: np.ndarray
-
-    def index(self) -> dict[int, int]:
-        return {int(i): n for n, i in enumerate(self.image_ids)}
-
-
-def read_aligned(align_dir: Path) -> AlignedImages:
-    """The registered cameras of ``align/cameras.parquet``."""
-    from merg3r_flow.schemas.artifacts import AlignedCameraRow
-    from merg3r_flow.store import read_table
-
-    rows = read_table(align_dir / "cameras.parquet", AlignedCameraRow).to_pylist()
-    reg = sorted((r for r in rows if r["registered"]), key=lambda r: r["image_id"])
-    return AlignedImages(
-        image_ids=np.array([r["image_id"] for r in reg], np.int64),
-        cam_from_world=np.array([r["cam_from_world"] for r in reg], np.float64).reshape(-1, 3, 4),
-        K=np.array([r["K"] for r in reg], np.float64).reshape(-1, 3, 3),
-        primary_subset=np.array([r["primary_subset"] for r in reg], np.int64),
-    )
 
 
 class DepthSource:

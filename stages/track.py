@@ -48,8 +48,9 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.imageio import load_rgb
     from merg3r_flow.matching.verify import sample_grid
     from merg3r_flow.progress import progress_bar
+    from merg3r_flow.results import read_aligned
     from merg3r_flow.schemas.matching import MatchRow, ObservationRow, TrackRow
-    from merg3r_flow.stages.match import DepthSource, FeatureStore, image_paths, read_aligned
+    from merg3r_flow.stages.match import DepthSource, FeatureStore, image_paths
     from merg3r_flow.store import read_table, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks, sample_colours
     from merg3r_flow.tracks.positions import FROM_DEPTH

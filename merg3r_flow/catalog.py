@@ -18,8 +18,6 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import shutil
-import tempfile
 import unicodedata
 from collections.abc import Callable, Sequence
 from pathlib import Path, PurePosixPath
@@ -384,47 +382,45 @@ def extract_video_frames(
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         raise InputError(f"{video}: OpenCV cannot open this video (unsupported codec or corrupt)")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    from merg3r_flow.store import atomic_path
+
     frames: list[VideoFrame] = []
     try:
-        video_fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
-        if every_n is None and not (math.isfinite(video_fps) and video_fps > 0):
-            raise InputError(f"{video}: the video's frame rate is unknown; give every_n instead")
-        ext = "png" if image_format == "png" else "jpg"
-        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == "jpg" else []
-        index = 0
-        next_time = 0.0
-        while max_frames is None or len(frames) < max_frames:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            if every_n is not None:
-                keep = index % every_n == 0
-            else:
-                t = index / video_fps
-                keep = t + 1e-9 >= next_time
-                if keep:
-                    next_time += 1.0 / float(fps)  # type: ignore[arg-type]
-                    while next_time <= t:
+        with atomic_path(out_dir) as tmp:
+            tmp.mkdir()
+            video_fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+            if every_n is None and not (math.isfinite(video_fps) and video_fps > 0):
+                raise InputError(
+                    f"{video}: the video's frame rate is unknown; give every_n instead"
+                )
+            ext = "png" if image_format == "png" else "jpg"
+            params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == "jpg" else []
+            index = 0
+            next_time = 0.0
+            while max_frames is None or len(frames) < max_frames:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                if every_n is not None:
+                    keep = index % every_n == 0
+                else:
+                    t = index / video_fps
+                    keep = t + 1e-9 >= next_time
+                    if keep:
                         next_time += 1.0 / float(fps)  # type: ignore[arg-type]
-            if keep:
-                name = f"frame_{len(frames):06d}.{ext}"
-                okw, buf = cv2.imencode(f".{ext}", frame, params)
-                if not okw:
-                    raise InputError(f"{video}: cannot encode frame {index}")
-                buf.tofile(str(tmp / name))
-                time_s = index / video_fps if video_fps > 0 else float("nan")
-                frames.append(VideoFrame(relpath=name, frame_index=index, time_s=time_s))
-            index += 1
-        if not frames:
-            raise InputError(f"{video}: no frame could be decoded")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+                        while next_time <= t:
+                            next_time += 1.0 / float(fps)  # type: ignore[arg-type]
+                if keep:
+                    name = f"frame_{len(frames):06d}.{ext}"
+                    okw, buf = cv2.imencode(f".{ext}", frame, params)
+                    if not okw:
+                        raise InputError(f"{video}: cannot encode frame {index}")
+                    buf.tofile(str(tmp / name))
+                    time_s = index / video_fps if video_fps > 0 else float("nan")
+                    frames.append(VideoFrame(relpath=name, frame_index=index, time_s=time_s))
+                index += 1
+            if not frames:
+                raise InputError(f"{video}: no frame could be decoded")
     finally:
         cap.release()
     return frames

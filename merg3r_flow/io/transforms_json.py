@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -199,12 +197,7 @@ def write_transforms_json(path: Path, cameras: CameraSet, *, image_dir: str = "i
             }
         )
     text = json.dumps({"camera_model": "OPENCV", "frames": frames}, indent=2)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from merg3r_flow.store import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)

@@ -16,10 +16,7 @@ Layout of ``OUT`` (read by the reference loaders and the evaluation):
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
-import uuid
 from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
@@ -29,6 +26,7 @@ import numpy as np
 import merg3r_flow
 from merg3r_flow.errors import UserError
 from merg3r_flow.geometry.cameras import CameraSet
+from merg3r_flow.store import atomic_path
 from merg3r_flow.synth.options import SynthOptions, SynthSummary
 from merg3r_flow.synth.pointcloud import mark_visible, sample_candidates
 from merg3r_flow.synth.render import render_view
@@ -209,20 +207,9 @@ def generate(
     out_dir = Path(out_dir)
     _check_target(out_dir, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.synth-tmp-{uuid.uuid4().hex[:8]}"
     start = time.perf_counter()
-    try:
+    with atomic_path(out_dir) as tmp:
         cloud = _write_dataset(options, tmp, progress)
-        if out_dir.exists():
-            trash = out_dir.parent / f".{out_dir.name}.synth-old-{uuid.uuid4().hex[:8]}"
-            os.replace(out_dir, trash)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(trash)
-        else:
-            os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     seconds = time.perf_counter() - start
     total = options.num_frames + options.distractors
     return SynthSummary(

@@ -24,3 +24,16 @@ def test_every_artifact_has_a_versioned_schema_file() -> None:
 def test_config_schema_forbids_unknown_sections() -> None:
     doc = json.loads((JSON_DIR / "merg3r-config.json").read_text())
     assert doc["additionalProperties"] is False
+
+
+def test_schemas_command_writes_and_checks(tmp_path, capsys) -> None:
+    from merg3r_flow.cli.app import build_app, run_cli
+
+    out = tmp_path / "json"
+    assert run_cli(build_app(), ["schemas", "--check", "--out", str(out)]) == 2
+    assert "out of date" in capsys.readouterr().err
+    assert run_cli(build_app(), ["schemas", "--out", str(out)]) == 0
+    assert run_cli(build_app(), ["schemas", "--check", "--out", str(out)]) == 0
+    (out / "stale.v9.json").write_text("{}")
+    assert run_cli(build_app(), ["schemas", "--check", "--out", str(out)]) == 2
+    assert "stale.v9.json" in capsys.readouterr().err

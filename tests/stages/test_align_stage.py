@@ -158,3 +158,15 @@ def test_catastrophic_frames_stay_bounded(
     # the outlier frames' own cameras are wrong by construction: judge the others
     ate = _ate(bad, data, outliers)
     assert ate < 4.0 * sigma_t, (ate, sigma_t, _ate(clean, data, outliers))
+
+
+def test_reference_option(clean: Path, tmp_path: Path) -> None:
+    import shutil
+
+    w = tmp_path / "w"
+    shutil.copytree(clean, w)
+    assert cli("align", w, "--reference", 2, "--force") == 0
+    subsets = read_table(w / "align" / "subsets.parquet", AlignedSubsetRow).to_pylist()
+    ref = [s for s in subsets if s["is_reference"]]
+    assert [s["subset_id"] for s in ref] == [2]
+    assert ref[0]["scale"] == pytest.approx(1.0) and ref[0]["translation"] == [0.0, 0.0, 0.0]

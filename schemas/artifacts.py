@@ -12,6 +12,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field
 
 from merg3r_flow.schemas.base import ArraySpec, ArtifactSchema, TableSchema, ZarrSchema
+from merg3r_flow.schemas.bundle import ALL as BUNDLE_SCHEMAS
 from merg3r_flow.schemas.matching import ALL as MATCHING_SCHEMAS
 
 
@@ -204,4 +205,5 @@ ALL: list[type[ArtifactSchema]] = [
     AlignedPairRow,
     AlignedCameraRow,
     *MATCHING_SCHEMAS,
+    *BUNDLE_SCHEMAS,
 ]

@@ -1,0 +1,153 @@
+"""Artifact contracts of ``bundle-adjust`` and ``export``.
+
+Frames and units: the world frame is align's (the BA moves it only by its gauge freedom);
+cameras are ``cam_from_world`` 3x4 (OpenCV axes), intrinsics in pixels of each image's original
+resolution with OpenCV pixel centres (the centre of the top-left pixel is (0, 0)); the exported
+COLMAP model shifts principal points and 2D points by +0.5 (COLMAP centres).
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.schemas.base import ArtifactSchema, JsonSchema, TableSchema
+
+
+class BACameraRow(TableSchema):
+    """``bundle-adjust/cameras.parquet``: one refined camera per catalogue image."""
+
+    SCHEMA_NAME: ClassVar[str] = "ba_cameras"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_id: int
+    registered: bool = Field(description="has a camera (aligned, and kept by the BA)")
+    cam_from_world: list[float] | None = Field(description="3x4 row-major, world frame")
+    K: list[float] | None = Field(description="3x3 row-major, original pixels, OpenCV centres")
+    k1: float = Field(description="radial distortion (SIMPLE_RADIAL; 0 for PINHOLE)")
+    model: str = Field(description="camera model: PINHOLE or SIMPLE_RADIAL")
+    camera_id: int | None = Field(description="intrinsics group (shared intrinsics: one group)")
+    width: int = Field(description="original image width, pixels")
+    height: int = Field(description="original image height, pixels")
+    observations: int = Field(description="observations of this image kept by the BA")
+    mean_error: float | None = Field(description="mean reprojection error after BA, pixels")
+
+
+class BAPointRow(TableSchema):
+    """``bundle-adjust/points.parquet``: one refined 3D point per kept track (world frame)."""
+
+    SCHEMA_NAME: ClassVar[str] = "ba_points"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARROW_TYPES: ClassVar[dict[str, str]] = {
+        "confidence": "float32",
+        "mean_error": "float32",
+        "r": "uint8",
+        "g": "uint8",
+        "b": "uint8",
+    }
+
+    track_id: int = Field(description="track id of track/tracks.parquet")
+    x: float
+    y: float
+    z: float
+    confidence: float = Field(description="track confidence C_l (weight of its residuals)")
+    length: int = Field(description="observations kept by the BA")
+    mean_error: float = Field(description="mean reprojection error of its kept observations, px")
+    r: int
+    g: int
+    b: int
+
+
+class BAObservationRow(TableSchema):
+    """``bundle-adjust/observations.parquet``: every track observation with its errors."""
+
+    SCHEMA_NAME: ClassVar[str] = "ba_observations"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARROW_TYPES: ClassVar[dict[str, str]] = {
+        "keypoint_id": "int32",
+        "x": "float32",
+        "y": "float32",
+        "error_before": "float32",
+        "error_after": "float32",
+    }
+
+    track_id: int
+    image_id: int
+    keypoint_id: int = Field(description="keypoint id in match/features.zarr")
+    x: float = Field(description="original pixels, OpenCV centres")
+    y: float
+    error_before: float = Field(description="reprojection error at the start, pixels")
+    error_after: float = Field(description="reprojection error after BA, pixels")
+    kept: bool = Field(description="used by the BA (not pre-filtered, camera registered)")
+
+
+class BAHistoryRow(TableSchema):
+    """``bundle-adjust/history.parquet``: the optimisation's trace, one row per logged step."""
+
+    SCHEMA_NAME: ClassVar[str] = "ba_history"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    iteration: int
+    loss: float = Field(description="objective (confidence-weighted, normalised units)")
+    learning_rate: float | None = Field(description="Adam learning rate (null for ceres)")
+    mean_error: float = Field(description="mean reprojection error of kept observations, px")
+    median_error: float = Field(description="median reprojection error, px")
+
+
+class ErrorStats(BaseModel):
+    """Reprojection-error statistics of the kept observations, pixels."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mean: float
+    median: float
+    p90: float
+
+
+class BAStats(JsonSchema):
+    """``bundle-adjust/stats.json``: before and after statistics of the adjustment."""
+
+    SCHEMA_NAME: ClassVar[str] = "ba_stats"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    solver: str = Field(description="adam or ceres")
+    camera_model: str
+    shared_intrinsics: bool
+    images: int = Field(description="cameras optimised")
+    points: int = Field(description="points optimised")
+    observations: int = Field(description="observations of the input tracks")
+    observations_kept: int = Field(description="observations the BA used")
+    prefiltered: int = Field(description="observations dropped by the initial-error filter")
+    iterations: int
+    wall_time_s: float
+    before: ErrorStats
+    after: ErrorStats
+
+
+class ExportStats(JsonSchema):
+    """``export/stats.json``: what the export wrote."""
+
+    SCHEMA_NAME: ClassVar[str] = "export_stats"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    model_dir: str = Field(description="COLMAP model folder, relative to export/")
+    model_format: str = Field(description="binary or text")
+    cameras: int
+    images: int
+    points: int = Field(description="points3D written")
+    observations: int = Field(description="track elements written")
+    dense_ply: str | None = Field(description="dense PLY, relative to export/ (null: disabled)")
+    dense_points: int
+    dense_frames: int = Field(description="frames lifted into the dense cloud")
+    voxel_size: float | None = Field(description="de-duplication voxel edge, world units")
+
+
+ALL: list[type[ArtifactSchema]] = [
+    BACameraRow,
+    BAPointRow,
+    BAObservationRow,
+    BAHistoryRow,
+    BAStats,
+    ExportStats,
+]

@@ -38,6 +38,9 @@ from merg3r_flow.workspace import Workspace
 
 Log = Callable[[str], None]
 
+#: Seconds a unit run waits for the stage lock to record the stage's completion.
+FINISH_LOCK_WAIT_S = 120.0
+
 
 def unit_state(ws: Workspace, stage: str, unit: Unit, params_hash: str) -> str | None:
     """None when the unit is fresh, else why it is not."""
@@ -215,7 +218,8 @@ def run_fanned(
                     failures[u.name] = _one_line(exc)
                     log(f"{name} {u.name}: failed: {failures[u.name]}")
 
-    with stage_lock(out_dir / ".lock", f"stage '{name}'"):
+    # every job-array task ends here, often at the same moment: wait for the others
+    with stage_lock(out_dir / ".lock", f"stage '{name}'", wait_s=FINISH_LOCK_WAIT_S):
         current = {u.name for u in units}
         for entry in out_dir.iterdir() if out_dir.is_dir() else []:
             if (

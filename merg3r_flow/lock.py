@@ -31,18 +31,31 @@ def _owner_text(fd: int) -> str:
 
 
 @contextlib.contextmanager
-def stage_lock(path: Path, what: str) -> Iterator[None]:
-    """Hold an exclusive lock on ``path`` for the duration of the block."""
+def stage_lock(path: Path, what: str, wait_s: float = 0.0) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` for the duration of the block.
+
+    Args:
+        path: the lock file (created when missing).
+        what: names the locked thing in the error message.
+        wait_s: how long to wait for another holder to let go (polling every 50 ms); 0 fails
+            at once. Short critical sections that many processes enter together (the last
+            step of a fanned-out stage, run by every job-array task) wait instead of failing.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise StageError(
-                f"{what} is already running on this workspace ({_owner_text(fd)}); wait for it "
-                "to finish"
-            ) from None
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise StageError(
+                        f"{what} is already running on this workspace ({_owner_text(fd)}); "
+                        "wait for it to finish"
+                    ) from None
+                time.sleep(0.05)
         os.ftruncate(fd, 0)
         info = {"host": socket.gethostname(), "pid": os.getpid(), "since": time.time()}
         os.pwrite(fd, json.dumps(info).encode(), 0)

@@ -297,3 +297,31 @@ def test_tampered_schema_version_is_one_clear_error(ws: Workspace) -> None:
     with pytest.raises(ArtifactError, match="invalid schema version '1a'"):
         read_json(path, Manifest)
     assert states(ws)["a"][0] == "stale"
+
+
+def test_stage_lock_wait_takes_over_when_the_holder_lets_go(tmp_path: Path) -> None:
+    import threading
+
+    from merg3r_flow.lock import stage_lock
+
+    lock = tmp_path / "s" / ".lock"
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with stage_lock(lock, "x"):
+            held.set()
+            release.wait(5)
+
+    thread = threading.Thread(target=hold)
+    thread.start()
+    try:
+        assert held.wait(5)
+        # no wait: fails at once
+        with pytest.raises(StageError, match="already running"), stage_lock(lock, "x"):
+            pass
+        threading.Timer(0.2, release.set).start()
+        with stage_lock(lock, "x", wait_s=10):  # waits until the holder lets go
+            assert release.is_set()
+    finally:
+        release.set()
+        thread.join()

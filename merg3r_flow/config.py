@@ -19,7 +19,8 @@ from merg3r_flow.errors import ConfigError
 P = TypeVar("P", bound=BaseModel)
 
 
-def _suggest(word: str, choices: Iterable[str]) -> str:
+def did_you_mean(word: str, choices: Iterable[str]) -> str:
+    """`` (did you mean X?)`` for the closest of ``choices``, or an empty string."""
     close = difflib.get_close_matches(word, list(choices), n=1)
     return f" (did you mean '{close[0]}'?)" if close else ""
 
@@ -30,8 +31,8 @@ def check_sections(config: Mapping[str, Any], valid: Iterable[str], where: str) 
     for section in config:
         if section not in valid:
             raise ConfigError(
-                f"{where}: unknown section '{section}'{_suggest(section, valid)}; valid sections: "
-                f"{', '.join(valid)}"
+                f"{where}: unknown section '{section}'{did_you_mean(section, valid)}; valid "
+                f"sections: {', '.join(valid)}"
             )
 
 
@@ -62,7 +63,7 @@ def format_validation_error(
         valid = list(owner.model_fields)
         scope = ".".join([section, *map(str, first["loc"][:-1])])
         msg = (
-            f"{where}: unknown key '{section}.{key}'{_suggest(str(first['loc'][-1]), valid)}; "
+            f"{where}: unknown key '{section}.{key}'{did_you_mean(str(first['loc'][-1]), valid)}; "
             f"valid keys for {scope}: {', '.join(valid)}"
         )
     elif first["type"] == "missing":

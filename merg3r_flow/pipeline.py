@@ -117,6 +117,8 @@ class Pipeline:
     def __post_init__(self) -> None:
         seen: set[str] = set()
         for spec in self.stages:
+            if spec.name in seen:
+                raise ValueError(f"stage {spec.name} is listed twice")
             missing = [u for u in spec.upstream if u not in seen]
             if missing:
                 raise ValueError(f"stage {spec.name}: upstream {missing} must come before it")

@@ -261,6 +261,34 @@ def write_table(
     return table
 
 
+class TableWriter:
+    """Appends validated row groups to a Parquet table being written (see :func:`table_writer`)."""
+
+    def __init__(self, writer: pq.ParquetWriter, schema: type[TableSchema]) -> None:
+        self._writer = writer
+        self._schema = schema
+        self.rows = 0
+
+    def write(self, columns: Mapping[str, Any] | pa.Table) -> None:
+        """Append the rows of ``columns`` (all columns of the schema) as one row group."""
+        table = to_table(self._schema, columns)
+        if table.num_rows:
+            self._writer.write_table(table)
+            self.rows += table.num_rows
+
+
+@contextlib.contextmanager
+def table_writer(path: Path, schema: type[TableSchema]) -> Iterator[TableWriter]:
+    """Stream a Parquet table to ``path`` row group by row group; published atomically when the
+    block ends without an error (an exception leaves no file). Memory holds one row group."""
+    with atomic_path(Path(path)) as tmp:
+        writer = pq.ParquetWriter(tmp, arrow_schema(schema), compression="zstd")
+        try:
+            yield TableWriter(writer, schema)
+        finally:
+            writer.close()
+
+
 def write_rows(
     path: Path, schema: type[TableSchema], rows: Sequence[Mapping[str, Any]]
 ) -> pa.Table:
@@ -381,7 +409,15 @@ def open_zarr(path: Path, schema: type[Z]) -> tuple[Any, Z]:
             f"{path}: unreadable Zarr group ({exc}); rerun the stage that wrote it with --force"
         ) from exc
     _check_stamp(path, attrs.pop(SCHEMA_KEY, None), attrs.pop(VERSION_KEY, 0), schema)
-    _check_arrays(path, schema, group)
+    try:
+        _check_arrays(path, schema, group)
+    except ArtifactError:
+        raise
+    except Exception as exc:  # a damaged array's metadata (zarr.json) raises zarr's own errors
+        raise ArtifactError(
+            f"{path}: unreadable Zarr array ({type(exc).__name__}: {exc}); rerun the stage that "
+            "wrote it with --force"
+        ) from exc
     try:
         model = schema.model_validate(attrs)
     except ValueError as exc:

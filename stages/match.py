@@ -35,6 +35,10 @@ from merg3r_flow.results import AlignedImages, read_aligned
 V = TypeVar("V")
 
 
+#: Verified matches buffered before they are written as one Parquet row group (about 20 MiB).
+MATCH_ROW_GROUP = 1_000_000
+
+
 class MatchParams(BaseModel):
     """Parameters of ``merg3r match`` (``matcher`` and ``skips`` are configuration-file only)."""
 
@@ -339,7 +343,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.matching.verify import METHOD_BIDIRECTIONAL, METHOD_EPIPOLAR, METHOD_ONE_WAY
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.schemas.matching import MatchPairRow, MatchRow
-    from merg3r_flow.store import write_table
+    from merg3r_flow.store import TableWriter, table_writer, write_table
 
     params: MatchParams = ctx.params
     # sift runs on the CPU in numpy and OpenCV: no torch import for it
@@ -363,7 +367,20 @@ def run(ctx: StageContext) -> StageResult:
     index = images.index()
     pair_cols: dict[str, list[Any]] = {k: [] for k in MatchPairRow.model_fields}
     match_cols: dict[str, list[np.ndarray]] = {k: [] for k in MatchRow.model_fields}
-    with progress_bar("match", len(pairs)) as update:
+    buffered = 0
+
+    def flush(out: TableWriter) -> None:  # one row group; memory does not grow with N
+        nonlocal buffered
+        if buffered:
+            out.write({k: np.concatenate(v) for k, v in match_cols.items()})
+        for v in match_cols.values():
+            v.clear()
+        buffered = 0
+
+    with (
+        table_writer(ctx.out_dir / "matches.parquet", MatchRow) as out,
+        progress_bar("match", len(pairs)) as update,
+    ):
         for p, ((a, b), s) in enumerate(zip(pairs.tolist(), chosen.tolist(), strict=True)):
             fa, fb = feats.features(a), feats.features(b)
             m = matcher.match(fa, fb)
@@ -395,17 +412,12 @@ def run(ctx: StageContext) -> StageResult:
             match_cols["score"].append(m.scores[keep].astype(np.float32))
             match_cols["error"].append(v.error[keep].astype(np.float32))
             match_cols["method"].append(method.astype(np.int8))
+            buffered += nk
+            if buffered >= MATCH_ROW_GROUP:
+                flush(out)
             update(p + 1, len(pairs))
+        flush(out)
     write_table(ctx.out_dir / "pairs.parquet", MatchPairRow, pair_cols)
-    dtypes = {"kp_a": np.int32, "kp_b": np.int32, "score": np.float32, "error": np.float32}
-    write_table(
-        ctx.out_dir / "matches.parquet",
-        MatchRow,
-        {
-            k: np.concatenate(v) if v else np.zeros(0, dtypes.get(k, np.int64))
-            for k, v in match_cols.items()
-        },
-    )
     raw = int(sum(pair_cols["raw_matches"]))
     verified = int(sum(pair_cols["verified_matches"]))
     return StageResult(

@@ -211,3 +211,39 @@ def test_atomic_path_requires_content(tmp_path: Path) -> None:
 def test_array_spec_is_strict() -> None:
     with pytest.raises(ValueError):
         ArraySpec(dtype="float32", dims=("N",), colour="red")  # type: ignore[call-arg]
+
+
+def test_zarr_damaged_array_metadata_is_an_artifact_error(tmp_path: Path) -> None:
+    write_zarr(tmp_path / "v.zarr", ValuesGroup, ValuesGroup(scale=1.0), _values())
+    (tmp_path / "v.zarr" / "values" / "zarr.json").write_text("{not json")
+    with pytest.raises(ArtifactError, match="unreadable Zarr"):
+        open_zarr(tmp_path / "v.zarr", ValuesGroup)
+
+
+def test_table_writer_streams_row_groups_atomically(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from merg3r_flow.store import table_writer
+
+    path = tmp_path / "t.parquet"
+    with table_writer(path, SumRow) as out:
+        for i in range(3):
+            out.write(
+                {"index": [2 * i, 2 * i + 1], "value": np.array([i, i + 0.5]), "label": ["a", "b"]}
+            )
+            assert not path.exists()  # published only at the end
+        out.write({"index": [], "value": np.zeros(0), "label": []})  # empty: no row group
+    assert out.rows == 6
+    assert pq.ParquetFile(path).num_row_groups == 3
+    assert read_table(path, SumRow).column("index").to_pylist() == list(range(6))
+
+    with pytest.raises(RuntimeError), table_writer(tmp_path / "u.parquet", SumRow) as out:
+        out.write({"index": [0], "value": np.array([1.0]), "label": ["a"]})
+        raise RuntimeError("killed")
+    assert not (tmp_path / "u.parquet").exists()
+    assert list(tmp_path.iterdir()) == [path]  # no temporary left behind
+    with (
+        pytest.raises(ValueError, match="columns"),
+        table_writer(tmp_path / "v.parquet", SumRow) as out,
+    ):
+        out.write({"index": [0]})

@@ -26,10 +26,10 @@ from merg3r_flow.schemas.matching import (
     ObservationRow,
     TrackRow,
 )
-from merg3r_flow.stages import STAGES, match, track
+from merg3r_flow.stages import STAGES
 from merg3r_flow.store import open_zarr, read_table
 
-PIPELINE = Pipeline((*STAGES, match.SPEC, track.SPEC))
+PIPELINE = Pipeline(STAGES)
 K_PAIRS = 5
 
 
@@ -226,3 +226,23 @@ def test_pseudo_video_pairs_with_aliked(scene: tuple[Path, Path], tmp_path: Path
     _, attrs = open_zarr(w / "match" / "features.zarr", FeaturesGroup)
     assert attrs.extractor == "aliked" and attrs.max_keypoints == 128
     assert summary(w, "track")["tracks"] > 0
+
+
+def test_matches_are_streamed_in_row_groups(
+    scene: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With a tiny row-group size the verified matches go out in many row groups, and the
+    table is the same as when written in one."""
+    import pyarrow.parquet as pq
+
+    from merg3r_flow.stages import match as match_stage
+
+    _, src = scene
+    w = tmp_path / "w"
+    shutil.copytree(src, w)
+    monkeypatch.setattr(match_stage, "MATCH_ROW_GROUP", 50)
+    assert cli("match", w, "--features", "sift", "--force") == 0
+    streamed = w / "match" / "matches.parquet"
+    assert pq.ParquetFile(streamed).num_row_groups > 1
+    once = read_table(src / "match" / "matches.parquet", MatchRow)
+    assert read_table(streamed, MatchRow).equals(once)

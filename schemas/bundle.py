@@ -89,7 +89,9 @@ class BAHistoryRow(TableSchema):
     SCHEMA_VERSION: ClassVar[int] = 1
 
     iteration: int
-    loss: float = Field(description="objective (confidence-weighted, normalised units)")
+    loss: float = Field(
+        description="objective: confidence-weighted mean loss, px^lambda (+ the focal prior)"
+    )
     learning_rate: float | None = Field(description="Adam learning rate (null for ceres)")
     mean_error: float = Field(description="mean reprojection error of kept observations, px")
     median_error: float = Field(description="median reprojection error, px")

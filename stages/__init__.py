@@ -1,13 +1,22 @@
 """The stage modules, one per stage, each thin over engine functions.
 
 ``STAGES`` is the explicit, ordered registry that ``merg3r_flow.pipeline.default_pipeline`` uses.
-Stages that do not exist yet are simply not listed.
 """
 
 from __future__ import annotations
 
 from merg3r_flow.pipeline import StageSpec
-from merg3r_flow.stages import align, embed, infer_subset, match, order, partition, track
+from merg3r_flow.stages import (
+    align,
+    bundle_adjust,
+    embed,
+    export,
+    infer_subset,
+    match,
+    order,
+    partition,
+    track,
+)
 
 STAGES: tuple[StageSpec, ...] = (
     embed.SPEC,
@@ -17,4 +26,6 @@ STAGES: tuple[StageSpec, ...] = (
     align.SPEC,
     match.SPEC,
     track.SPEC,
+    bundle_adjust.SPEC,
+    export.SPEC,
 )

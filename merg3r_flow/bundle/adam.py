@@ -1,0 +1,177 @@
+"""The paper's global bundle adjustment: Adam on all parameters, cosine-annealed learning rate.
+
+Minimises ``sum_o w_o rho(|r_o|^2) / sum_o w_o (+ prior_weight * mean_i mean_xy (log f_i -
+log f_known_i)^2)`` (see :mod:`merg3r_flow.bundle.losses`) over the deltas of
+:mod:`merg3r_flow.bundle.params`. The optimiser sees the sum over observations (the mean times
+their count, so per-parameter gradients stay well above Adam's epsilon however many
+observations there are); the history reports the mean.
+
+History: one row every ``log_every`` steps and one after the last; row ``i`` is the state after
+``i`` steps (row 0: the start), with the learning rate of step ``i`` (0 after the last step of a
+cosine schedule).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from merg3r_flow.bundle.losses import rho, weighted_mean
+from merg3r_flow.bundle.options import BAOptions
+from merg3r_flow.bundle.params import BAParameters, Observations
+from merg3r_flow.bundle.problem import CameraState
+from merg3r_flow.errors import InputError
+
+if TYPE_CHECKING:
+    import torch
+
+
+@dataclass(frozen=True)
+class SolveOutput:
+    """What a solver returns.
+
+    Attributes:
+        state: the refined state (world frame).
+        history: rows of :class:`~merg3r_flow.schemas.bundle.BAHistoryRow` as dicts.
+        iterations: steps taken.
+        device: the device that computed.
+        info: solver details for the stage summary.
+    """
+
+    state: CameraState
+    history: list[dict[str, Any]]
+    iterations: int
+    device: str
+    info: dict[str, Any]
+
+
+def trainable_groups(options: BAOptions, fixed_intrinsics: bool) -> set[str]:
+    """The parameter groups the options refine."""
+    names = {"rotation", "centre", "points"}
+    if not fixed_intrinsics:
+        if options.refine_focal:
+            names.add("focal")
+        if options.refine_principal_point:
+            names.add("principal")
+        if options.refine_distortion and options.camera_model == "SIMPLE_RADIAL":
+            names.add("distortion")
+    return names
+
+
+def learning_rate(options: BAOptions, step: int) -> float:
+    """The learning rate of step ``step`` (0-based) of the schedule."""
+    if options.schedule == "constant":
+        return options.lr
+    return 0.5 * options.lr * (1.0 + math.cos(math.pi * step / options.iterations))
+
+
+def prior_penalty(
+    params: BAParameters,
+    known_log_focal: torch.Tensor,
+    camera_group: torch.Tensor,
+    deltas: dict[str, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """Mean over cameras and axes of ``(log f_group - log f_known)^2`` (a 0-d tensor).
+
+    Args:
+        params: the parameters; ``deltas`` replace some of their current deltas.
+        known_log_focal: [N, 2] log of the known (fx, fy) per camera.
+        camera_group: [N] intrinsics group per camera.
+    """
+    lf = params.log_focal(deltas)[camera_group]
+    return ((lf - known_log_focal) ** 2).double().mean()
+
+
+def solve_adam(
+    state: CameraState,
+    obs: Observations,
+    options: BAOptions,
+    *,
+    fixed_intrinsics: bool = False,
+    known_focal: np.ndarray | None = None,
+    device: str = "cpu",
+    dtype: torch.dtype | None = None,
+) -> SolveOutput:
+    """Run Adam on a (sub)problem.
+
+    Args:
+        state: the initial state; every camera and point must have observations.
+        obs: the kept observations.
+        options: the solver options (``iterations``, ``lr``, ``schedule``, loss, refinement).
+        fixed_intrinsics: no intrinsic parameter is refined (known intrinsics, mode fixed).
+        known_focal: [N, 2] known (fx, fy) per camera for the log-focal prior, or None.
+        device: torch device.
+        dtype: compute precision (float32 by default).
+
+    Raises:
+        InputError: the objective became non-finite (divergence).
+    """
+    import torch
+
+    params = BAParameters(
+        state, obs, options.camera_model == "SIMPLE_RADIAL",
+        trainable_groups(options, fixed_intrinsics), device, dtype,
+    )  # fmt: skip
+    m = len(obs)
+    prior = None
+    if known_focal is not None and "focal" in params.trainable:
+        prior = (
+            torch.as_tensor(np.log(known_focal), dtype=params.dtype, device=params.device),
+            torch.as_tensor(state.group, dtype=torch.int64, device=params.device),
+        )
+    opt = torch.optim.Adam(params.parameters(), lr=options.lr) if params.trainable else None
+    history: list[dict[str, Any]] = []
+
+    def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
+        res = params.residuals()
+        s = (res * res).sum(dim=1)
+        loss = weighted_mean(rho(s, options), params.weight)
+        if prior is not None:
+            loss = loss + options.prior_weight * prior_penalty(params, *prior)
+        return loss, s
+
+    def log(step: int, loss: torch.Tensor, s: torch.Tensor, lr: float) -> None:
+        with torch.no_grad():
+            e = torch.sqrt(s.double())
+            history.append({
+                "iteration": step, "loss": float(loss), "learning_rate": lr,
+                "mean_error": float(e.mean()), "median_error": float(e.median()),
+            })  # fmt: skip
+
+    def check(step: int, loss: torch.Tensor) -> None:
+        if not torch.isfinite(loss):
+            raise InputError(
+                f"bundle adjustment diverged (non-finite objective at step {step}); lower --lr, "
+                "set --prefilter-px, or check the input tracks"
+            )
+
+    for step in range(options.iterations if opt is not None else 0):
+        lr = learning_rate(options, step)
+        for group in opt.param_groups:  # type: ignore[union-attr]
+            group["lr"] = lr
+        loss, s = evaluate()
+        if step % options.log_every == 0:
+            check(step, loss)
+            log(step, loss, s, lr)
+        opt.zero_grad(set_to_none=True)  # type: ignore[union-attr]
+        (loss * m).backward()
+        opt.step()  # type: ignore[union-attr]
+    steps = options.iterations if opt is not None else 0
+    with torch.no_grad():
+        loss, s = evaluate()
+    check(steps, loss)
+    log(steps, loss, s, learning_rate(options, steps) if steps else options.lr)
+    out = params.state()
+    for key in ("cam_from_world", "points", "focal", "principal", "k1"):
+        if not np.all(np.isfinite(getattr(out, key))):
+            raise InputError("bundle adjustment diverged (non-finite parameters); lower --lr")
+    return SolveOutput(
+        state=out,
+        history=history,
+        iterations=steps,
+        device=str(params.device),
+        info={"trainable": params.trainable, "normalisation_scale": params.norm.scale},
+    )

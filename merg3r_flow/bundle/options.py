@@ -1,0 +1,85 @@
+"""Options of the bundle adjustment (shared by both solvers and the ``bundle-adjust`` stage)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.errors import ConfigError
+
+
+class BAOptions(BaseModel):
+    """What to optimise, with which objective and solver.
+
+    Units: residuals, ``power_eps``, ``loss_scale`` and ``prefilter_px`` are pixels of the
+    original images; the learning rate acts on the normalised parameters of
+    :mod:`merg3r_flow.bundle.params` (rotation deltas in radians, positions in units of the
+    median camera-to-centroid distance, log focal lengths, principal-point offsets in focal
+    lengths, ``k1`` as is), so one rate suits every group.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    solver: Literal["adam", "ceres"] = Field(
+        "adam",
+        description="'adam': the paper's gradient descent (PyTorch); 'ceres': pycolmap's "
+        "Levenberg-Marquardt bundle adjustment on the same problem (no confidence weights)",
+    )
+    iterations: int = Field(
+        300, ge=1, description="adam: gradient steps; ceres: most Levenberg-Marquardt iterations"
+    )
+    lr: float = Field(3e-3, gt=0.0, description="Adam learning rate (normalised parameters)")
+    schedule: Literal["cosine", "constant"] = Field(
+        "cosine", description="learning-rate schedule: cosine annealing to 0, or constant"
+    )
+    loss: Literal["power", "squared", "huber", "cauchy"] = Field(
+        "power",
+        description="per-observation loss of the pixel error r: 'power' (r^2 + eps^2)^(power/2) "
+        "(the paper's ||.||^0.5), 'squared' r^2, 'huber' or 'cauchy' with loss_scale",
+    )
+    power: float = Field(0.5, gt=0.0, le=2.0, description="exponent lambda of the power loss")
+    power_eps: float = Field(
+        0.1, gt=0.0, description="smoothing of the power loss at zero error, pixels"
+    )
+    loss_scale: float = Field(
+        1.0,
+        gt=0.0,
+        description="huber/cauchy threshold, pixels (ceres also uses it for 'power', as cauchy)",
+    )
+    prefilter_px: float | None = Field(
+        None, gt=0.0, description="drop observations whose initial error exceeds this, pixels"
+    )
+    camera_model: Literal["PINHOLE", "SIMPLE_RADIAL"] = Field(
+        "PINHOLE",
+        description="PINHOLE (fx, fy, cx, cy) or SIMPLE_RADIAL (f, cx, cy, k1; COLMAP's model)",
+    )
+    shared_intrinsics: bool = Field(
+        False, description="one set of intrinsics for all images (else one per image)"
+    )
+    refine_focal: bool = Field(True, description="refine the focal length(s)")
+    refine_principal_point: bool = Field(False, description="refine the principal point")
+    refine_distortion: bool = Field(True, description="refine k1 (SIMPLE_RADIAL only)")
+    confidence_weights: bool = Field(
+        True, description="weight each track's residuals by its confidence C_l (else 1)"
+    )
+    intrinsics_mode: Literal["fixed", "prior"] = Field(
+        "fixed",
+        description="known intrinsics: 'fixed' (not refined) or 'prior' (start there, penalise "
+        "the log-focal deviation with prior_weight; adam only)",
+    )
+    prior_weight: float = Field(
+        1.0,
+        gt=0.0,
+        description="weight of the mean squared log-focal deviation from the known focal, "
+        "against the confidence-weighted mean loss per observation",
+    )
+    log_every: int = Field(10, ge=1, description="adam: history row every this many steps")
+
+    def check_known_intrinsics(self, given: bool) -> None:
+        """ConfigError when known intrinsics come with a combination the solver cannot do."""
+        if given and self.solver == "ceres" and self.intrinsics_mode == "prior":
+            raise ConfigError(
+                "intrinsics_mode 'prior' needs solver 'adam' (pycolmap's bundle adjustment has no "
+                "focal prior); use intrinsics_mode 'fixed' with solver 'ceres'"
+            )

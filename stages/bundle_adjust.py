@@ -1,0 +1,263 @@
+"""Stage ``bundle-adjust``: the paper's confidence-weighted global bundle adjustment.
+
+Minimises ``sum_l C_l sum_i ||y_li - pi_i(x_l)||^0.5`` over every registered camera's rotation,
+translation and intrinsics and every track point, by Adam (learning rate 3e-3, 300 steps,
+cosine annealing; MERG3R Sec. 3.6 and the supplementary), on a normalised parameterisation (see
+:mod:`merg3r_flow.bundle.params`); ``--solver ceres`` solves the same problem with pycolmap's
+Levenberg-Marquardt instead (no confidence weights, Cauchy in place of the power loss; see
+:mod:`merg3r_flow.bundle.ceres`). Known intrinsics (``--intrinsics-from`` a COLMAP model or
+cameras file, or ``exif``) are fixed or a log-focal prior. Camera models: PINHOLE (fx, fy, cx,
+cy) or SIMPLE_RADIAL (COLMAP's: one focal f, written as ``fx = fy = f``, and k1). Observations
+behind their camera at the start, and with ``--prefilter-px`` those with a larger initial error,
+are dropped; tracks left with fewer than 2 observations are dropped; registered images without a
+kept observation keep their aligned camera. The result is re-anchored to align's world frame (the
+Sim(3) that maps the refined camera centres onto the aligned ones).
+
+Reads: ``track/observations.parquet``, ``track/tracks.parquet``, ``align/cameras.parquet``,
+``embed/catalog.parquet`` (and the images for ``exif``).
+Writes: ``bundle-adjust/cameras.parquet`` (:class:`BACameraRow`, every image of
+``align/cameras.parquet``), ``points.parquet`` (:class:`BAPointRow`, the kept tracks),
+``observations.parquet`` (:class:`BAObservationRow`, every track observation in input order;
+errors are ``nan`` where the image has no camera and ``inf`` where the point is behind it),
+``history.parquet`` (:class:`BAHistoryRow`: adam every ``log_every`` steps and after the last;
+ceres the start and the end), ``stats.json`` (:class:`BAStats`; errors over the kept
+observations, finite ones: the summary's ``behind_after`` counts kept observations whose point
+ended behind its camera).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import Field, field_validator, model_validator
+
+from merg3r_flow.bundle.options import BAOptions
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+
+
+class BundleAdjustParams(BAOptions):
+    """Parameters of ``merg3r bundle-adjust`` (those of :class:`BAOptions`, plus the source of
+    known intrinsics)."""
+
+    intrinsics_from: str | None = Field(
+        None,
+        description="known intrinsics: a COLMAP model folder, a cameras.txt/.bin file, or "
+        "'exif' (FocalLengthIn35mmFilm); see intrinsics_mode",
+    )
+
+    @field_validator("intrinsics_from")
+    @classmethod
+    def _absolute(cls, value: str | None) -> str | None:
+        if value is None or value.strip() == "":
+            return None
+        return "exif" if value.strip().lower() == "exif" else os.path.abspath(value)
+
+    @model_validator(mode="after")
+    def _solver_supports_mode(self) -> BundleAdjustParams:
+        self.check_known_intrinsics(self.intrinsics_from is not None)  # ConfigError
+        return self
+
+
+def intrinsics_fingerprint(params: BundleAdjustParams) -> Mapping[str, str]:
+    """Fingerprint of the user's COLMAP intrinsics file(s) (none for exif or unset)."""
+    from merg3r_flow.hashing import fingerprint_files
+
+    source = params.intrinsics_from
+    if source is None or source == "exif":
+        return {}
+    path = Path(source)
+    if path.is_file():
+        return {"intrinsics_from": fingerprint_files(path.parent, [path.name])}
+    if path.is_dir():
+        names = sorted(
+            p.name for p in path.iterdir() if p.is_file() and p.stem in ("cameras", "images")
+        )
+        return {"intrinsics_from": fingerprint_files(path, names)}
+    return {"intrinsics_from": "missing"}
+
+
+def _flat(values: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
+
+
+def _mean_by(index: np.ndarray, values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Count and mean of ``values`` grouped by ``index`` (mean nan where the count is 0)."""
+    counts = np.bincount(index, minlength=size)
+    sums = np.bincount(index, weights=values, minlength=size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return counts, sums / counts
+
+
+def _known_intrinsics(ctx: StageContext, params: BundleAdjustParams, images: Any) -> Any:
+    from merg3r_flow.bundle import intrinsics_from_colmap, intrinsics_from_exif
+    from merg3r_flow.schemas.artifacts import CatalogRow
+    from merg3r_flow.stages.match import image_paths
+    from merg3r_flow.store import read_table
+
+    if params.intrinsics_from is None:
+        return None
+    if params.intrinsics_from == "exif":
+        paths = image_paths(ctx.inputs["embed"])
+        return intrinsics_from_exif(
+            [paths[int(i)] for i in images.image_ids], images.width, images.height
+        )
+    catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow).to_pylist()
+    name = {r["image_id"]: r["relpath"] for r in catalog}
+    return intrinsics_from_colmap(
+        Path(params.intrinsics_from), [name[int(i)] for i in images.image_ids],
+        images.width, images.height, params.camera_model,
+    )  # fmt: skip
+
+
+def run(ctx: StageContext) -> StageResult:
+    from merg3r_flow.bundle import BAProblem, bundle_adjust, error_stats
+    from merg3r_flow.errors import InputError
+    from merg3r_flow.features.base import resolve_torch_device
+    from merg3r_flow.results import read_aligned
+    from merg3r_flow.schemas.artifacts import AlignedCameraRow
+    from merg3r_flow.schemas.bundle import (
+        BACameraRow,
+        BAHistoryRow,
+        BAObservationRow,
+        BAPointRow,
+        BAStats,
+        ErrorStats,
+    )
+    from merg3r_flow.schemas.matching import ObservationRow, TrackRow
+    from merg3r_flow.store import read_table, write_json, write_rows, write_table
+
+    params: BundleAdjustParams = ctx.params
+    obs_path = ctx.inputs["track"] / "observations.parquet"
+    obs = read_table(obs_path, ObservationRow)
+    tracks = read_table(ctx.inputs["track"] / "tracks.parquet", TrackRow)
+    o = {k: obs.column(k).to_numpy() for k in obs.column_names}
+    t = {k: tracks.column(k).to_numpy() for k in tracks.column_names if k != "method"}
+    images = read_aligned(ctx.inputs["align"])
+    all_cams = read_table(ctx.inputs["align"] / "cameras.parquet", AlignedCameraRow).to_pylist()
+    if not len(o["track_id"]):
+        raise InputError(f"{obs_path}: no track observations; nothing to adjust")
+
+    track_ids = t["track_id"].astype(np.int64)
+    order = np.argsort(track_ids)
+    pos = np.searchsorted(track_ids[order], o["track_id"])
+    pos = np.clip(pos, 0, max(len(track_ids) - 1, 0))
+    if not len(track_ids) or np.any(track_ids[order][pos] != o["track_id"]):
+        raise InputError(f"{obs_path}: observations of tracks missing from tracks.parquet; "
+                         "rerun `merg3r track --force`")  # fmt: skip
+    obs_point = order[pos]
+    index = images.index()
+    n = len(images.image_ids)
+    row = np.clip(np.searchsorted(images.image_ids, o["image_id"]), 0, max(n - 1, 0))
+    has = (images.image_ids[row] == o["image_id"]) if n else np.zeros(len(row), bool)
+    obs_camera = np.where(has, row, -1).astype(np.int64)
+    problem = BAProblem(
+        cam_from_world=images.cam_from_world, K=images.K, k1=np.zeros(n),
+        width=images.width, height=images.height,
+        points=np.stack([t["x"], t["y"], t["z"]], axis=1).astype(np.float64),
+        point_weight=t["confidence"].astype(np.float64),
+        obs_camera=obs_camera, obs_point=obs_point,
+        obs_xy=np.stack([o["x"], o["y"]], axis=1).astype(np.float64),
+    )  # fmt: skip
+    known = _known_intrinsics(ctx, params, images)
+    device = "cpu" if params.solver == "ceres" else resolve_torch_device(ctx.device or "auto")
+    options = BAOptions.model_validate(params.model_dump(exclude={"intrinsics_from"}))
+    result = bundle_adjust(problem, options, known, device=device)
+
+    state, kept = result.state, result.obs_kept
+    after = np.where(kept, result.error_after, 0.0)
+    cam_count, cam_mean = _mean_by(np.where(kept, obs_camera, n), after, n + 1)
+    pt_count, pt_mean = _mean_by(np.where(kept, obs_point, len(track_ids)), after,
+                                 len(track_ids) + 1)  # fmt: skip
+    K, k1 = state.K(), state.camera_k1()
+    cam_rows = []
+    for r in sorted(all_cams, key=lambda r: r["image_id"]):
+        i = index.get(r["image_id"])
+        ok = i is not None
+        cam_rows.append({
+            "image_id": r["image_id"], "registered": ok,
+            "cam_from_world": _flat(state.cam_from_world[i]) if ok else None,
+            "K": _flat(K[i]) if ok else None, "k1": float(k1[i]) if ok else 0.0,
+            "model": params.camera_model,
+            "camera_id": int(state.group[i]) + 1 if ok else None,
+            "width": r["width"], "height": r["height"],
+            "observations": int(cam_count[i]) if ok else 0,
+            "mean_error": float(cam_mean[i]) if ok and cam_count[i] else None,
+        })  # fmt: skip
+    write_rows(ctx.out_dir / "cameras.parquet", BACameraRow, cam_rows)
+
+    p = np.flatnonzero(result.point_kept)
+    write_table(
+        ctx.out_dir / "points.parquet",
+        BAPointRow,
+        {
+            "track_id": track_ids[p],
+            "x": state.points[p, 0], "y": state.points[p, 1], "z": state.points[p, 2],
+            "confidence": t["confidence"][p].astype(np.float32),
+            "length": pt_count[p].astype(np.int64),
+            "mean_error": pt_mean[p].astype(np.float32),
+            "r": t["r"][p], "g": t["g"][p], "b": t["b"][p],
+        },
+    )  # fmt: skip
+    write_table(
+        ctx.out_dir / "observations.parquet",
+        BAObservationRow,
+        {
+            "track_id": o["track_id"].astype(np.int64), "image_id": o["image_id"],
+            "keypoint_id": o["keypoint_id"].astype(np.int32),
+            "x": o["x"].astype(np.float32), "y": o["y"].astype(np.float32),
+            "error_before": result.error_before.astype(np.float32),
+            "error_after": result.error_after.astype(np.float32),
+            "kept": kept,
+        },
+    )  # fmt: skip
+    write_rows(ctx.out_dir / "history.parquet", BAHistoryRow, result.history)
+    before_stats = error_stats(result.error_before[kept])
+    after_stats = error_stats(result.error_after[kept])
+    stats = BAStats(
+        solver=params.solver, camera_model=params.camera_model,
+        shared_intrinsics=params.shared_intrinsics,
+        images=int(result.camera_optimised.sum()), points=int(p.size),
+        observations=len(kept), observations_kept=int(kept.sum()),
+        prefiltered=result.prefiltered, iterations=result.iterations,
+        wall_time_s=round(result.wall_time_s, 4),
+        before=ErrorStats(**before_stats), after=ErrorStats(**after_stats),
+    )  # fmt: skip
+    write_json(ctx.out_dir / "stats.json", stats)
+    summary: dict[str, Any] = {
+        "solver": params.solver, "images": stats.images, "points": stats.points,
+        "observations": stats.observations, "observations_kept": stats.observations_kept,
+        "prefiltered": stats.prefiltered, "iterations": stats.iterations,
+        "before_mean_px": round(before_stats["mean"], 4),
+        "before_median_px": round(before_stats["median"], 4),
+        "after_mean_px": round(after_stats["mean"], 4),
+        "after_median_px": round(after_stats["median"], 4),
+        "intrinsics": "aligned" if known is None else f"{known.source} ({params.intrinsics_mode})",
+        # kept observations whose point ended behind its camera (infinite error, not in stats)
+        "behind_after": int((kept & ~np.isfinite(result.error_after)).sum()),
+    }  # fmt: skip
+    if "ceres_loss" in result.info:
+        summary["ceres_loss"] = result.info["ceres_loss"]
+    return StageResult(
+        outputs=[
+            "cameras.parquet", "points.parquet", "observations.parquet", "history.parquet",
+            "stats.json",
+        ],
+        summary=summary,
+        device=result.device,
+    )  # fmt: skip
+
+
+SPEC = StageSpec(
+    name="bundle-adjust",
+    help="Global bundle adjustment of cameras, intrinsics and track points (confidence-weighted "
+    "power-0.5 loss, Adam with cosine schedule; or pycolmap/Ceres).",
+    params=BundleAdjustParams,
+    upstream=("embed", "align", "track"),
+    run=run,
+    external_inputs=intrinsics_fingerprint,
+    uses_device=True,
+)

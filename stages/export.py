@@ -1,0 +1,273 @@
+"""Stage ``export``: the refined reconstruction as a COLMAP model and point clouds.
+
+- ``export/sparse/0/``: a COLMAP 4 model (binary, or text with ``--model-format text``) of the
+  registered bundle-adjusted cameras at each image's original resolution, the images named by
+  their catalogue path with their 2D keypoints (the kept observations, or every keypoint with
+  ``--keypoints all``) and the point3D each observes, and the BA points with colours, mean
+  reprojection errors and tracks. Principal points and 2D points are shifted by +0.5 (COLMAP
+  pixel centres). Images sharing a BA intrinsics group share a COLMAP camera. Unregistered
+  images are not written (counted as ``unregistered``). See
+  :mod:`merg3r_flow.export.colmap_model`.
+- ``export/dense.ply`` (``--dense``, default on): every registered frame's depth lifted with its
+  refined camera, scaled by its subset's Sim(3) scale, filtered by confidence (default: the
+  frame's top half, ``--dense-confidence-percentile 50``), coloured from the original image,
+  de-duplicated by voxel (positions, colours and confidences averaged) within a point budget
+  (``--dense-max-points``; the voxel doubles when the budget is exceeded). Streamed frame by
+  frame: memory is bounded by the budget, not the number of frames. Binary little-endian PLY,
+  ``x y z`` float32, ``red green blue`` uchar, ``confidence`` float32. See
+  :mod:`merg3r_flow.export.dense`.
+- ``export/sparse.ply`` (``--sparse-ply``, default on): the BA points with colours,
+  ``confidence`` and ``error`` (pixels).
+- ``export/stats.json`` (:class:`~merg3r_flow.schemas.bundle.ExportStats`).
+
+Automatic voxel edge: ``max(D / sqrt(budget), spacing)``, D the diagonal of the BA points'
+1st-99th percentile box and ``spacing`` the median world distance between adjacent depth
+samples (``--dense-stride`` included), so that voxels merge overlapping views.
+
+Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.parquet``
+(names, image files), ``match/features.zarr`` (``--keypoints all``), ``align/cameras.parquet``
+and ``align/subsets.parquet`` (primary subset and scale), ``infer-subset/*/prediction.zarr``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+
+MODEL_DIR = "sparse/0"
+
+
+class ExportParams(BaseModel):
+    """Parameters of ``merg3r export``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    model_format: Literal["binary", "text"] = Field(
+        "binary", description="COLMAP model files: binary (.bin) or text (.txt)"
+    )
+    camera_model: Literal["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL"] = Field(
+        "auto",
+        description="COLMAP camera model: 'auto' = the BA's (PINHOLE, or SIMPLE_RADIAL with k1); "
+        "SIMPLE_PINHOLE needs fx ~ fy",
+    )
+    per_image_cameras: bool = Field(
+        False, description="one COLMAP camera per image even where the BA shared intrinsics"
+    )
+    keypoints: Literal["observed", "all"] = Field(
+        "observed",
+        description="2D points per image: the BA's kept observations, or all keypoints of "
+        "match/features.zarr (unobserved ones unlinked)",
+    )
+    sparse_ply: bool = Field(True, description="also write the BA points as sparse.ply")
+    dense: bool = Field(True, description="write the dense cloud dense.ply")
+    dense_stride: int = Field(1, ge=1, description="pixel step on the depth grid")
+    dense_confidence_percentile: float | None = Field(
+        50.0,
+        ge=0.0,
+        lt=100.0,
+        description="keep depth pixels at or above this per-frame confidence percentile "
+        "(0: every valid pixel)",
+    )
+    dense_min_confidence: float = Field(0.0, ge=0.0, description="absolute confidence floor")
+    dense_max_points: int = Field(2_000_000, ge=1, description="point budget of dense.ply")
+    voxel_size: float | None = Field(
+        None, gt=0.0, description="de-duplication voxel edge, world units (default: automatic)"
+    )
+    dense_colours: bool = Field(True, description="colour dense points from the images")
+    cache_images: int = Field(2, ge=1, description="depth maps kept in memory")
+
+
+def _keypoint_reader(match_dir: Path) -> Any:
+    from merg3r_flow.errors import InputError
+    from merg3r_flow.stages.match import FeatureStore
+
+    path = match_dir / "features.zarr"
+    if not path.exists():
+        raise InputError(f"{path}: missing; --keypoints all needs it, run `merg3r match` first")
+    return FeatureStore(path, cache=2).keypoints
+
+
+def _write_sparse_ply(path: Path, bundle: Any) -> None:
+    from merg3r_flow.io.ply import write_ply
+
+    pts = bundle.points
+    write_ply(
+        path,
+        pts.xyz.astype(np.float32),
+        rgb=pts.rgb,
+        extra={"confidence": pts.confidence, "error": pts.mean_error},
+    )
+
+
+def _check_images(paths: dict[int, Path], image_ids: np.ndarray) -> None:
+    from merg3r_flow.errors import InputError
+
+    for image_id in image_ids.tolist():
+        path = paths.get(int(image_id))
+        if path is None:
+            raise InputError(
+                f"embed/catalog.parquet: image {image_id} is not usable; rerun the pipeline"
+            )
+        if not path.is_file():
+            raise InputError(
+                f"{path}: image file is gone (needed for dense colours); restore it or pass "
+                "--no-dense-colours"
+            )
+
+
+def _origin(bundle: Any) -> np.ndarray:
+    if len(bundle.points):
+        return np.median(bundle.points.xyz, axis=0)
+    pose = bundle.cameras.cam_from_world
+    centres = -np.einsum("nji,nj->ni", pose[:, :, :3], pose[:, :, 3])
+    return np.median(centres, axis=0) if len(centres) else np.zeros(3)
+
+
+def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
+    """(DenseResult, voxel edge used at the start) of the registered frames."""
+    from merg3r_flow.errors import InputError
+    from merg3r_flow.export.dense import DenseOptions, build_dense, iter_frames, sample_spacing
+    from merg3r_flow.export.voxel import VoxelAccumulator, auto_voxel_size
+    from merg3r_flow.imageio import load_rgb
+    from merg3r_flow.progress import progress_bar
+    from merg3r_flow.results import read_aligned
+    from merg3r_flow.stages.match import DepthSource, image_paths
+
+    params: ExportParams = ctx.params
+    options = DenseOptions(
+        stride=params.dense_stride,
+        confidence_percentile=params.dense_confidence_percentile,
+        min_confidence=params.dense_min_confidence,
+        max_points=params.dense_max_points,
+        voxel_size=params.voxel_size,
+    )
+    cameras = bundle.cameras
+    images_of = None
+    if params.dense_colours:
+        paths = image_paths(ctx.inputs["embed"])
+        _check_images(paths, cameras.image_ids)
+
+        def images_of(image_id: int) -> np.ndarray:
+            return load_rgb(paths[image_id])
+
+    source = DepthSource(
+        ctx.inputs["infer-subset"],
+        ctx.inputs["align"],
+        read_aligned(ctx.inputs["align"]),
+        params.cache_images,
+    )
+    voxel = options.voxel_size
+    if voxel is None:
+        spacing = sample_spacing(cameras, source.view, options.stride)
+        voxel = auto_voxel_size(bundle.points.xyz, options.max_points, spacing)
+    if voxel is None:
+        raise InputError(
+            f"{ctx.inputs['bundle-adjust']}: no points and no depth to size the voxels from; "
+            "pass --voxel-size or --no-dense"
+        )
+    accumulator = VoxelAccumulator(voxel, options.max_points, origin=_origin(bundle))
+    n = len(cameras)
+    with progress_bar("dense", n) as update:
+
+        def frames() -> Any:
+            for done, frame in enumerate(iter_frames(cameras, source.view, images_of, options)):
+                yield frame
+                update(done + 1, n)
+
+        result = build_dense(frames(), accumulator)
+    return result, voxel
+
+
+def run(ctx: StageContext) -> StageResult:
+    from merg3r_flow.export.colmap_model import build_model, write_model
+    from merg3r_flow.export.inputs import check_sizes, read_bundle, read_catalogue
+    from merg3r_flow.io.ply import write_ply
+    from merg3r_flow.schemas.bundle import ExportStats
+    from merg3r_flow.store import write_json
+
+    params: ExportParams = ctx.params
+    bundle = read_bundle(ctx.inputs["bundle-adjust"])
+    catalogue = read_catalogue(ctx.inputs["embed"])
+    check_sizes(bundle.cameras, catalogue)
+    names = {i: name for i, (name, _w, _h) in catalogue.items()}
+    keypoints_of = _keypoint_reader(ctx.inputs["match"]) if params.keypoints == "all" else None
+    rec, counts = build_model(
+        bundle,
+        names,
+        camera_model=params.camera_model,
+        per_image=params.per_image_cameras,
+        keypoints=params.keypoints,
+        keypoints_of=keypoints_of,
+    )
+    write_model(
+        rec, ctx.out_dir / Path(MODEL_DIR).parent, binary=params.model_format == "binary",
+        subdir=Path(MODEL_DIR).name,
+    )  # fmt: skip
+    outputs = ["sparse"]
+    for name, wanted in (("sparse.ply", params.sparse_ply), ("dense.ply", params.dense)):
+        if not wanted:
+            (ctx.out_dir / name).unlink(missing_ok=True)  # no stale cloud of an earlier run
+    if params.sparse_ply:
+        _write_sparse_ply(ctx.out_dir / "sparse.ply", bundle)
+        outputs.append("sparse.ply")
+    summary: dict[str, Any] = {}
+    dense_points = dense_frames = 0
+    voxel_size = None
+    if params.dense:
+        result, start_voxel = _dense(ctx, bundle)
+        cloud = result.cloud
+        write_ply(
+            ctx.out_dir / "dense.ply",
+            cloud.xyz.astype(np.float32),
+            rgb=cloud.rgb,
+            extra={"confidence": cloud.confidence},
+        )
+        outputs.append("dense.ply")
+        dense_points, dense_frames, voxel_size = len(cloud), result.frames, cloud.voxel_size
+        summary.update(
+            dense_points_lifted=result.points_in,
+            dense_frames_without_depth=result.frames_without_depth,
+            dense_dropped=result.dropped,
+            dense_coarsenings=result.coarsenings,
+            dense_start_voxel=round(float(start_voxel), 9),
+        )
+    stats = ExportStats(
+        model_dir=MODEL_DIR,
+        model_format=params.model_format,
+        cameras=counts.cameras,
+        images=counts.images,
+        points=counts.points,
+        observations=counts.observations,
+        dense_ply="dense.ply" if params.dense else None,
+        dense_points=dense_points,
+        dense_frames=dense_frames,
+        voxel_size=voxel_size,
+    )
+    write_json(ctx.out_dir / "stats.json", stats)
+    outputs.append("stats.json")
+    return StageResult(
+        outputs=outputs,
+        summary={
+            "cameras": counts.cameras, "images": counts.images,
+            "unregistered": bundle.cameras.unregistered, "points": counts.points,
+            "points_without_observations": counts.points_without_observations,
+            "observations": counts.observations, "points2D": counts.points2d,
+            "dense_points": dense_points, "dense_frames": dense_frames,
+            "voxel_size": voxel_size, **summary,
+        },
+    )  # fmt: skip
+
+
+SPEC = StageSpec(
+    name="export",
+    help="COLMAP model of the bundle-adjusted cameras and points (binary or text), dense "
+    "coloured point cloud from the refined cameras and subset depth, sparse PLY.",
+    params=ExportParams,
+    upstream=("embed", "infer-subset", "align", "match", "bundle-adjust"),
+    run=run,
+)

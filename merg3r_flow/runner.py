@@ -16,7 +16,7 @@ from merg3r_flow.config import check_sections, params_dict
 from merg3r_flow.errors import StageError
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.lock import stage_lock
-from merg3r_flow.pipeline import Pipeline, StageContext, StageResult
+from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, Unit
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
@@ -212,6 +212,63 @@ def write_stamp(
         manifest.params_hash != hash_json(params_dict(params))
         or any(manifest.inputs.get(k) != v for k, v in external_inputs(spec, params).items())
     )  # the stage was last run by hand with other parameters: make must rerun it
+    if stamp.is_file() and stamp.read_text() == content and not drifted:
+        return False
+    with atomic_path(stamp) as tmp:
+        tmp.write_text(content)
+    return True
+
+
+def stage_units(
+    ws: Workspace, pipeline: Pipeline, name: str, overrides: dict[str, Any] | None
+) -> tuple[BaseModel, list[Unit]]:
+    """(resolved params, units) of the fanned stage ``name``; needs its upstream outputs."""
+    spec = pipeline.get(name)
+    if not spec.fanned:
+        raise StageError(f"stage '{name}' has no units (only fanned-out stages do)")
+    assert spec.units is not None
+    params = resolve_stage_params(ws, spec, overrides)
+    for up in spec.upstream:
+        if not ws.manifest_path(up).is_file():
+            raise StageError(
+                f"stage '{name}' needs the output of '{up}': run `merg3r {up} {ws.root}` first"
+            )
+    inputs = {up: ws.stage_dir(up) for up in spec.upstream}
+    return params, spec.units(StageContext(ws, params, ws.stage_dir(name), inputs))
+
+
+def write_unit_stamp(
+    ws: Workspace,
+    pipeline: Pipeline,
+    name: str,
+    overrides: dict[str, Any] | None,
+    index: int,
+    stamp_path: os.PathLike[str] | str,
+) -> bool:
+    """Write the Make stamp of one unit of a fanned stage; rewrite it only when it changes.
+
+    The stamp holds the resolved parameters and the unit's input fingerprint (for
+    ``infer-subset``: its images' ids and content hashes), so a changed image makes exactly the
+    subsets holding it stale. It is also rewritten when the unit's manifest disagrees (the unit
+    was last computed with other parameters, or is missing). Returns whether the file changed.
+    """
+    from pathlib import Path
+
+    from merg3r_flow.fanout import unit_state
+    from merg3r_flow.hashing import canonical_json
+    from merg3r_flow.store import atomic_path
+
+    params, units = stage_units(ws, pipeline, name, overrides)
+    by_index = {u.index: u for u in units}
+    if index not in by_index:
+        raise StageError(
+            f"{name}: unit {index} does not exist; this workspace has {len(units)} units"
+        )
+    unit = by_index[index]
+    current = params_dict(params)
+    content = canonical_json({"params": current, "unit": unit.fingerprint})
+    stamp = Path(stamp_path)
+    drifted = unit_state(ws, name, unit, hash_json(current)) is not None
     if stamp.is_file() and stamp.read_text() == content and not drifted:
         return False
     with atomic_path(stamp) as tmp:

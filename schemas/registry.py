@@ -23,8 +23,9 @@ def artifact_schemas() -> list[type[ArtifactSchema]]:
     """Every artifact contract of the project."""
     from merg3r_flow.eval.evaluate import EvalResult
     from merg3r_flow.schemas import artifacts
+    from merg3r_flow.slurm.state import SlurmJobs
 
-    return [Manifest, *artifacts.ALL, EvalResult]
+    return [Manifest, *artifacts.ALL, EvalResult, SlurmJobs]
 
 
 def config_model() -> type[BaseModel]:

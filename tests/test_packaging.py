@@ -13,11 +13,13 @@ def test_every_package_is_listed() -> None:
     mapping = conf["package-dir"]
     assert mapping["merg3r_flow.stages"] == "stages"
     assert mapping["merg3r_flow.schemas"] == "schemas"
+    assert mapping["merg3r_flow.workflows"] == "workflows"
     found = set()
     for top, name in (
         ("merg3r_flow", "merg3r_flow"),
         ("stages", "merg3r_flow.stages"),
         ("schemas", "merg3r_flow.schemas"),
+        ("workflows", "merg3r_flow.workflows"),
     ):
         for init in (REPO_ROOT / top).rglob("__init__.py"):
             rel = init.parent.relative_to(REPO_ROOT / top).parts

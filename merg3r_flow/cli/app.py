@@ -93,7 +93,9 @@ def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
 
 def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Typer:
     """The typer application for ``pipeline`` (tests pass a pipeline of test stages)."""
+    from merg3r_flow.cli.slurm import build_slurm_app
     from merg3r_flow.cli.stage_commands import make_stage_command
+    from merg3r_flow.cli.workflow_cmds import register as register_workflow_commands
 
     app = typer.Typer(
         name="merg3r",
@@ -121,11 +123,13 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
     for spec in pipeline().stages:
         app.command(spec.name, help=spec.help)(make_stage_command(spec, pipeline, _print_outcome))
     app.command("status")(_status_command(pipeline))
-    _register_tools(app)
+    register_workflow_commands(app, pipeline)
+    _register_tools(app, pipeline)
+    app.add_typer(build_slurm_app(pipeline), name="slurm", help="Run a workspace on SLURM.")
     return app
 
 
-def _register_tools(app: typer.Typer) -> None:
+def _register_tools(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
     """Commands that are not pipeline stages."""
     from merg3r_flow.cli.eval import eval_command
     from merg3r_flow.cli.schemas_cmd import schemas_command

@@ -99,7 +99,8 @@ def make_stage_command(
     """Build the typer command function of one stage."""
 
     def command(**kwargs: Any) -> None:
-        from merg3r_flow.runner import run_stage, write_stamp
+        from merg3r_flow.errors import ConfigError
+        from merg3r_flow.runner import run_stage, write_stamp, write_unit_stamp
         from merg3r_flow.workspace import Workspace
 
         ws = Workspace(kwargs.pop("workspace"))
@@ -110,7 +111,12 @@ def make_stage_command(
         devices = parse_devices(kwargs.pop("devices", None))
         overrides = {k: v for k, v in kwargs.items() if v is not None}
         if stamp is not None:
-            write_stamp(ws, pipeline(), spec.name, overrides, stamp)
+            if select is None:
+                write_stamp(ws, pipeline(), spec.name, overrides, stamp)
+            elif len(select) == 1:
+                write_unit_stamp(ws, pipeline(), spec.name, overrides, select[0], stamp)
+            else:
+                raise ConfigError(f"--write-stamp takes one --{spec.unit_label}, not several")
             return
         outcome = run_stage(
             ws,

@@ -37,7 +37,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def make(data: Path, work: Path, **variables: str) -> str:
+def make(data: Path, work: Path, *flags: str, **variables: str) -> str:
     merg3r = Path(sys.executable).with_name("merg3r")
     args = [
         f"DATA={data}",
@@ -50,7 +50,7 @@ def make(data: Path, work: Path, **variables: str) -> str:
     ]
     args += [f"{k}={v}" for k, v in variables.items()]
     proc = subprocess.run(
-        ["make", "-C", str(REPO_ROOT), "--no-print-directory", *args],
+        ["make", "-C", str(REPO_ROOT), "--no-print-directory", *flags, *args],
         capture_output=True,
         text=True,
         check=False,
@@ -104,3 +104,54 @@ def test_make_runs_stale_stages_only(dataset: Path, tmp_path: Path) -> None:
         assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == list(STAGES)
     finally:
         image.write_bytes(data)
+
+
+def subset_commands(output: str) -> list[str]:
+    """The ``--subset K`` values of the per-subset infer-subset commands make ran, and their
+    ``--device`` (``K`` or ``K@DEVICE``)."""
+    out = []
+    for line in output.splitlines():
+        words = line.split()
+        command = words[:1] and words[0].endswith("merg3r") and words[1:2] == ["infer-subset"]
+        if command and "--subset" in words:
+            k = words[words.index("--subset") + 1]
+            dev = words[words.index("--device") + 1] if "--device" in words else None
+            out.append(f"{k}@{dev}" if dev else k)
+    return sorted(out)
+
+
+def test_make_fans_out_one_target_per_subset(dataset: Path, tmp_path: Path) -> None:
+    from merg3r_flow.schemas.artifacts import CatalogRow, SubsetRow
+    from merg3r_flow.store import read_table
+
+    work = tmp_path / "work"
+    out = make(dataset, work, "-j2", DEVICES="cpu:0,cpu:1")
+    subsets = read_table(work / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+    k = len({r["subset_id"] for r in subsets})
+    assert k >= 2
+    # one command per subset, devices assigned round-robin
+    assert subset_commands(out) == sorted(f"{i}@cpu:{i % 2}" for i in range(k))
+    assert (work / "infer-subset" / "manifest.json").is_file()
+    assert ran(make(dataset, work)) == []  # a no-op
+
+    # change the pixels of one image: exactly the subsets that hold it rerun
+    catalog = read_table(work / "embed" / "catalog.parquet", CatalogRow).to_pylist()
+    members: dict[int, set[int]] = {}
+    for r in subsets:
+        members.setdefault(r["image_id"], set()).add(r["subset_id"])
+    image_id = min(members, key=lambda i: (len(members[i]), i))
+    relpath = next(r["relpath"] for r in catalog if r["image_id"] == image_id)
+    image = dataset / "images" / relpath
+    original = image.read_bytes()
+    try:
+        import numpy as np
+        from PIL import Image
+
+        pixels = np.array(Image.open(image))
+        pixels[0, 0] = 255 - pixels[0, 0]
+        Image.fromarray(pixels).save(image)
+        out = make(dataset, work)
+        assert subset_commands(out) == sorted(str(s) for s in members[image_id])
+        assert "track" in ran(out)
+    finally:
+        image.write_bytes(original)

@@ -1,0 +1,214 @@
+"""Whole-pipeline commands: ``merg3r run``, ``merg3r demo``, and the hidden ``make-units``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from merg3r_flow.errors import UserError
+from merg3r_flow.pipeline import Pipeline
+
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        help="a stage parameter, STAGE.KEY=VALUE (repeatable), e.g. --set partition.subset_size=60",
+    ),
+]
+
+
+def _reports_table(reports: list, title: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from merg3r_flow.workflow import key_counts
+
+    table = Table(title=title)
+    for column, justify in (
+        ("stage", "left"),
+        ("result", "left"),
+        ("time (s)", "right"),
+        ("peak RSS (MiB)", "right"),
+        ("key counts", "left"),
+    ):
+        table.add_column(column, justify=justify)  # type: ignore[arg-type]
+    for r in reports:
+        table.add_row(
+            r.stage,
+            "ran" if r.ran else "fresh",
+            f"{r.wall_time_s:.1f}" if r.ran else "-",
+            f"{r.peak_rss_bytes / 2**20:.0f}" if r.ran else "-",
+            key_counts(r.summary),
+        )
+    total = sum(r.wall_time_s for r in reports)
+    table.caption = f"{sum(r.ran for r in reports)} of {len(reports)} stages ran in {total:.1f} s"
+    Console(highlight=False).print(table)
+
+
+def _live(report) -> None:
+    from rich.console import Console
+
+    what = f"done in {report.wall_time_s:.1f} s ({report.reason})" if report.ran else "fresh"
+    Console(highlight=False, stderr=True).print(f"[bold]{report.stage}[/bold]: {what}")
+
+
+def _log(message: str) -> None:
+    from rich.console import Console
+
+    Console(highlight=False, stderr=True).print(message, markup=False)
+
+
+def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
+    def run(
+        images: Annotated[
+            Path | None,
+            typer.Argument(help="image folder or video (default: embed.images of merg3r.yaml)"),
+        ] = None,
+        workspace: Annotated[
+            Path, typer.Option("--workspace", "-w", help="scene workspace directory")
+        ] = Path("work/scene"),
+        model: Annotated[
+            str | None,
+            typer.Option("--model", help="infer-subset backend (colmap, vggt, pi3, simulated)"),
+        ] = None,
+        settings: SetOption = None,
+        upto: Annotated[
+            str | None, typer.Option("--upto", help="last stage to run (default: all)")
+        ] = None,
+        device: Annotated[
+            str | None, typer.Option("--device", help="torch device, e.g. cpu or cuda:0")
+        ] = None,
+        devices: Annotated[
+            str | None,
+            typer.Option("--devices", help="devices for infer-subset workers, e.g. cuda:0,cuda:1"),
+        ] = None,
+        force: Annotated[bool, typer.Option("--force", help="rerun every stage")] = False,
+    ) -> None:
+        """Run every stale stage in order, in one process, and print a summary table.
+
+        Each stage keeps its own manifest, so an interrupted run resumes at the stage it was
+        in, and `merg3r status W` shows the result. Options given here are recorded as the
+        stages' command-line options.
+        """
+        from merg3r_flow.cli.stage_commands import parse_devices
+        from merg3r_flow.workflow import merge_overrides, parse_settings, run_pipeline
+        from merg3r_flow.workspace import Workspace
+
+        pipe = pipeline()
+        layers: dict[str, dict] = {}
+        if images is not None:
+            if not Path(images).exists():
+                raise UserError(f"{images}: no such image folder or video file")
+            layers["embed"] = {"images": str(Path(images).resolve())}
+        if model is not None:
+            layers["infer-subset"] = {"backend": model}
+        overrides = merge_overrides(layers, parse_settings(settings or [], pipe))
+        ws = Workspace(workspace)
+        reports: list = []
+        try:
+            reports = run_pipeline(
+                ws,
+                pipe,
+                overrides,
+                upto=upto,
+                force=force,
+                device=device,
+                devices=parse_devices(devices),
+                log=_log,
+                on_stage=lambda r: (reports.append(r), _live(r)),
+            )
+        finally:
+            if reports:
+                _reports_table(reports, f"merg3r run {ws.root}")
+
+    return run
+
+
+def build_demo_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
+    def demo(
+        folder: Annotated[Path, typer.Argument(help="demo folder (data/ and work/ inside)")] = Path(
+            "merg3r-demo"
+        ),
+        frames: Annotated[int, typer.Option(help="synthetic frames")] = 40,
+        scene: Annotated[str, typer.Option(help="room, turntable, house or facade")] = "room",
+        seed: Annotated[int, typer.Option(help="scene seed")] = 0,
+        settings: SetOption = None,
+        force: Annotated[bool, typer.Option("--force", help="rerun every stage")] = False,
+    ) -> None:
+        """Render a synthetic scene, reconstruct it with the offline defaults, and score it.
+
+        Needs no GPU and no downloads. Prints the per-stage summary, the metrics against the
+        exact ground truth, and where the COLMAP model, the dense PLY and the metrics are.
+        """
+        from rich.console import Console
+
+        from merg3r_flow.cli.eval import print_result_table
+        from merg3r_flow.demo import run_demo
+        from merg3r_flow.workflow import parse_settings
+
+        pipe = pipeline()
+        result = run_demo(
+            folder,
+            pipe,
+            frames=frames,
+            scene=scene,
+            seed=seed,
+            overrides=parse_settings(settings or [], pipe),
+            force=force,
+            log=_log,
+            on_stage=_live,
+        )
+        _reports_table(result.reports, f"merg3r demo {result.workspace}")
+        print_result_table(result.metrics)
+        console = Console(highlight=False)
+        console.print(f"images and ground truth: {result.data}")
+        console.print(f"workspace:               {result.workspace}")
+        if result.model_dir is not None:
+            console.print(f"COLMAP model:            {result.model_dir}")
+        if result.dense_ply is not None:
+            console.print(f"dense point cloud:       {result.dense_ply}")
+        console.print(f"metrics:                 {result.metrics_path}")
+
+    return demo
+
+
+def build_make_units_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
+    def make_units(
+        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        stage: Annotated[str, typer.Argument(help="fanned-out stage, e.g. infer-subset")],
+        out: Annotated[Path, typer.Option("--out", help="Make fragment to write")],
+    ) -> None:
+        """Write the Make fragment listing the units of a fanned-out stage (used by the
+        Makefile to give every subset its own target)."""
+        from merg3r_flow.runner import stage_units
+        from merg3r_flow.store import atomic_path
+        from merg3r_flow.workspace import Workspace
+
+        pipe = pipeline()
+        if stage not in pipe.names:
+            raise UserError(f"unknown stage '{stage}'; stages: {', '.join(pipe.names)}")
+        _params, units = stage_units(Workspace(workspace), pipe, stage, None)
+        pairs = " ".join(f"{u.index}:{u.name}" for u in units)
+        text = (
+            f"# generated by `merg3r make-units {workspace} {stage}`; do not edit\n"
+            f"merg3r_units_{stage} := {pairs}\n"
+        )
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.is_file() and out.read_text() == text:
+            out.touch()  # up to date with the partition it was made from
+            return
+        with atomic_path(out) as tmp:
+            tmp.write_text(text)
+
+    return make_units
+
+
+def register(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
+    """Mount ``run``, ``demo`` and the hidden ``make-units`` on ``app``."""
+    app.command("run")(build_run_command(pipeline))
+    app.command("demo")(build_demo_command(pipeline))
+    app.command("make-units", hidden=True)(build_make_units_command(pipeline))

@@ -1,0 +1,147 @@
+"""``merg3r run`` and ``merg3r demo``: every stage in one process, resumable, with a summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from merg3r_flow.cli.app import build_app, run_cli
+from merg3r_flow.errors import ConfigError
+from merg3r_flow.pipeline import default_pipeline
+from merg3r_flow.workflow import merge_overrides, parse_settings
+
+FAST = [
+    "--set", "embed.backend=histogram",
+    "--set", "partition.subset_size=6",
+    "--set", "partition.overlap=2",
+    "--set", "match.features=sift",
+]  # fmt: skip
+
+
+def cli(*argv: object) -> int:
+    return run_cli(build_app(), [str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from merg3r_flow.synth import SynthOptions, generate
+
+    out = tmp_path_factory.mktemp("run") / "data"
+    generate(
+        SynthOptions(
+            scene="turntable", num_frames=12, width=96, height=72, texture_size=64, seed=1
+        ),
+        out,
+    )
+    return out
+
+
+def test_parse_settings_types_and_errors() -> None:
+    pipe = default_pipeline()
+    got = parse_settings(
+        ["partition.subset_size=60", "match.features=sift", "embed.skip-bad=true"], pipe
+    )
+    assert got == {
+        "partition": {"subset_size": 60},
+        "match": {"features": "sift"},
+        "embed": {"skip_bad": True},
+    }
+    assert parse_settings(["infer-subset.backend_options={noise: 1.5}"], pipe) == {
+        "infer-subset": {"backend_options": {"noise": 1.5}}
+    }
+    with pytest.raises(ConfigError, match="did you mean 'partition'"):
+        parse_settings(["partiton.subset_size=3"], pipe)
+    with pytest.raises(ConfigError, match=r"STAGE\.KEY=VALUE"):
+        parse_settings(["subset_size=3"], pipe)
+    assert merge_overrides({"a": {"x": 1, "y": 2}}, {"a": {"y": 3}, "b": {}}) == {
+        "a": {"x": 1, "y": 3},
+        "b": {},
+    }
+
+
+def test_run_every_stage_then_noop(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    w = tmp_path / "w"
+    code = cli("run", dataset / "images", "-w", w, "--model", "simulated", *FAST)
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    names = default_pipeline().names
+    for name in names:
+        assert (w / name / "manifest.json").is_file(), name
+        assert name in out.out  # the summary table has a row per stage
+    assert f"{len(names)} of {len(names)} stages ran" in out.out
+    # the options were recorded as the stages' command-line overrides
+    manifest = json.loads((w / "partition" / "manifest.json").read_text())
+    assert manifest["cli_overrides"] == {"subset_size": 6, "overlap": 2}
+    assert (
+        json.loads((w / "infer-subset" / "manifest.json").read_text())["params"]["backend"]
+        == "simulated"
+    )
+
+    # status agrees: everything fresh (it re-applies the recorded overrides)
+    assert cli("status", w, "--json") == 0
+    states = json.loads(capsys.readouterr().out)
+    assert {s["state"] for s in states} == {"fresh"}
+
+    # a second run is a no-op
+    code = cli("run", dataset / "images", "-w", w, "--model", "simulated", *FAST)
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert f"0 of {len(names)} stages ran" in out.out
+
+    # one changed option reruns that stage and what follows, nothing before it
+    code = cli(
+        "run", dataset / "images", "-w", w, "--model", "simulated", *FAST,
+        "--set", "track.min_length=3", "--upto", "track",
+    )  # fmt: skip
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert f"1 of {names.index('track') + 1} stages ran" in out.out
+
+
+def test_run_errors_are_one_line(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli("run", tmp_path / "nope", "-w", tmp_path / "w") == 2
+    assert "no such image folder" in capsys.readouterr().err
+    assert cli("run", dataset / "images", "-w", tmp_path / "w", "--upto", "alignn") == 2
+    assert "did you mean 'align'" in capsys.readouterr().err
+    assert cli("run", dataset / "images", "-w", tmp_path / "w", "--set", "order.kk=3") == 2
+    err = capsys.readouterr().err
+    assert "kk" in err and len(err.strip().splitlines()) == 1
+
+
+def test_demo_small(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The demo path on a small scene with fast backends (the README's default demo is run by
+    .ci/run)."""
+    folder = tmp_path / "demo"
+    code = cli(
+        "demo", folder, "--frames", "12", "--scene", "turntable",
+        "--set", "infer-subset.backend=simulated", *FAST,
+    )  # fmt: skip
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    metrics = json.loads((folder / "work" / "eval" / "metrics.json").read_text())
+    assert metrics["num_registered"] >= 8
+    assert str(folder / "work" / "eval" / "metrics.json") in out.out
+    assert "ATE" in out.out
+    # rerun: the scene is reused and every stage is fresh
+    code = cli(
+        "demo", folder, "--frames", "12", "--scene", "turntable",
+        "--set", "infer-subset.backend=simulated", *FAST,
+    )  # fmt: skip
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "reusing the synthetic scene" in out.err
+    assert "stages ran" in out.out and " 0 of " in out.out
+
+
+def test_demo_refuses_a_foreign_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "demo" / "data").mkdir(parents=True)
+    (tmp_path / "demo" / "data" / "mine.txt").write_text("user data")
+    assert cli("demo", tmp_path / "demo", "--frames", "12") == 2
+    assert "not a synthetic dataset" in capsys.readouterr().err
+    assert (tmp_path / "demo" / "data" / "mine.txt").is_file()

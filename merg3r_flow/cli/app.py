@@ -132,12 +132,14 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
 def _register_tools(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
     """Commands that are not pipeline stages."""
     from merg3r_flow.cli.eval import eval_command
+    from merg3r_flow.cli.inspect_cmds import register as register_inspect_commands
     from merg3r_flow.cli.schemas_cmd import schemas_command
     from merg3r_flow.cli.synth import synth_command
 
     app.command("synth")(synth_command)
     app.command("eval")(eval_command)
     app.command("schemas")(schemas_command)
+    register_inspect_commands(app, pipeline)
 
 
 def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:

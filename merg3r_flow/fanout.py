@@ -139,7 +139,7 @@ def run_fanned(
     log: Log = lambda _msg: None,
 ) -> Any:
     """Run the selected (default: all) stale units, then write the stage manifest if complete."""
-    from merg3r_flow.runner import RunOutcome, _now, build_manifest
+    from merg3r_flow.runner import RunOutcome, _now, build_manifest, verify_upstream
 
     assert spec.units is not None and spec.run_unit is not None
     name = spec.name
@@ -164,6 +164,7 @@ def run_fanned(
         os.utime(ws.manifest_path(name))
         return RunOutcome(name, False, "fresh", state.manifest)
 
+    verify_upstream(ws, spec, upstream)
     params_hash = hash_json(params.model_dump(mode="json"))
     todo = [u for u in chosen if force or unit_state(ws, name, u, params_hash) is not None]
     ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing

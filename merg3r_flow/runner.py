@@ -13,13 +13,14 @@ from pydantic import BaseModel
 
 from merg3r_flow import __version__
 from merg3r_flow.config import check_sections, params_dict
-from merg3r_flow.errors import StageError
+from merg3r_flow.errors import ArtifactError, StageError
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.lock import stage_lock
-from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, Unit
+from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec, Unit
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
+    StageState,
     external_inputs,
     pipeline_status,
     read_manifest,
@@ -56,6 +57,25 @@ def hash_outputs(directory: Path, outputs: list[str], what: str) -> dict[str, Ou
             raise RuntimeError(f"{what} reported output {rel} but did not write it")
         records[rel] = OutputRecord(hash=hash_tree(target), bytes=tree_size(target))
     return records
+
+
+def verify_upstream(ws: Workspace, spec: StageSpec, upstream: dict[str, StageState]) -> None:
+    """Rehash the outputs of ``spec``'s upstream stages before the stage reads them.
+
+    Freshness checks compare sizes only; this catches a same-size change (a tampered or
+    bit-rotted artifact) before it is used. Raises ArtifactError naming the artifact.
+    """
+    for up in spec.upstream:
+        manifest = upstream[up].manifest
+        assert manifest is not None
+        for rel, record in manifest.outputs.items():
+            if hash_tree(ws.stage_dir(up) / rel) != record.hash:
+                raise ArtifactError(
+                    f"stage '{spec.name}' cannot use {ws.stage_dir(up) / rel}: its content does "
+                    f"not match the hash in the manifest of '{up}' (changed since it was "
+                    f"written); rerun `merg3r {up} {ws.root} --force` with the options it was "
+                    "run with"
+                )
 
 
 def build_manifest(
@@ -153,6 +173,7 @@ def run_stage(
             os.utime(ws.manifest_path(name))  # settles Make, whose targets are the manifests
             return RunOutcome(name, False, "fresh", state.manifest)
         reason = "forced" if force else state.reason
+        verify_upstream(ws, spec, upstream)
         ws.manifest_path(name).unlink(missing_ok=True)
         clean_temporaries(out_dir)
         started = _now()

@@ -139,7 +139,11 @@ def run(ctx: StageContext) -> StageResult:
     images = read_aligned(ctx.inputs["align"])
     all_cams = read_table(ctx.inputs["align"] / "cameras.parquet", AlignedCameraRow).to_pylist()
     if not len(o["track_id"]):
-        raise InputError(f"{obs_path}: no track observations; nothing to adjust")
+        raise InputError(
+            f"{obs_path}: no track observations, nothing to adjust: no two images share a "
+            f"matched feature ({len(all_cams)} catalogued); a scene needs at least two "
+            f"overlapping images (see `merg3r inspect {ctx.workspace.root} match`)"
+        )
 
     track_ids = t["track_id"].astype(np.int64)
     order = np.argsort(track_ids)

@@ -156,6 +156,8 @@ def _pool_dense(matrix: np.ndarray, max_side: int) -> tuple[np.ndarray, int]:
 
 
 def _order_section(ws: Workspace) -> list[str]:
+    from merg3r_flow.catalog import check_relpath
+    from merg3r_flow.errors import InputError
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup, OrderRow
     from merg3r_flow.schemas.artifacts import SimilarityGroup as Sim
     from merg3r_flow.store import open_zarr, read_table
@@ -176,7 +178,10 @@ def _order_section(ws: Workspace) -> list[str]:
     tiles = []
     for r in picked:
         name = relpath.get(r["image_id"], f"image {r['image_id']}")
-        jpeg = plots.thumbnail_jpeg(root / name)
+        try:  # a catalogue path leaving the image folder is never read
+            jpeg = plots.thumbnail_jpeg(root / check_relpath(name))
+        except InputError:
+            jpeg = None
         reason = r["outlier_reason"] or ""
         label = f"outlier: {reason.split(':')[0]}" if r["is_outlier"] else f"rank {r['rank']}"
         tip = f"{name}: {reason}" if r["is_outlier"] else name

@@ -9,8 +9,6 @@ element is returned (other elements, e.g. faces, are parsed past or ignored).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -67,8 +65,8 @@ def write_ply(
     """Write a binary little-endian PLY point cloud, atomically.
 
     Args:
-        path: output file; its folder is created. Written to a temporary sibling, then
-            ``os.replace``-d into place.
+        path: output file; its folder is created. Written to a temporary sibling, fsynced,
+            then ``os.replace``-d into place (``merg3r_flow.store.atomic_path``).
         xyz: [P, 3] point positions (float32 kept as ``float``, other dtypes as ``double``).
         normals: optional [P, 3] normals (same dtype rule), written as ``nx ny nz``.
         rgb: optional [P, 3] colours 0..255, written as uchar ``red green blue``.
@@ -128,16 +126,13 @@ def write_ply(
     header.append("end_header")
     blob = ("\n".join(header) + "\n").encode("ascii")
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(blob)
-            fh.write(data.tobytes())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    from merg3r_flow.store import atomic_path
+
+    # the store's temporaries are fsynced and named so that a rerun removes those of a killed
+    # writer (clean_temporaries)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(blob)
+        fh.write(data.tobytes())
 
 
 class _Element:

@@ -1,0 +1,132 @@
+"""Bad inputs through the CLI that the stage tests do not already cover: one image, a tampered
+upstream artifact of unchanged size, subsets that register no frame.
+
+Covered elsewhere: empty folder, missing folder, zero-byte / truncated / non-image files and
+duplicates (tests/stages/test_front_stages.py, tests/embed/test_catalog.py), tiny images, EXIF
+orientation, gray / RGBA / 16-bit (tests/embed/test_imageio.py), unicode and spaces
+(tests/embed/test_catalog.py), N <= subset size and two images (test_front_stages.py), NaN /
+infinite model output (tests/stages/test_infer_subset.py), truncated or schema-mismatched
+artifacts (tests/core/test_store.py, tests/core/test_runner.py), distractor frames
+(tests/ordering/test_order_quality.py).
+"""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import bench_crash as bc
+from merg3r_flow.backends import registry
+from merg3r_flow.cli.app import build_app, run_cli
+from merg3r_flow.staleness import tree_size
+
+
+def cli(*argv: object) -> int:
+    return run_cli(build_app(), [str(a) for a in argv])
+
+
+def _error(capsys: pytest.CaptureFixture[str]) -> str:
+    """The one error line, last on stderr (``run`` prints its progress before it)."""
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert [x for x in lines if x.startswith("error:")] == lines[-1:], lines
+    return lines[-1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return bc.make_dataset(tmp_path_factory.mktemp("bad") / "data", frames=12).parent
+
+
+@pytest.fixture(scope="module")
+def front(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A workspace run through partition."""
+    w = tmp_path_factory.mktemp("front") / "w"
+    assert cli("run", dataset / "images", "-w", w, *bc.FAST, "--upto", "partition") == 0
+    return w
+
+
+def test_one_image_fails_with_a_clear_reason(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "data"
+    shutil.copytree(dataset / "gt", data / "gt")
+    (data / "images").mkdir()
+    first = sorted((dataset / "images").iterdir())[0]
+    shutil.copy(first, data / "images" / first.name)
+    w = tmp_path / "w"
+    assert cli("run", data / "images", "-w", w, *bc.FAST) == 2
+    err = _error(capsys)
+    assert "no two images share a matched feature" in err
+    assert "a scene needs at least two overlapping images" in err
+    assert (w / "track" / "manifest.json").is_file()  # every stage before it ran
+    assert not (w / "bundle-adjust" / "manifest.json").exists()
+
+
+def _tamper_keeping_size(zarr_path: Path) -> None:
+    """Swap two descriptors so that the group's bytes change but its size does not."""
+    import zarr
+
+    before = tree_size(zarr_path)
+    group = zarr.open_group(str(zarr_path), mode="r+")
+    original = group["descriptors"][...]
+    for i, j in itertools.combinations(range(original.shape[0]), 2):
+        swapped = original.copy()
+        swapped[[i, j]] = swapped[[j, i]]
+        group["descriptors"][...] = swapped
+        if tree_size(zarr_path) == before:
+            return
+    raise AssertionError("no swap kept the size")
+
+
+def test_a_same_size_tampered_upstream_is_refused_before_use(
+    dataset: Path, front: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Freshness compares sizes; a stage about to read an upstream artifact rehashes it."""
+    w = tmp_path / "w"
+    shutil.copytree(front, w)
+    descriptors = w / "embed" / "descriptors.zarr"
+    _tamper_keeping_size(descriptors)
+    order_manifest = (w / "order" / "manifest.json").read_text()
+    capsys.readouterr()
+    # a plain stage and the fanned-out infer-subset
+    for argv in (("order", w, "--force"), ("infer-subset", w, "--backend", "simulated")):
+        assert cli(*argv) == 2
+        err = _error(capsys)
+        assert f"cannot use {descriptors}: its content does not match the hash" in err
+        assert f"rerun `merg3r embed {w} --force` with the options it was run with" in err
+    # refused before anything was touched: the old order output stands, nothing was inferred
+    assert (w / "order" / "manifest.json").read_text() == order_manifest
+    assert not (w / "infer-subset").exists()
+    argv = ("--images", dataset / "images", "--backend", "histogram")
+    assert cli("embed", w, "--force", *argv) == 0
+    capsys.readouterr()
+    assert cli("order", w) == 0  # embed is deterministic: the repaired output is the old one
+    assert "fresh, nothing to do" in capsys.readouterr().out
+
+
+def test_subsets_that_register_no_frame(
+    front: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A model that returns NaN for every frame: infer-subset degrades (nothing registered),
+    align stops with one line."""
+    import pyarrow.parquet as pq
+
+    monkeypatch.setitem(
+        registry.BACKENDS, "fake", registry.BackendEntry("tests.stages.fake_backend", "test")
+    )
+    w = tmp_path / "w"
+    shutil.copytree(front, w)
+    sizes = pq.read_table(w / "partition" / "subsets.parquet")["subset_id"].to_numpy()
+    positions = list(range(int(np.bincount(sizes).min())))
+    (w / "merg3r.yaml").write_text(
+        f"infer-subset:\n  backend: fake\n  backend_options:\n    nan_frames: {positions}\n"
+    )
+    assert cli("infer-subset", w) == 0
+    out = capsys.readouterr().out
+    assert "registered=0" in out
+    assert cli("align", w) == 2
+    assert _error(capsys) == "error: no subset registered any frame: nothing to align"

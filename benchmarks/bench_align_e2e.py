@@ -1,14 +1,20 @@
 """End to end `align` on synthetic house walk-throughs with the `simulated` backend.
 
 synth -> embed (histogram) -> order -> partition -> infer-subset (simulated, noise levels) ->
-align (pose_graph / chain / cameras-only decision) -> eval. Reports, per configuration, the ATE
-of the aligned cameras (Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames
-the backend made catastrophically wrong) against the injected translation noise ``sigma_t``
-(RMS camera-centre error per frame), the RRE (deg) and AUC@30 of `merg3r eval`, the fallback
-and pair counts, and the align time. Prints a table and writes
+align -> eval. Align variants: ``pose_graph`` (the default: per pair the better of the dense
+fit and the shared cameras on held-out shared cameras, robust pose graph), ``chain`` (same
+pairs, naive breadth-first chaining), ``dense-only`` (the dense fit whenever trusted) and
+``cameras-only`` (the shared cameras' transform). Partitions: ``interleave`` (a chain of
+subsets) and ``sliding`` with an overlap above half a window (subset s shares frames with s + 1
+and s + 2: a graph with cycles). Reports, per configuration, the ATE of the aligned cameras
+(Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames the backend made
+catastrophically wrong) against the injected translation noise ``sigma_t`` (RMS camera-centre
+error per frame), the RRE (deg) and AUC@30 of `merg3r eval`, the pair methods, the frames the
+pair checks rejected, and the align time. Prints a table and writes
 benchmarks/results/bench_align_e2e.json.
 
     .venv/bin/python benchmarks/bench_align_e2e.py [--sizes 200 2000] [--width 160 --height 120]
+        [--configs interleave:mild interleave:medium interleave:outliers sliding:mild]
 """
 
 from __future__ import annotations
@@ -46,8 +52,10 @@ NOISE = {
 ALIGN = {
     "pose_graph": ([], {}),
     "chain": (["--solver", "chain"], {}),
-    "cameras-only": ([], {"pair": {"decision": {"min_points": 10**9}}}),
+    "dense-only": ([], {"pair": {"evidence": "dense"}}),
+    "cameras-only": ([], {"pair": {"evidence": "cameras"}}),
 }
+CONFIGS = ["interleave:mild", "interleave:medium", "interleave:outliers", "sliding:mild"]
 
 
 def cli(*argv: object) -> None:
@@ -91,7 +99,13 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=120)
     ap.add_argument("--subset-size", type=int, default=40)
     ap.add_argument("--overlap", type=int, default=5)
+    ap.add_argument("--sliding-overlap", type=int, default=30)
+    ap.add_argument("--configs", nargs="+", default=CONFIGS, help="partition:noise")
+    ap.add_argument("--aligns", nargs="+", default=list(ALIGN))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_align_e2e.json"))
+    ap.add_argument(
+        "--merge", action="store_true", help="keep --out's rows of other sizes/configurations"
+    )
     args = ap.parse_args()
     rows = []
     root = Path(tempfile.mkdtemp(prefix="bench_align_e2e_"))
@@ -106,18 +120,22 @@ def main() -> None:
             cli("order", base)
             t_prep = time.perf_counter() - t0
             partitions = {
-                f"interleave T={args.subset_size} O={args.overlap}": [
-                    "--subset-size", args.subset_size, "--overlap", args.overlap],
-                f"sliding T={args.subset_size} O={args.subset_size // 2}": [
+                "interleave": (f"interleave T={args.subset_size} O={args.overlap}", [
+                    "--subset-size", args.subset_size, "--overlap", args.overlap]),
+                "sliding": (f"sliding T={args.subset_size} O={args.sliding_overlap}", [
                     "--strategy", "sliding", "--subset-size", args.subset_size,
-                    "--overlap", args.subset_size // 2],
+                    "--overlap", args.sliding_overlap]),
             }  # fmt: skip
-            for pname, pargs in partitions.items():
+            wanted = [c.split(":") for c in args.configs]
+            for key, (pname, pargs) in partitions.items():
+                noises = [nz for k, nz in wanted if k == key]
+                if not noises:
+                    continue
                 pw = root / f"p_{n}_{len(rows)}"
                 shutil.copytree(base, pw)
                 cli("partition", pw, *pargs)
                 for noise, opts in NOISE.items():
-                    if pname.startswith("sliding") and noise != "mild":
+                    if noise not in noises:
                         continue
                     nw = root / f"n_{n}_{len(rows)}"
                     shutil.copytree(pw, nw)
@@ -129,20 +147,29 @@ def main() -> None:
                     inf = infos(nw)
                     outliers = {int(i) for x in inf for i in json.loads(x["outlier_image_ids"])}
                     sigma_t = opts.get("translation_noise", 0.01) * float(inf[0]["scene_scale"])
-                    for aname, (aargs, acfg) in ALIGN.items():
+                    for aname in args.aligns:
+                        aargs, acfg = ALIGN[aname]
                         (nw / "merg3r.yaml").write_text(json.dumps({**cfg, "align": acfg}))
                         t2 = time.perf_counter()
-                        cli("align", nw, *aargs)
+                        cli("align", nw, "--force", *aargs)
                         t_align = time.perf_counter() - t2
                         cli("eval", nw, "-r", data)
                         m = json.loads((nw / "eval" / "metrics.json").read_text())["cameras"]
                         pairs = read_table(nw / "align" / "pairs.parquet", AlignedPairRow)
                         pairs = pairs.to_pylist()
+                        summary = json.loads((nw / "align" / "manifest.json").read_text())
+                        summary = summary["summary"]
+                        methods = {}
+                        for p in pairs:
+                            methods[p["method"]] = methods.get(p["method"], 0) + 1
                         rows.append({
                             "frames": n, "partition": pname, "noise": noise, "align": aname,
                             "subsets": len(inf), "pairs": len(pairs),
-                            "fallbacks": sum(p["method"] == "cameras" for p in pairs),
+                            "fallbacks": sum(p["fallback"] for p in pairs),
                             "failed": sum(p["method"] == "failed" for p in pairs),
+                            "methods": methods, "solver": summary.get("method"),
+                            "rejected_frames": summary.get("rejected_frames", 0),
+                            "suspect_images": summary.get("suspect_images", 0),
                             "sigma_t": sigma_t, "ate": m["trajectory"]["ate"],
                             "ate_inliers": ate(nw, data, outliers),
                             "rre_deg": m["trajectory"]["rre"], "auc30": m["auc"]["AUC@30"],
@@ -152,7 +179,8 @@ def main() -> None:
                         r = rows[-1]
                         print(
                             f"{n:5d} {pname:24s} {noise:8s} {aname:12s} pairs={r['pairs']:3d} "
-                            f"fb={r['fallbacks']:3d} ATE={r['ate']:.4f} ATE*={r['ate_inliers']:.4f}"
+                            f"{methods} rej={r['rejected_frames']} "
+                            f"ATE={r['ate']:.4f} ATE*={r['ate_inliers']:.4f}"
                             f" ({r['ate_inliers'] / sigma_t:.2f} sigma_t) RRE={r['rre_deg']:.2f} "
                             f"AUC30={r['auc30']:.1f} t={t_align:.1f}s",
                             flush=True,
@@ -160,17 +188,25 @@ def main() -> None:
                     shutil.rmtree(nw)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    print("\n| frames | partition | noise | align | pairs | fallbacks | sigma_t | ATE | ATE* | "
-          "ATE*/sigma_t | RRE (deg) | AUC@30 | align (s) |")  # fmt: skip
+    print("\n| frames | partition | noise | align | pairs (dense/cameras/hybrid) | rejected | "
+          "sigma_t | ATE | ATE* | ATE*/sigma_t | RRE (deg) | AUC@30 | align (s) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['frames']} | {r['partition']} | {r['noise']} | {r['align']} | {r['pairs']} | "
-              f"{r['fallbacks']} | {r['sigma_t']:.3f} | {r['ate']:.3f} | {r['ate_inliers']:.3f} | "
-              f"{r['ate_inliers'] / r['sigma_t']:.2f} | {r['rre_deg']:.2f} | {r['auc30']:.1f} | "
-              f"{r['align_s']:.1f} |")  # fmt: skip
+        m = r["methods"]
+        split = f"{m.get('dense-irls', 0)}/{m.get('cameras', 0)}/{m.get('hybrid', 0)}"
+        print(f"| {r['frames']} | {r['partition']} | {r['noise']} | {r['align']} | "
+              f"{r['pairs']} ({split}) | {r['rejected_frames']} | {r['sigma_t']:.3f} | "
+              f"{r['ate']:.3f} | {r['ate_inliers']:.3f} | {r['ate_inliers'] / r['sigma_t']:.2f} | "
+              f"{r['rre_deg']:.2f} | {r['auc30']:.1f} | {r['align_s']:.1f} |")  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
-                                    "rows": rows}, indent=1))  # fmt: skip
+    runs = [{k: str(v) for k, v in vars(args).items()}]
+    if args.merge and args.out.exists():
+        old = json.loads(args.out.read_text())
+        key = lambda r: (r["frames"], r["partition"], r["noise"], r["align"])  # noqa: E731
+        new = {key(r) for r in rows}
+        rows = [r for r in old.get("rows", []) if key(r) not in new] + rows
+        runs = old.get("runs", [old.get("args", {})]) + runs
+    args.out.write_text(json.dumps({"runs": runs, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,12 +1,16 @@
 """Stage ``align``: bring every subset into one world frame, and one camera per image.
 
-For each pair of subsets sharing registered images, a Sim(3) ``a_from_b`` is fitted by IRLS
-(Huber, scale-aware) on the shared frames' lifted pixels, or from the shared cameras when the
-dense correspondences are too few or too inconsistent. The pairwise transforms are combined
-into ``world_from_subset`` per subset: chained along a maximum-weight spanning tree from the
-best-connected reference subset, then refined by a robust Sim(3) pose graph when the subset
-graph has cycles. Disconnected components: the largest is kept, the others are reported.
-Images in several subsets get one fused camera; images no subset registered stay unregistered.
+For each pair of subsets sharing registered images, the shared frames are first checked
+against each other (a frame catastrophically wrong in either subset is left out), then a
+Sim(3) ``a_from_b`` is fitted by IRLS (Huber, scale-aware) on the kept frames' lifted pixels
+and compared, on left-out shared cameras, with the shared cameras' own transform (with and
+without the depth maps' scale); the best is used (``pair.evidence``). The pairwise transforms
+are combined into ``world_from_subset`` per subset: chained along a maximum-weight spanning
+tree from the best-connected reference subset, then refined by a robust Sim(3) pose graph
+when the subset graph has cycles. Disconnected components: the largest is kept, the others
+are reported. Images in several subsets get one fused camera (not from a subset whose
+estimate every pair check rejected, when another subset has one); images no subset
+registered stay unregistered.
 
 Reads: ``infer-subset/subset_KKKK/prediction.zarr``, ``embed/catalog.parquet``.
 Writes: ``align/subsets.parquet``, ``align/pairs.parquet``, ``align/cameras.parquet``.
@@ -58,7 +62,7 @@ def run(ctx: StageContext) -> StageResult:
         spanning_tree,
     )
     from merg3r_flow.align.pairwise import align_pair
-    from merg3r_flow.align.views import SubsetView, frame_scores
+    from merg3r_flow.align.views import SubsetView, camera_centers, frame_scores
     from merg3r_flow.errors import InputError
     from merg3r_flow.schemas.artifacts import (
         AlignedCameraRow,
@@ -89,7 +93,12 @@ def run(ctx: StageContext) -> StageResult:
         if p.a_from_b is not None
     ]
     nodes = [s for s, r in registered.items() if len(r)]
-    results = solve_world_frames(nodes, edges, params.pose_graph, reference=params.reference)
+    centres = {
+        s: camera_centers(views[s].cam_from_world[views[s].registered]).mean(axis=0) for s in nodes
+    }
+    results = solve_world_frames(
+        nodes, edges, params.pose_graph, reference=params.reference, centres=centres
+    )
     kept = results[0]
     world = dict(kept.world_from_subset)
     if params.solver == "chain" and len(world) > 1:
@@ -119,7 +128,7 @@ def run(ctx: StageContext) -> StageResult:
             "inlier_fraction": None if p.fit is None else float(p.fit.inlier_fraction),
             "median_residual": None if p.fit is None else float(p.fit.median_residual),
             "iterations": 0 if p.fit is None else int(p.fit.iterations),
-            "fallback": p.method == "cameras",
+            "fallback": p.method in ("cameras", "hybrid"),
             "method": {"dense": "dense-irls"}.get(p.method, p.method),
             "reason": p.reason or None,
             "scale": None if sim is None else float(sim[0]),
@@ -127,6 +136,21 @@ def run(ctx: StageContext) -> StageResult:
             "translation": None if sim is None else _flat(sim[2]),
         })  # fmt: skip
     write_rows(ctx.out_dir / "pairs.parquet", AlignedPairRow, pair_rows)
+
+    accepted: dict[tuple[int, int], int] = {}
+    rejected: dict[tuple[int, int], int] = {}
+    for p in pairs:
+        if p.a_from_b is None:
+            continue
+        for ids, book in ((p.kept_image_ids, accepted), (p.rejected_image_ids, rejected)):
+            for image_id in ids.tolist():
+                for sub in (p.subset_a, p.subset_b):
+                    book[(image_id, sub)] = book.get((image_id, sub), 0) + 1
+
+    def suspect(sub: int, ids: list[int]) -> np.ndarray:
+        return np.array(
+            [rejected.get((i, sub), 0) > 0 and accepted.get((i, sub), 0) == 0 for i in ids], bool
+        )
 
     parts = []
     for s, view in views.items():
@@ -138,6 +162,7 @@ def run(ctx: StageContext) -> StageResult:
             image_ids=view.image_ids[reg], subset_ids=np.full(int(reg.sum()), s, np.int64),
             cam_from_world=subset_cameras_to_world(view.cam_from_world[reg], world[s]),
             K_original=k_orig[reg], score=frame_scores(view)[reg],
+            suspect=suspect(s, view.image_ids[reg].tolist()),
         ))  # fmt: skip
     catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow).to_pylist()
     usable = [r for r in catalog if r["usable"]]
@@ -160,7 +185,11 @@ def run(ctx: StageContext) -> StageResult:
         outputs=["subsets.parquet", "pairs.parquet", "cameras.parquet"],
         summary={
             "subsets": len(views), "aligned_subsets": len(world), "pairs": len(pairs),
-            "fallbacks": sum(p.method == "cameras" for p in pairs),
+            "fallbacks": sum(p.method in ("cameras", "hybrid") for p in pairs),
+            "pair_methods": {m: sum(p.method == m for p in pairs) for m in sorted(
+                {p.method for p in pairs})},
+            "rejected_frames": int(sum(p.rejected_image_ids.size for p in pairs)),
+            "suspect_images": int(np.sum(fused.suspect & fused.registered)),
             "failed_pairs": sum(p.method == "failed" for p in pairs),
             "components": len(results), "registered_images": int(fused.registered.sum()),
             "images": len(all_ids), "method": "chain" if params.solver == "chain" else kept.method,

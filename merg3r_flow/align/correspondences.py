@@ -15,7 +15,7 @@ on both sides; its weight is ``sqrt(c_a c_b)`` of the normalised confidences.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -79,6 +79,11 @@ class Correspondences:
             units; ``None`` without candidates) — a characteristic length of each subset.
         depth_a, depth_b: [N] z-depth of each kept pair on each side (subset units), the
             per-point length that makes residuals relative; ``None`` when not recorded.
+        frame_depth_ratio: [S] median ``z_a / z_b`` over each shared frame's candidates (NaN
+            for a frame without candidates); ``None`` when not recorded.
+        extent_a: RMS distance of ALL of subset a's registered camera centres to the shared
+            cameras' centroid (a's units): the lever arm over which an error of ``a_from_b``
+            reaches the rest of the subset; ``None`` when not recorded.
     """
 
     subset_a: int
@@ -99,6 +104,8 @@ class Correspondences:
     depth_scale_b: float | None
     depth_a: np.ndarray | None = None
     depth_b: np.ndarray | None = None
+    frame_depth_ratio: np.ndarray | None = None
+    extent_a: float | None = None
 
     @property
     def n_points(self) -> int:
@@ -117,6 +124,39 @@ class Correspondences:
     def centers_b(self) -> np.ndarray:
         """[S, 3] shared cameras' centres in subset b's frame."""
         return camera_centers(self.cam_from_world_b)
+
+    def restrict(self, frames: np.ndarray) -> Correspondences:
+        """The correspondences of the shared frames ``frames`` only ([S] bool mask).
+
+        Kept pairs, cameras and per-frame ratios are restricted and ``frame`` is re-indexed
+        into the kept frames; ``n_samples``/``n_candidates`` and the depth scales stay those of
+        all frames; ``depth_ratio`` becomes the median of the kept frames' ratios when known.
+        """
+        m = np.asarray(frames, bool).reshape(-1)
+        if m.shape != (self.n_shared,):
+            raise ValueError(f"restrict: mask must be [{self.n_shared}], got {m.shape}")
+        new_index = np.cumsum(m) - 1
+        keep = m[self.frame]
+        ratio = self.depth_ratio
+        fdr = None if self.frame_depth_ratio is None else self.frame_depth_ratio[m]
+        if fdr is not None and np.any(np.isfinite(fdr)):
+            ratio = float(np.median(fdr[np.isfinite(fdr)]))
+        return replace(
+            self,
+            points_a=self.points_a[keep],
+            points_b=self.points_b[keep],
+            weights=self.weights[keep],
+            conf_a=self.conf_a[keep],
+            conf_b=self.conf_b[keep],
+            frame=new_index[self.frame[keep]],
+            shared_image_ids=self.shared_image_ids[m],
+            cam_from_world_a=self.cam_from_world_a[m],
+            cam_from_world_b=self.cam_from_world_b[m],
+            depth_ratio=ratio,
+            depth_a=None if self.depth_a is None else self.depth_a[keep],
+            depth_b=None if self.depth_b is None else self.depth_b[keep],
+            frame_depth_ratio=fdr,
+        )
 
 
 def shared_image_ids(a: SubsetView, b: SubsetView) -> np.ndarray:
@@ -208,13 +248,22 @@ def shared_correspondences(
     S = shared.shape[0]
     cfw_a = a.cam_from_world[[a.row(i) for i in shared.tolist()]].reshape(S, 3, 4)
     cfw_b = b.cam_from_world[[b.row(i) for i in shared.tolist()]].reshape(S, 3, 4)
+    extent_a = None
+    if S:
+        all_a = camera_centers(a.cam_from_world[a.registered])
+        all_a = all_a[np.all(np.isfinite(all_a), axis=1)]
+        shared_a = camera_centers(cfw_a)
+        shared_a = shared_a[np.all(np.isfinite(shared_a), axis=1)]
+        if len(all_a) and len(shared_a):
+            d = all_a - shared_a.mean(axis=0)
+            extent_a = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
     if not fr:
         empty3 = np.zeros((0, 3))
         empty = np.zeros(0)
         return Correspondences(
             a.subset_id, b.subset_id, empty3, empty3.copy(), empty, empty.copy(), empty.copy(),
             np.zeros(0, np.int64), shared, cfw_a, cfw_b, n_samples, 0, None, None, None,
-            empty.copy(), empty.copy(),
+            empty.copy(), empty.copy(), np.full(S, np.nan), extent_a,
         )  # fmt: skip
     points_a = np.concatenate(pa)
     points_b = np.concatenate(pb)
@@ -222,7 +271,11 @@ def shared_correspondences(
     cdb = np.concatenate(cb)
     frame = np.concatenate(fr)
     n_candidates = int(points_a.shape[0])
-    depth_ratio = float(np.median(cda[:, 1] / cdb[:, 1]))
+    ratio = cda[:, 1] / cdb[:, 1]
+    depth_ratio = float(np.median(ratio))
+    frame_ratio = np.full(S, np.nan)
+    for k in np.unique(frame).tolist():
+        frame_ratio[k] = float(np.median(ratio[frame == k]))
     depth_scale_a = float(np.median(cda[:, 1]))
     depth_scale_b = float(np.median(cdb[:, 1]))
     na, ta = normalise_confidence(cda[:, 0], opts.normalisation)
@@ -249,4 +302,6 @@ def shared_correspondences(
         depth_scale_b=depth_scale_b,
         depth_a=cda[keep, 1],
         depth_b=cdb[keep, 1],
+        frame_depth_ratio=frame_ratio,
+        extent_a=extent_a,
     )

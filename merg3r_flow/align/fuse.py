@@ -44,6 +44,8 @@ class CameraEstimates:
         cam_from_world: [M, 3, 4] world-frame poses.
         K_original: [M, 3, 3] intrinsics at the original resolution (pixels, OpenCV centres).
         score: [M] >= 0 comparable confidence of the estimate (e.g. :func:`frame_scores`).
+        suspect: [M] bool, estimates known to be inconsistent with the other subsets (e.g.
+            rejected by every pair check that saw them); ``None``: none is.
     """
 
     image_ids: np.ndarray
@@ -51,6 +53,12 @@ class CameraEstimates:
     cam_from_world: np.ndarray
     K_original: np.ndarray
     score: np.ndarray
+    suspect: np.ndarray | None = None
+
+    def suspect_mask(self) -> np.ndarray:
+        """[M] bool ``suspect`` (all False when ``None``)."""
+        m = np.asarray(self.image_ids).shape[0]
+        return np.zeros(m, bool) if self.suspect is None else np.asarray(self.suspect, bool)
 
     @staticmethod
     def concatenate(parts: list[CameraEstimates]) -> CameraEstimates:
@@ -58,10 +66,11 @@ class CameraEstimates:
         if not parts:
             return CameraEstimates(
                 np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 4)),
-                np.zeros((0, 3, 3)), np.zeros(0),
+                np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0, bool),
             )  # fmt: skip
         return CameraEstimates(
-            *(np.concatenate([getattr(p, k) for p in parts]) for k in CameraEstimates._fields())
+            *(np.concatenate([getattr(p, k) for p in parts]) for k in CameraEstimates._fields()),
+            suspect=np.concatenate([p.suspect_mask() for p in parts]),
         )
 
     @staticmethod
@@ -83,6 +92,8 @@ class FusedCameras:
         rotation_spread_deg: [N] largest angle between an estimate and the fused rotation.
         center_spread: [N] largest distance between an estimate's centre and the fused centre
             (world units); 0 for a single estimate, NaN where unregistered.
+        suspect: [N] bool, the fused camera rests on suspect estimates only (no subset has a
+            consistent estimate of the image).
     """
 
     image_ids: np.ndarray
@@ -93,6 +104,7 @@ class FusedCameras:
     chosen_subset: np.ndarray
     rotation_spread_deg: np.ndarray
     center_spread: np.ndarray
+    suspect: np.ndarray | None = None
 
 
 def fuse_cameras(
@@ -100,6 +112,7 @@ def fuse_cameras(
 ) -> FusedCameras:
     """Fuse estimates per image.
 
+    Suspect estimates (``estimates.suspect``) are used only when an image has no other.
     ``best``: the highest-scoring estimate (ties: lowest subset id). ``average``: rotation =
     score-weighted chordal L2 mean, centre = score-weighted mean, intrinsics = score-weighted
     mean (uniform weights when all scores are 0). Images of ``image_ids`` without an estimate
@@ -125,26 +138,31 @@ def fuse_cameras(
     est_K = np.asarray(estimates.K_original, np.float64)
     est_s = np.asarray(estimates.score, np.float64)
     est_sub = np.asarray(estimates.subset_ids, np.int64)
+    est_bad = estimates.suspect_mask()
+    bad = np.zeros(n, bool)
     for k, ms in groups.items():
         ms_arr = np.array(sorted(ms, key=lambda m: (-est_s[m], est_sub[m])), np.int64)
-        best = ms_arr[0]
+        good = ms_arr[~est_bad[ms_arr]]
+        bad[k] = good.size == 0
+        use = ms_arr if good.size == 0 else good
+        best = use[0]
         reg[k] = True
         chosen[k] = est_sub[best]
         sources[k] = tuple(sorted(int(s) for s in est_sub[ms_arr]))
-        if opts.mode == "best" or len(ms_arr) == 1:
+        if opts.mode == "best" or len(use) == 1:
             P[k], K[k] = est_P[best], est_K[best]
         else:
-            w = est_s[ms_arr]
-            w = np.ones(len(ms_arr)) if w.sum() <= 0 else w / w.sum()
-            Rs = est_P[ms_arr, :, :3]
+            w = est_s[use]
+            w = np.ones(len(use)) if w.sum() <= 0 else w / w.sum()
+            Rs = est_P[use, :, :3]
             R = project_to_rotation(np.einsum("m,mij->ij", w, Rs))
-            C = w @ camera_centers(est_P[ms_arr])
+            C = w @ camera_centers(est_P[use])
             P[k] = np.concatenate([R, (-R @ C)[:, None]], axis=1)
-            K[k] = np.einsum("m,mij->ij", w, est_K[ms_arr])
+            K[k] = np.einsum("m,mij->ij", w, est_K[use])
         rot_spread[k] = float(
             np.degrees(np.max(relative_rotation_angle(P[k][None, :, :3], est_P[ms_arr, :, :3])))
         )
         c_spread[k] = float(
             np.max(np.linalg.norm(camera_centers(est_P[ms_arr]) - camera_centers(P[k]), axis=1))
         )
-    return FusedCameras(ids, P, K, reg, sources, chosen, rot_spread, c_spread)
+    return FusedCameras(ids, P, K, reg, sources, chosen, rot_spread, c_spread, bad)

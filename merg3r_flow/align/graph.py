@@ -11,13 +11,26 @@ consistent), as ``[rotvec(E) / sigma_rot, t(E) / (scale_b sigma_t), log s(E) / s
 characteristic length ``scale_b``. The robust weight is Cauchy's ``1 / (1 + (|e| / c)^2)`` of
 the edge's whitened residual norm (per-edge, not per-component, robustness), re-evaluated at
 every Levenberg-Marquardt iteration.
+
+Subset origins are arbitrary (a random gauge may put one several scene sizes away from its
+cameras) and ``t(E)`` is measured at b's origin, where a rotation disagreement is multiplied by
+that distance: :func:`optimise_centred` re-centres every subset on its cameras first (on the
+simulated benchmark's 11-subset cyclic graph this took the pose graph from 3.2 to 0.42 sigma_t
+of alignment error; the best spanning tree gives 0.53).
+
+Optionally (``estimate_sigmas_rounds``) the configured sigmas only start the solve: with
+enough redundant edges their levels are re-measured from the edge residuals (robustly, per
+block) and the graph re-solved, since their *ratio* decides how a cycle's disagreement is
+shared between rotation and translation. Before re-centring this took the simulated 17-subset
+graph from 2.3 to 1.2 sigma_t; once centred it changes nothing there (0.86 vs 0.87), so it is
+off by default.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict, deque
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -186,6 +199,21 @@ class PoseGraphOptions(BaseModel):
     robust_c: float = Field(3.0, gt=0.0, description="robust kernel width (whitened units)")
     max_iter: int = Field(100, ge=1, description="most Levenberg-Marquardt iterations")
     tol: float = Field(1e-12, gt=0.0, description="stop when the step norm is below this")
+    estimate_sigmas_rounds: int = Field(
+        0,
+        ge=0,
+        description="re-estimate the three sigmas from the edge residuals and re-solve, this "
+        "many times (the fixed sigmas only set the first round); 0 keeps them fixed. Their "
+        "ratio decides how rotation and translation disagreements are traded along cycles",
+    )
+    min_sigma_inflation: float = Field(
+        2.0,
+        ge=1.0,
+        description="re-estimated sigmas are at least this times the measured edge noise",
+    )
+    min_redundancy: int = Field(
+        5, ge=1, description="edges beyond a spanning tree needed to re-estimate the sigmas"
+    )
 
 
 @dataclass(frozen=True)
@@ -200,7 +228,10 @@ class PoseGraphResult:
         rotation_error_deg, translation_error_rel, log_scale_error: [E] final per-edge
             disagreement ``E`` (degrees; translation / scale_b; |log s|).
         robust_weight: [E] final robust weights (1 for tree edges).
-        outer_iterations: Levenberg-Marquardt iterations run (0 unless pose_graph).
+        outer_iterations: Levenberg-Marquardt iterations run, all sigma rounds together (0
+            unless pose_graph).
+        sigmas: [3] the final sigmas (rotation deg, translation / scale_b, log scale), empty
+            unless pose_graph.
     """
 
     reference: int
@@ -212,6 +243,7 @@ class PoseGraphResult:
     log_scale_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
     robust_weight: np.ndarray = field(default_factory=lambda: np.zeros(0))
     outer_iterations: int = 0
+    sigmas: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def subset_ids(self) -> list[int]:
@@ -258,6 +290,31 @@ def _right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * S + coef[:, None, None] * (S @ S)
 
 
+def _sigmas_from_residuals(
+    raw: np.ndarray, n_edges: int, redundancy: int, configured: np.ndarray, min_inflation: float
+) -> np.ndarray:
+    """[7] noise levels (rotation rad x3, translation / scale_b x3, log-scale) from the
+    unwhitened edge residuals ``raw`` [E, 7].
+
+    Per block, the residual level is the median squared norm over the chi-square median of the
+    block's dimension (robust to a few bad edges), inflated by ``E / redundancy`` for the
+    parameters fitted away. The three levels keep their measured ratios but are scaled up
+    together by ``k = max(min_inflation, min_block(configured / level))``: as loose as the
+    configured sigmas allow (so good edges stay far inside the robust kernel), never tighter
+    than ``min_inflation`` times the measured noise.
+    """
+    from scipy.stats import chi2
+
+    inflate = n_edges / max(redundancy, 1)
+    level = np.empty(7)
+    for cols in ((0, 1, 2), (3, 4, 5), (6,)):
+        sq = np.sum(raw[:, cols] ** 2, axis=1)
+        var = float(np.median(sq)) / float(chi2.median(len(cols))) * inflate
+        level[list(cols)] = max(np.sqrt(var), 1e-9 * float(configured[cols[0]]))
+    k = max(min_inflation, float(np.min(configured / level)))
+    return k * level
+
+
 def optimise_pose_graph(
     reference: int,
     edges: Sequence[Edge],
@@ -298,6 +355,7 @@ def optimise_pose_graph(
         [np.radians(opts.rotation_sigma_deg)] * 3 + [opts.translation_sigma] * 3
         + [opts.log_scale_sigma]
     )  # fmt: skip
+    configured = sig.copy()
     ls = np.array([np.log(initial[n][0]) for n in free] + [0.0])  # index -1 = reference
     Rs = np.stack([np.asarray(initial[n][1], np.float64) for n in free] + [np.eye(3)])
     ts = np.stack([np.asarray(initial[n][2], np.float64) for n in free] + [np.zeros(3)])
@@ -359,50 +417,59 @@ def optimise_pose_graph(
         n_ls[:k] = ls[:k] + d[:, 6]
         return n_ls, n_R, n_t
 
-    r, sE, RE, tE = residual(ls, Rs, ts)
-    robust, cost = kernel(r)
-    lam = 1e-6
-    it = 0
     n_par = 7 * len(free)
     rows_e = np.repeat(np.arange(E) * 7, 49).reshape(E, 7, 7) + np.arange(7)[None, :, None]
     cols_off = np.tile(np.arange(7), 7).reshape(7, 7)[None]
-    for it in range(1, opts.max_iter + 1 if n_par else 1):  # noqa: B007
-        Ja, Jb = jacobian(sE, RE, tE, r[:, :3] * sig[:3])
-        data, rows, cols = [], [], []
-        for J, idx in ((Ja, ia), (Jb, ib)):
-            m = idx >= 0
-            data.append(J[m].ravel())
-            rows.append(rows_e[m].ravel())
-            cols.append((7 * idx[m][:, None, None] + cols_off).ravel())
-        J = coo_matrix(
-            (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(7 * E, n_par),
-        ).tocsr()
-        wr = np.repeat(w_edge * robust, 7)
-        JtW = J.T.multiply(wr[None, :]).tocsr()
-        H = (JtW @ J).tocsc()
-        g = JtW @ r.ravel()
-        diag = H.diagonal()
-        improved = False
-        for _ in range(20):
-            A = H + identity(n_par, format="csc").multiply(lam * np.maximum(diag, 1e-12))
-            delta = -spsolve(A.tocsc(), g)
-            cand = retract(delta)
-            r_c, sE_c, RE_c, tE_c = residual(*cand)
-            rob_c, cost_c = kernel(r_c)
-            if cost_c <= cost:
-                ls, Rs, ts = cand
-                r, sE, RE, tE, robust = r_c, sE_c, RE_c, tE_c, rob_c
-                step_small = float(np.linalg.norm(delta)) < opts.tol
-                improved = cost_c < cost
-                cost = cost_c
-                lam = max(lam / 10.0, 1e-12)
+    redundancy = E - len(free)  # edges beyond a spanning tree
+    rounds = 1 + (opts.estimate_sigmas_rounds if redundancy >= opts.min_redundancy else 0)
+    it = total_it = 0
+    r, sE, RE, tE = residual(ls, Rs, ts)
+    for rnd in range(rounds):
+        if rnd > 0:
+            sig[:] = _sigmas_from_residuals(
+                r * sig, E, redundancy, configured, opts.min_sigma_inflation
+            )
+            r, sE, RE, tE = residual(ls, Rs, ts)
+        robust, cost = kernel(r)
+        lam = 1e-6
+        for it in range(1, opts.max_iter + 1 if n_par else 1):  # noqa: B007
+            Ja, Jb = jacobian(sE, RE, tE, r[:, :3] * sig[:3])
+            data, rows, cols = [], [], []
+            for J, idx in ((Ja, ia), (Jb, ib)):
+                m = idx >= 0
+                data.append(J[m].ravel())
+                rows.append(rows_e[m].ravel())
+                cols.append((7 * idx[m][:, None, None] + cols_off).ravel())
+            J = coo_matrix(
+                (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                shape=(7 * E, n_par),
+            ).tocsr()
+            wr = np.repeat(w_edge * robust, 7)
+            JtW = J.T.multiply(wr[None, :]).tocsr()
+            H = (JtW @ J).tocsc()
+            g = JtW @ r.ravel()
+            diag = H.diagonal()
+            improved = False
+            for _ in range(20):
+                A = H + identity(n_par, format="csc").multiply(lam * np.maximum(diag, 1e-12))
+                delta = -spsolve(A.tocsc(), g)
+                cand = retract(delta)
+                r_c, sE_c, RE_c, tE_c = residual(*cand)
+                rob_c, cost_c = kernel(r_c)
+                if cost_c <= cost:
+                    ls, Rs, ts = cand
+                    r, sE, RE, tE, robust = r_c, sE_c, RE_c, tE_c, rob_c
+                    step_small = float(np.linalg.norm(delta)) < opts.tol
+                    improved = cost_c < cost
+                    cost = cost_c
+                    lam = max(lam / 10.0, 1e-12)
+                    break
+                lam *= 10.0
+            else:
                 break
-            lam *= 10.0
-        else:
-            break
-        if step_small or not improved:
-            break
+            if step_small or not improved:
+                break
+        total_it += it
     world: dict[int, Sim3] = {reference: identity_sim3()}
     for n, k in col.items():
         world[n] = (float(np.exp(ls[k])), Rs[k].copy(), ts[k].copy())
@@ -416,7 +483,61 @@ def optimise_pose_graph(
         translation_error_rel=tr,
         log_scale_error=lse,
         robust_weight=robust,
-        outer_iterations=it,
+        outer_iterations=total_it,
+        sigmas=np.array([np.degrees(sig[0]), sig[3], sig[6]]),
+    )
+
+
+def _translation(c: np.ndarray) -> Sim3:
+    return 1.0, np.eye(3), np.asarray(c, np.float64)
+
+
+def optimise_centred(
+    reference: int,
+    edges: Sequence[Edge],
+    initial: Mapping[int, Sim3],
+    centres: Mapping[int, np.ndarray],
+    options: PoseGraphOptions | None = None,
+) -> PoseGraphResult:
+    """:func:`optimise_pose_graph` with every subset's frame re-centred on ``centres[s]``.
+
+    A subset's origin is arbitrary and may lie far from its cameras; the edge residual's
+    translation is measured at the origin of subset b, so a rotation disagreement shows up in
+    it multiplied by that distance and the rotation/translation whitening (and the sigmas
+    measured from it) no longer describe the errors at the cameras. Re-centring
+    (``x = x' + c_s``) measures every disagreement where the subset's cameras are:
+    ``a'_from_b' = T(-c_a) a_from_b T(c_b)``, ``W'_s = W_s T(c_s)``, and afterwards
+    ``W_s = T(c_ref) W'_s T(-c_s)`` keeps the reference at the identity.
+
+    Args:
+        centres: subset id -> [3] a point near its cameras (subset units), e.g. their
+            centroid; subsets without one keep their origin.
+    """
+    zero = np.zeros(3)
+    c = {n: np.asarray(centres.get(n, zero), np.float64) for n in initial}
+    moved = [
+        Edge(
+            e.a, e.b,
+            compose_sim3(compose_sim3(_translation(-c[e.a]), e.a_from_b), _translation(c[e.b])),
+            e.weight, e.scale_a, e.scale_b,
+        )
+        for e in edges
+    ]  # fmt: skip
+    init = {n: compose_sim3(W, _translation(c[n])) for n, W in initial.items()}
+    res = optimise_pose_graph(reference, moved, init, options)
+    back = {
+        n: compose_sim3(compose_sim3(_translation(c[reference]), W), _translation(-c[n]))
+        for n, W in res.world_from_subset.items()
+    }
+    back[reference] = identity_sim3()
+    rot, tr, lse = _edge_errors(back, edges)
+    return replace(
+        res,
+        world_from_subset=back,
+        edges=list(edges),
+        rotation_error_deg=rot,
+        translation_error_rel=tr,
+        log_scale_error=lse,
     )
 
 
@@ -426,13 +547,16 @@ def solve_world_frames(
     options: PoseGraphOptions | None = None,
     *,
     reference: int | None = None,
+    centres: Mapping[int, np.ndarray] | None = None,
 ) -> list[PoseGraphResult]:
     """World frames of every connected component, largest component first.
 
     Each component gets its own reference (``reference`` when it lies in it, else
     :func:`pick_reference`), is chained along its maximum-weight spanning tree, and, when it has
-    cycles, refined by :func:`optimise_pose_graph`. Isolated subsets are ``single`` components;
-    the caller keeps the largest component and reports the others.
+    cycles, refined by :func:`optimise_pose_graph` (:func:`optimise_centred` when ``centres``,
+    subset id -> a point near its cameras in its units, are given: recommended). Isolated
+    subsets are ``single`` components; the caller keeps the largest component and reports the
+    others.
     """
     node_list = sorted({int(n) for n in nodes} | {e.a for e in edges} | {e.b for e in edges})
     pairs = [(e.a, e.b, e.weight) for e in edges]
@@ -456,5 +580,8 @@ def solve_world_frames(
                 PoseGraphResult(ref, init, "tree", list(sub), rot, tr, lse, np.ones(len(sub)))
             )
             continue
-        out.append(optimise_pose_graph(ref, sub, init, options))
+        if centres is None:
+            out.append(optimise_pose_graph(ref, sub, init, options))
+        else:
+            out.append(optimise_centred(ref, sub, init, centres, options))
     return out

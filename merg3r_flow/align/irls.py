@@ -279,6 +279,7 @@ def irls_sim3(
     *,
     scale: float | None = None,
     point_scale: np.ndarray | None = None,
+    initial: Sim3 | None = None,
 ) -> Sim3Fit:
     """Robust ``dst ≈ s R src + t`` (see the module docstring).
 
@@ -293,6 +294,8 @@ def irls_sim3(
             z-depth of each point in the destination subset): residuals are then relative,
             ``r_i / point_scale_i`` (see the module docstring); points whose ``point_scale``
             is not finite and positive are dropped. Default: ``scale`` for every point.
+        initial: start the IRLS here instead of the robust initialisation (e.g. a fit of
+            nearly the same points, for leave-one-out refits).
 
     Raises:
         DegenerateAlignmentError: fewer than 3 usable points, or ``src`` or ``dst`` collinear.
@@ -339,7 +342,7 @@ def irls_sim3(
         rho = np.where(u <= rel_delta, 0.5 * u * u, rel_delta * (u - 0.5 * rel_delta))
         return float(w @ rho) * ref_scale**2  # in destination units^2 as before
 
-    sim = _initialise(src, dst, w, opts, ps)
+    sim = _initialise(src, dst, w, opts, ps) if initial is None else initial
     r = _residuals(sim, src, dst)
     cost = cost_of(r / ps)
     converged = False

@@ -18,6 +18,8 @@ from merg3r_flow.geometry.sim3 import apply_sim3, compose_sim3, invert_sim3
 from tests.align.scene import intrinsics, make_view, orbit_cameras, random_sim3
 
 W, H = 320, 240
+#: the dense fit whenever it is trusted (the held-out choice prefers exact cameras here)
+DENSE = PairOptions(evidence="dense")
 
 
 def _pair(rng: np.random.Generator, scale_a: float, scale_b: float, **kw_b):
@@ -47,7 +49,7 @@ def test_points_correspond_through_two_prediction_resolutions() -> None:
     gap = np.linalg.norm(apply_sim3(a_from_b, corr.points_b) - corr.points_a, axis=1)
     assert np.median(gap) < 1e-6 * corr.depth_scale_a
     assert corr.depth_ratio == pytest.approx(a_from_b[0], rel=1e-3)
-    fit = align_pair(a, b)
+    fit = align_pair(a, b, DENSE)
     assert fit.method == "dense"
     rot, s_err, t_err = _err(fit.a_from_b, a_from_b)
     assert rot < 0.01 and s_err < 1e-4 and t_err < 1e-3  # plane creases blend a little
@@ -56,7 +58,9 @@ def test_points_correspond_through_two_prediction_resolutions() -> None:
 def test_same_resolution_nearest_lookup_is_exact() -> None:
     rng = np.random.default_rng(1)
     a, b, a_from_b = _pair(rng, 0.5, 0.5)
-    opts = PairOptions(correspondences=CorrespondenceOptions(interpolation="nearest"))
+    opts = PairOptions(
+        correspondences=CorrespondenceOptions(interpolation="nearest"), evidence="dense"
+    )
     fit = align_pair(a, b, opts)
     rot, s_err, t_err = _err(fit.a_from_b, a_from_b)
     assert rot < 1e-4 and s_err < 1e-6 and t_err < 1e-6  # float32 depth maps
@@ -72,11 +76,13 @@ def test_low_confidence_garbage_is_filtered_by_the_percentile() -> None:
     depth[:, :, : int(0.6 * w)] *= 1.5
     conf[:, :, : int(0.6 * w)] *= 0.1
     bad = SubsetView(**{**_fields(b), "depth": depth, "confidence": conf})
-    kept = align_pair(a, bad)
+    kept = align_pair(a, bad, DENSE)
     assert kept.method == "dense"
     assert kept.fit is not None and kept.fit.inlier_fraction > 0.99  # no garbage kept
     assert _err(kept.a_from_b, a_from_b)[1] < 1e-5
-    everything = PairOptions(correspondences=CorrespondenceOptions(percentile=0.0))
+    everything = PairOptions(
+        correspondences=CorrespondenceOptions(percentile=0.0), evidence="dense"
+    )
     unfiltered = align_pair(a, bad, everything)
     assert unfiltered.n_points > 2 * kept.n_points
     # the garbage (depth x 1.5 about each camera, 60% of the points) is itself nearly
@@ -108,12 +114,12 @@ def test_sparse_depth_falls_back_to_cameras() -> None:
     sparse = np.zeros_like(np.array(b.depth))
     sparse[:, ::40, ::40] = np.array(b.depth)[:, ::40, ::40]
     b2 = SubsetView(**{**_fields(b), "depth": sparse, "confidence": (sparse > 0) * 1.0})
-    fit = align_pair(a, b2)
+    fit = align_pair(a, b2, DENSE)
     assert fit.method == "cameras"
     assert "correspondences" in fit.reason
     rot, s_err, t_err = _err(fit.a_from_b, a_from_b)
     assert rot < 1e-6 and s_err < 1e-6 and t_err < 1e-6
-    assert 0 < fit.weight < align_pair(a, b).weight
+    assert 0 < fit.weight < align_pair(a, b, DENSE).weight
 
 
 def test_no_shared_frames_fails_without_nan() -> None:

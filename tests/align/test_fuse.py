@@ -76,3 +76,21 @@ def test_average_mode_weights_rotation_and_centre() -> None:
 def test_empty_estimates_leave_everything_unregistered() -> None:
     out = fuse_cameras(CameraEstimates.concatenate([]), np.array([1, 2]))
     assert not out.registered.any() and out.source_subsets == [(), ()]
+
+
+def test_suspect_estimates_are_used_only_when_nothing_else_is() -> None:
+    est, base, _ = _estimates(np.random.default_rng(3))
+    # image 10: subset 1 scores higher but is suspect -> subset 0; image 12: both suspect ->
+    # the usual rule (tie -> lowest id), flagged suspect
+    flagged = CameraEstimates(
+        est.image_ids, est.subset_ids, est.cam_from_world, est.K_original, est.score,
+        suspect=np.array([False, False, True, True, False, True]),
+    )  # fmt: skip
+    out = fuse_cameras(flagged, np.array([10, 11, 12]))
+    assert out.chosen_subset.tolist() == [0, 0, 0]
+    assert np.array_equal(out.cam_from_world[0], base[0])
+    assert out.suspect.tolist() == [False, False, True]
+    avg = fuse_cameras(flagged, np.array([10]), FusionOptions(mode="average"))
+    assert np.allclose(avg.cam_from_world[0], base[0])  # the suspect estimate is not averaged
+    both = CameraEstimates.concatenate([flagged, est])  # a part without flags: none suspect
+    assert both.suspect is not None and both.suspect.tolist() == [*flagged.suspect, *[False] * 6]

@@ -17,7 +17,7 @@ from merg3r_flow.align.graph import (
     spanning_tree,
 )
 from merg3r_flow.geometry.rotations import relative_rotation_angle, rotation_about_axis
-from merg3r_flow.geometry.sim3 import compose_sim3, invert_sim3
+from merg3r_flow.geometry.sim3 import apply_sim3, compose_sim3, invert_sim3
 from tests.align.scene import random_sim3
 
 
@@ -128,7 +128,8 @@ def test_redundant_graph_rejects_the_corrupted_edge() -> None:
             edges.append(_edge(truth, k, k + d, noise=_corruption() if (k, d) == (3, 1) else noise))
     naive = chain(0, [e for e in edges if e.b == e.a + 1])
     naive_err = _max_error(naive, truth, 0)
-    (sol,) = solve_world_frames(range(12), edges)
+    fixed = PoseGraphOptions(estimate_sigmas_rounds=0)  # the kernel with the configured sigmas
+    (sol,) = solve_world_frames(range(12), edges, fixed)
     rot, pos = _max_error(sol.world_from_subset, truth, sol.reference)
     assert rot < 0.5 and pos < 0.02
     assert naive_err[0] > 10.0
@@ -176,4 +177,79 @@ def test_pose_graph_of_100_subsets_with_noisy_edges() -> None:
     sol = optimise_pose_graph(0, edges, init, opts)
     # averaging over the redundant edges beats chaining the consecutive ones
     assert _max_error(sol.world_from_subset, truth, 0)[0] < _max_error(init, truth, 0)[0]
-    assert 0 < sol.outer_iterations < opts.max_iter
+    assert 0 < sol.outer_iterations < (1 + opts.estimate_sigmas_rounds) * opts.max_iter
+
+
+def test_sigmas_are_re_measured_from_the_edge_residuals() -> None:
+    # rotation noise 0.2 deg per axis, translation 0.004 per axis (world units = 1 / scale_b),
+    # log-scale 0.002: the configured 1 deg / 0.01 / 0.01 have the wrong ratios
+    truth = _truth(30, 10)
+    rng = np.random.default_rng(11)
+    edges = []
+    for k in range(30):
+        for d in (1, 2, 3):
+            if k + d < 30:
+                w = rng.normal(scale=np.radians(0.2), size=3)
+                noise = (
+                    float(np.exp(rng.normal(scale=0.002))),
+                    rotation_about_axis(w, float(np.linalg.norm(w))),
+                    rng.normal(scale=0.004, size=3),
+                )
+                edges.append(_edge(truth, k, k + d, noise=noise))
+    (sol,) = solve_world_frames(range(30), edges, PoseGraphOptions(estimate_sigmas_rounds=2))
+    assert sol.method == "pose_graph" and sol.sigmas.shape == (3,)
+    rot_deg, trans, log_s = sol.sigmas
+    k = PoseGraphOptions().min_sigma_inflation
+    # measured ratios (the common inflation aside) within 30% of the injected ones
+    assert rot_deg / trans == pytest.approx(0.2 / 0.004, rel=0.3)
+    assert trans / log_s == pytest.approx(0.004 / 0.002, rel=0.3)
+    assert trans >= k * 0.004 * 0.7
+    (fixed,) = solve_world_frames(range(30), edges, PoseGraphOptions(estimate_sigmas_rounds=0))
+    assert np.allclose(fixed.sigmas, [1.0, 0.01, 0.01])
+
+
+def test_far_away_subset_origins_do_not_bias_the_pose_graph() -> None:
+    # every subset's cameras sit near its own point c_k, far (tens of units) from its origin;
+    # edge noise is applied where the cameras are. Measured at the origins, a 0.1 deg rotation
+    # disagreement looks like a large translation one, so the un-centred graph trades them
+    # wrongly; re-centred on the cameras it averages the redundant edges properly.
+    from merg3r_flow.align.graph import optimise_centred
+
+    n = 12
+    rng = np.random.default_rng(12)
+    truth = {k: random_sim3(rng) for k in range(n)}
+    centres = {k: rng.normal(scale=30.0, size=3) for k in range(n)}  # subset units
+    edges = []
+    for k in range(n):
+        for d in (1, 2, 3):
+            if k + d >= n:
+                continue
+            a, b = k, k + d
+            m = compose_sim3(invert_sim3(truth[a]), truth[b])
+            # noise about c_a: T(c_a) N T(-c_a), rotation 0.1 deg, translation 1e-3
+            noise = (
+                1.0,
+                rotation_about_axis(rng.normal(size=3), np.radians(0.1)),
+                rng.normal(scale=1e-3, size=3),
+            )
+            t_c = (1.0, np.eye(3), centres[a])
+            about = compose_sim3(compose_sim3(t_c, noise), invert_sim3(t_c))
+            m = compose_sim3(about, m)
+            edges.append(Edge(a, b, m, 1.0, 1.0, 1.0))
+
+    def camera_error(world: dict) -> float:
+        g = compose_sim3(truth[0], invert_sim3(world[0]))
+        return max(
+            float(np.linalg.norm(apply_sim3(compose_sim3(g, world[k]), centres[k])
+                                 - apply_sim3(truth[k], centres[k])))
+            for k in world
+        )  # fmt: skip
+
+    init = chain(0, [e for e in edges if e.b == e.a + 1])
+    plain = optimise_pose_graph(0, edges, init)
+    centred = optimise_centred(0, edges, init, centres)
+    assert centred.world_from_subset[0][0] == 1.0 and not np.any(centred.world_from_subset[0][2])
+    assert camera_error(centred.world_from_subset) < 0.5 * camera_error(plain.world_from_subset)
+    assert camera_error(centred.world_from_subset) < camera_error(init)
+    # the reported per-edge errors refer to the original (un-centred) edges
+    assert centred.edges == edges and np.all(centred.rotation_error_deg < 1.0)

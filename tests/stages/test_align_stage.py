@@ -8,6 +8,7 @@ multiplicative depth noise; these tests check that ``align`` undoes the gauges.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -70,6 +71,16 @@ def _infos(w: Path) -> dict[int, dict]:
     return out
 
 
+def _shared_images(w: Path) -> list[set[int]]:
+    """Per pair of subsets, the images both registered."""
+    regs = []
+    for unit in sorted((w / "infer-subset").glob("subset_*")):
+        group, _ = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
+        ids = np.asarray(group["image_ids"][...])
+        regs.append(set(ids[np.asarray(group["registered"][...])].tolist()))
+    return [a & b for i, a in enumerate(regs) for b in regs[i + 1 :] if a & b]
+
+
 def _ate(w: Path, data: Path, exclude: set[int] = frozenset()) -> float:
     """RMSE of the aligned camera centres after a Sim(3) fit to the truth (truth's units)."""
     cams = read_table(w / "align" / "cameras.parquet", AlignedCameraRow).to_pylist()
@@ -98,7 +109,7 @@ def clean(partitioned: tuple[Path, Path], tmp_path_factory: pytest.TempPathFacto
     return _workspace(w, tmp_path_factory.mktemp("clean") / "w")
 
 
-def test_mild_noise_aligns_densely_and_close_to_the_injected_noise(
+def test_mild_noise_aligns_close_to_the_injected_noise(
     partitioned: tuple[Path, Path], clean: Path
 ) -> None:
     data, _ = partitioned
@@ -109,9 +120,12 @@ def test_mild_noise_aligns_densely_and_close_to_the_injected_noise(
     assert len(subsets) >= 4 and all(s["aligned"] for s in subsets)
     assert sum(s["is_reference"] for s in subsets) == 1
     assert len(pairs) >= len(subsets) - 1
-    dense = [p for p in pairs if p["method"] == "dense-irls"]
-    assert len(dense) >= 0.8 * len(pairs), [p["reason"] for p in pairs]
-    assert all(p["inlier_fraction"] > 0.9 for p in dense)
+    # every pair compared the dense fit with the cameras on held-out shared cameras and
+    # records which it used; the dense fits themselves are clean
+    assert all(p["method"] in ("dense-irls", "cameras", "hybrid") for p in pairs)
+    assert all("held-out dense" in p["reason"] for p in pairs), [p["reason"] for p in pairs]
+    assert all(p["fallback"] == (p["method"] != "dense-irls") for p in pairs)
+    assert all(p["inlier_fraction"] > 0.9 for p in pairs)
     # distractors: in the catalogue, never registered by the simulated backend, and stay so
     unregistered = [c for c in cams if not c["registered"]]
     assert len(unregistered) >= DISTRACTORS
@@ -127,6 +141,26 @@ def test_mild_noise_aligns_densely_and_close_to_the_injected_noise(
     assert ate == pytest.approx(_ate(clean, data), rel=1e-3)
     assert sigma_t * 0.5 < ate < 4.0 * sigma_t, (ate, sigma_t)
     assert metrics["cameras"]["trajectory"]["rre"] < 4.0  # degrees; 1 deg injected per frame
+
+
+def test_held_out_choice_is_as_good_as_the_better_evidence(
+    partitioned: tuple[Path, Path], clean: Path, tmp_path: Path
+) -> None:
+    # per pair, the dense fit and the camera transforms are compared on left-out shared
+    # cameras: the result must not be worse than using either source alone everywhere
+    data, _ = partitioned
+    w = tmp_path / "w"
+    shutil.copytree(clean, w)
+    ates = {}
+    for evidence in ("held_out", "dense", "cameras"):
+        (w / "merg3r.yaml").write_text(json.dumps({"align": {"pair": {"evidence": evidence}}}))
+        assert cli("align", w, "--force") == 0
+        pairs = read_table(w / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+        if evidence != "held_out":
+            want = "dense-irls" if evidence == "dense" else "cameras"
+            assert all(p["method"] == want for p in pairs), [p["reason"] for p in pairs]
+        ates[evidence] = _ate(w, data)
+    assert ates["held_out"] < 1.15 * min(ates["dense"], ates["cameras"]), ates
 
 
 def test_chain_solver_runs(partitioned: tuple[Path, Path], clean: Path, tmp_path: Path) -> None:
@@ -155,9 +189,43 @@ def test_catastrophic_frames_stay_bounded(
     subsets = read_table(bad / "align" / "subsets.parquet", AlignedSubsetRow).to_pylist()
     assert all(s["aligned"] for s in subsets)
     sigma_t = 0.01 * float(next(iter(_infos(bad).values()))["scene_scale"])
+    # the pair checks leave out exactly the shared frames that are wrong in either subset
+    pairs = read_table(bad / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+    rejected = set()
+    for p in pairs:
+        match = re.search(r"frames \[([0-9, ]+)\] inconsistent", p["reason"] or "")
+        if match:
+            rejected |= {int(i) for i in match.group(1).split(",")}
+    shared = {i for u in _shared_images(bad) for i in u}
+    assert outliers & shared  # the check has something to find
+    assert rejected == outliers & shared, (rejected, outliers & shared)
     # the outlier frames' own cameras are wrong by construction: judge the others
     ate = _ate(bad, data, outliers)
     assert ate < 4.0 * sigma_t, (ate, sigma_t, _ate(clean, data, outliers))
+
+
+def test_cycles_pose_graph_beats_chaining(partitioned: tuple[Path, Path], tmp_path: Path) -> None:
+    # sliding windows overlapping by more than half a window: subset s shares frames with
+    # s + 1 and s + 2, so the subset graph has cycles
+    data, w = partitioned
+    cyc = tmp_path / "cyc"
+    shutil.copytree(w, cyc)
+    assert cli("partition", cyc, "--strategy", "sliding", "--subset-size", 30,
+               "--overlap", 20, "--force") == 0  # fmt: skip
+    assert cli("infer-subset", cyc, "--backend", "simulated") == 0
+    assert cli("align", cyc) == 0
+    pairs = read_table(cyc / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+    subsets = read_table(cyc / "align" / "subsets.parquet", AlignedSubsetRow).to_pylist()
+    assert len(pairs) > len(subsets) - 1  # cycles
+    assert any(p["subset_b"] - p["subset_a"] >= 2 for p in pairs)
+    manifest = json.loads((cyc / "align" / "manifest.json").read_text())
+    assert manifest["summary"]["method"] == "pose_graph", manifest["summary"]
+    pose_graph = _ate(cyc, data)
+    assert cli("align", cyc, "--solver", "chain", "--force") == 0
+    chained = _ate(cyc, data)
+    sigma_t = 0.01 * float(next(iter(_infos(cyc).values()))["scene_scale"])
+    assert pose_graph < chained, (pose_graph, chained, sigma_t)
+    assert pose_graph < 3.0 * sigma_t
 
 
 def test_reference_option(clean: Path, tmp_path: Path) -> None:

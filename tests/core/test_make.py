@@ -10,11 +10,12 @@ from pathlib import Path
 
 import pytest
 
+from merg3r_flow.pipeline import default_pipeline
 from tests.conftest import REPO_ROOT
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="GNU make not installed")
 
-STAGES = ("embed", "order", "partition", "infer-subset", "align", "match", "track")
+STAGES = tuple(default_pipeline().names)  # all nine
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +48,7 @@ def make(data: Path, work: Path, *flags: str, **variables: str) -> str:
         "PARTITION_ARGS=--subset-size 6 --overlap 2",
         "INFER_ARGS=--backend simulated",
         "MATCH_ARGS=--features sift",
+        "BA_ARGS=--iterations 30",
     ]
     args += [f"{k}={v}" for k, v in variables.items()]
     proc = subprocess.run(
@@ -72,28 +74,34 @@ def ran(output: str) -> list[str]:
     ]
 
 
-def mtimes(work: Path) -> dict[str, int]:
-    return {s: (work / s / "manifest.json").stat().st_mtime_ns for s in STAGES}
+def mtimes(work: Path, stages: tuple[str, ...] = STAGES) -> dict[str, int]:
+    return {s: (work / s / "manifest.json").stat().st_mtime_ns for s in stages}
+
+
+#: the staleness rules are the same for every stage: this test stops at align (fewer commands);
+#: the fan-out test below runs all nine
+UPTO = "align"
+FIRST = STAGES[: STAGES.index(UPTO) + 1]
 
 
 def test_make_runs_stale_stages_only(dataset: Path, tmp_path: Path) -> None:
     work = tmp_path / "work"
-    assert ran(make(dataset, work)) == list(STAGES)
-    before = mtimes(work)
+    assert ran(make(dataset, work, UPTO)) == list(FIRST)
+    before = mtimes(work, FIRST)
 
     # nothing changed: no stage command at all, manifests untouched
-    assert ran(make(dataset, work)) == []
-    assert mtimes(work) == before
+    assert ran(make(dataset, work, UPTO)) == []
+    assert mtimes(work, FIRST) == before
 
     # one stage's parameter: that stage and what depends on it
-    out = make(dataset, work, ORDER_ARGS="--k 4")
+    out = make(dataset, work, UPTO, ORDER_ARGS="--k 4")
     assert ran(out)[:3] == ["order", "partition", "infer-subset"]
     assert "embed" not in ran(out)
-    assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == []
+    assert ran(make(dataset, work, UPTO, ORDER_ARGS="--k 4")) == []
 
     # a configuration-file change is a parameter change too
     (work / "merg3r.yaml").write_text("partition:\n  seed: 1\n")
-    assert ran(make(dataset, work, ORDER_ARGS="--k 4"))[:2] == ["partition", "infer-subset"]
+    assert ran(make(dataset, work, UPTO, ORDER_ARGS="--k 4"))[:2] == ["partition", "infer-subset"]
 
     # an input image changed: everything reruns from embed
     image = sorted((dataset / "images").iterdir())[0]
@@ -101,7 +109,7 @@ def test_make_runs_stale_stages_only(dataset: Path, tmp_path: Path) -> None:
     try:
         image.write_bytes(data + b"\0")  # same pixels, new file size and mtime
         os.utime(image)
-        assert ran(make(dataset, work, ORDER_ARGS="--k 4")) == list(STAGES)
+        assert ran(make(dataset, work, UPTO, ORDER_ARGS="--k 4")) == list(FIRST)
     finally:
         image.write_bytes(data)
 
@@ -131,7 +139,7 @@ def test_make_fans_out_one_target_per_subset(dataset: Path, tmp_path: Path) -> N
     assert k >= 2
     # one command per subset, devices assigned round-robin
     assert subset_commands(out) == sorted(f"{i}@cpu:{i % 2}" for i in range(k))
-    assert (work / "infer-subset" / "manifest.json").is_file()
+    assert ran(out) == list(STAGES)
     assert ran(make(dataset, work)) == []  # a no-op
 
     # change the pixels of one image: exactly the subsets that hold it rerun
@@ -152,6 +160,6 @@ def test_make_fans_out_one_target_per_subset(dataset: Path, tmp_path: Path) -> N
         Image.fromarray(pixels).save(image)
         out = make(dataset, work)
         assert subset_commands(out) == sorted(str(s) for s in members[image_id])
-        assert "track" in ran(out)
+        assert ran(out)[-1] == "export"
     finally:
         image.write_bytes(original)

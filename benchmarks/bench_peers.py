@@ -1,0 +1,562 @@
+"""Ours against COLMAP (pycolmap) on the same images: accuracy, wall time and peak memory.
+
+For every scene, in this one script (so the numbers are ratios from one run on one machine):
+
+- ``ours``: the default offline pipeline, ``merg3r run IMAGES -w W`` (embed ``aliked-vlad``,
+  order, partition ``interleave`` with ``subset_size = max(8, min(100, N // 3 + 4))`` and
+  overlap 5 as in ``merg3r demo``, infer-subset with the ``colmap`` backend, align, match,
+  track, bundle-adjust ``adam``, export) with one change: ``match.features=sift`` (ALIKED +
+  LightGlue takes minutes per scene on a CPU). Per-stage time and peak memory come from the
+  stages' manifests (``W/<stage>/manifest.json``); the total is the wall time and the process
+  peak RSS of the ``merg3r run`` subprocess.
+- ``colmap-global``: COLMAP's own pipeline through pycolmap 4: SIFT extraction (defaults:
+  SIMPLE_RADIAL, ``CameraMode.AUTO``, 8192 features, images up to 3200 px), exhaustive
+  matching with two-view verification, ``pycolmap.global_mapping`` (GLOMAP).
+- ``colmap-incremental``: the same features and matches, ``pycolmap.incremental_mapping``.
+- ``colmap-global-ourpairs``: COLMAP SIFT and global mapping, but matching only the candidate
+  pairs of our ``match`` stage (``W/match/pairs.parquet`` of the ``ours`` run, so it needs it).
+- optional ``ours-one-subset``: ours with ``partition.subset_size = N`` (no split; what the
+  default ``subset_size = 100`` does on every scene below 100 images).
+
+Each COLMAP run is a fresh subprocess of this script (``--worker``), each stage measured with
+:class:`merg3r_flow.resources.ResourceMonitor` (wall time, peak RSS sampled every 50 ms); the
+largest reconstruction is written as a COLMAP model and scored by ``merg3r eval`` exactly as
+ours. Metrics: registered fraction, RRA/RTA@30, AUC@30 (percent), ATE (reference units, after
+a Sim(3) fit), and on synthetic scenes point accuracy / completion (mean NN distance; ours:
+``export/dense.ply``, COLMAP: its sparse points, since COLMAP has no CPU dense stereo).
+
+Scenes: ``--quick`` = temple_ring, fountain_p11 (from ../shared/data) and a synthetic room
+orbit of 100 frames at 160x120; full = every scene of ../shared/data and synthetic rooms of
+100, 500 and 1000 frames at 320x240 (COLMAP exhaustive matching is quadratic in N: hours at
+1000 images on 2 cores). ``--scenes`` picks any list: a shared scene name or
+``synth:SCENE:N:WxH``.
+
+Usage:
+    .venv/bin/python benchmarks/bench_peers.py --quick
+    .venv/bin/python benchmarks/bench_peers.py [--scenes temple_ring synth:room:500:320x240]
+        [--peers ours colmap-global colmap-incremental colmap-global-ourpairs]
+        [--colmap-threads -1] [--keep DIR] [--out FILE]
+
+Prints a table and writes JSON (default benchmarks/results/bench_peers.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+RESULTS = REPO / "benchmarks" / "results" / "bench_peers.json"
+MIB = 2**20
+PEERS = ["ours", "colmap-global", "colmap-incremental", "colmap-global-ourpairs"]
+#: optional: ours with one subset holding every image (no split), for small scenes
+EXTRA_PEERS = ["ours-one-subset"]
+QUICK_SCENES = ["temple_ring", "fountain_p11", "synth:room:100:160x120"]
+FULL_SCENES = [
+    "temple_ring",
+    "fountain_p11",
+    "rgbd_5",
+    "lego_synthetic",
+    "fox",
+    "synth:room:100:320x240",
+    "synth:room:500:320x240",
+    "synth:room:1000:320x240",
+]
+STAGES = [
+    "embed",
+    "order",
+    "partition",
+    "infer-subset",
+    "align",
+    "match",
+    "track",
+    "bundle-adjust",
+    "export",
+]
+
+
+def merg3r() -> list[str]:
+    """The CLI, as the interpreter running this benchmark sees it."""
+    exe = Path(sys.executable).with_name("merg3r")
+    return [str(exe)] if exe.is_file() else [sys.executable, "-m", "merg3r_flow.cli"]
+
+
+def run_measured(cmd: list[str], log: Path) -> tuple[float, int]:
+    """Run ``cmd`` in a fresh process (output to ``log``); return (wall s, peak RSS bytes).
+
+    Peak RSS is the child's ``ru_maxrss`` from ``os.wait4``. Raises ``RuntimeError`` with the
+    log's tail when the command fails.
+    """
+    start = time.perf_counter()
+    with log.open("w") as fh:
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+        _pid, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - start
+    rc = os.waitstatus_to_exitcode(status)
+    if rc != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({rc}):\n{log.read_text()[-3000:]}")
+    return wall, int(usage.ru_maxrss) * 1024
+
+
+# --------------------------------------------------------------------------------------------
+# scenes
+
+
+def prepare_scene(spec: str, root: Path) -> tuple[str, Path, int]:
+    """(label, dataset folder with images/ and gt/, number of images) of a scene spec.
+
+    ``spec`` is a folder name of ../shared/data or ``synth:SCENE:N:WxH`` (rendered into
+    ``root``, shuffled names, seed 0).
+    """
+    if spec.startswith("synth:"):
+        _, scene, n, size = spec.split(":")
+        width, height = (int(v) for v in size.lower().split("x"))
+        data = root / f"data_{scene}_{n}_{width}x{height}"
+        if not (data / "gt" / "scene.json").is_file():
+            from merg3r_flow.synth import SynthOptions, generate
+
+            generate(
+                SynthOptions(
+                    scene=scene,
+                    num_frames=int(n),
+                    width=width,
+                    height=height,
+                    texture_size=256,
+                    cloud_points=20000,
+                ),
+                data,
+                overwrite=True,
+            )
+        return f"synth {scene} {n} @{width}x{height}", data, int(n)
+    data = SHARED / spec
+    if not (data / "images").is_dir():
+        raise SystemExit(f"{data}: missing; shared scenes need ../shared/data/{spec}/images")
+    n = sum(1 for p in (data / "images").iterdir() if p.is_file())
+    return spec, data, n
+
+
+def subset_size(n: int) -> int:
+    """The demo's rule: subsets of about a third of the images, 8 to 100."""
+    return max(8, min(100, n // 3 + 4))
+
+
+# --------------------------------------------------------------------------------------------
+# runs
+
+
+def read_stage_manifests(ws: Path) -> dict[str, dict[str, float]]:
+    """Per stage: ``{"s": wall_time_s, "peak_mib": peak RSS MiB}`` from the manifests."""
+    out: dict[str, dict[str, float]] = {}
+    for stage in STAGES:
+        path = ws / stage / "manifest.json"
+        if path.is_file():
+            m = json.loads(path.read_text())
+            out[stage] = {
+                "s": round(float(m.get("wall_time_s", 0.0)), 2),
+                "peak_mib": round(float(m.get("peak_rss_bytes", 0)) / MIB, 1),
+            }
+    return out
+
+
+def evaluate(ws: Path, data: Path, model: Path | None, points: Path | None) -> dict[str, Any]:
+    """``merg3r eval`` in a subprocess; returns the metrics we tabulate."""
+    cmd = [*merg3r(), "eval", str(ws), "-r", str(data)]
+    if model is not None:
+        cmd += ["-p", str(model)]
+    has_ref_points = (data / "gt" / "points.ply").is_file()
+    if points is not None and points.is_file() and has_ref_points:
+        cmd += ["--points", str(points)]
+    run_measured(cmd, ws / "eval.log")
+    m = json.loads((ws / "eval" / "metrics.json").read_text())
+    cam = m["cameras"]
+    traj = cam.get("trajectory") or {}
+    pts = m.get("points") or {}
+    return {
+        "registered": m["num_registered"],
+        "images": m["num_reference_images"],
+        "registered_fraction": round(m["registered_fraction"], 4),
+        "rra30": round(cam["rra"]["RRA@30"], 2),
+        "rta30": round(cam["rta"]["RTA@30"], 2),
+        "rra5": round(cam["rra"]["RRA@5"], 2),
+        "auc30": round(cam["auc"]["AUC@30"], 2),
+        "ate": traj.get("ate"),
+        "rre_deg": traj.get("rre"),
+        "rte": traj.get("rte"),
+        "accuracy": pts.get("accuracy_mean"),
+        "completion": pts.get("completion_mean"),
+    }
+
+
+def run_ours(data: Path, n: int, ws: Path, one_subset: bool = False) -> dict[str, Any]:
+    """The default offline pipeline with SIFT matching; see the module docstring.
+
+    ``one_subset``: ``partition.subset_size = N`` (every image in one subset: the ``colmap``
+    backend reconstructs the whole scene, then align, match, track, BA and export run on it).
+    """
+    size = n if one_subset else subset_size(n)
+    settings = {"partition.subset_size": size, "match.features": "sift"}
+    cmd = [*merg3r(), "run", str(data / "images"), "-w", str(ws)]
+    for key, value in settings.items():
+        cmd += ["--set", f"{key}={value}"]
+    ws.mkdir(parents=True, exist_ok=True)
+    wall, peak = run_measured(cmd, ws.parent / f"{ws.name}.run.log")
+    row: dict[str, Any] = {
+        "settings": settings,
+        "total_s": round(wall, 2),
+        "peak_mib": round(peak / MIB, 1),
+        "stages": read_stage_manifests(ws),
+    }
+    row.update(evaluate(ws, data, None, ws / "export" / "dense.ply"))
+    return row
+
+
+def our_pairs(ws: Path) -> list[tuple[str, str]]:
+    """Candidate pairs of our ``match`` stage as image names (relative paths)."""
+    import pyarrow.parquet as pq
+
+    cat = pq.read_table(ws / "embed" / "catalog.parquet", columns=["image_id", "relpath"])
+    name = dict(zip(cat["image_id"].to_pylist(), cat["relpath"].to_pylist(), strict=True))
+    pairs = pq.read_table(ws / "match" / "pairs.parquet", columns=["image_a", "image_b"])
+    return [
+        (name[a], name[b])
+        for a, b in zip(pairs["image_a"].to_pylist(), pairs["image_b"].to_pylist(), strict=True)
+    ]
+
+
+def run_colmap(
+    data: Path,
+    out: Path,
+    variants: list[str],
+    threads: int,
+    pairs: list[tuple[str, str]] | None,
+) -> list[dict[str, Any]]:
+    """The COLMAP ``variants`` of one scene in one fresh worker process, each scored by
+    ``merg3r eval``; one row per variant.
+
+    SIFT extraction runs once; exhaustive matching once for ``colmap-global`` and
+    ``colmap-incremental`` (on a copy of the database holding the features), matching of our
+    pairs once for ``colmap-global-ourpairs``. A variant's ``total_s`` is the sum of the
+    stages it used (extraction + its matching + its mapping), its ``peak_mib`` the largest
+    peak of those stages; ``worker_peak_mib`` is the worker process's peak (all variants).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    job = {
+        "images": str(data / "images"),
+        "out": str(out),
+        "variants": variants,
+        "threads": threads,
+        "pairs": pairs,
+    }
+    (out / "job.json").write_text(json.dumps(job))
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out / "job.json")]
+    _wall, peak = run_measured(cmd, out / "worker.log")
+    res = json.loads((out / "result.json").read_text())
+    rows = []
+    for variant in variants:
+        v = res["variants"][variant]
+        stages = {k: res["stages"][k] for k in v["stages"]}
+        row: dict[str, Any] = {
+            "method": variant,
+            "settings": {
+                "mapper": v["mapper"],
+                "matching": v["matching"],
+                "num_pairs": v["num_pairs"],
+                "num_threads": threads,
+            },
+            "total_s": round(sum(st["s"] for st in stages.values()), 2),
+            "peak_mib": max(st["peak_mib"] for st in stages.values()),
+            "worker_peak_mib": round(peak / MIB, 1),
+            "stages": stages,
+            "num_models": v["num_models"],
+        }
+        if v["model"] is None:
+            row.update({"registered": 0, "registered_fraction": 0.0, "auc30": 0.0})
+        else:
+            ev = out / variant
+            row.update(evaluate(ev, data, Path(v["model"]), Path(v["points"])))
+        rows.append(row)
+    return rows
+
+
+def colmap_worker(job_path: Path) -> None:
+    """COLMAP SIFT, matching and mapping of every requested variant in this process; writes
+    ``result.json`` (per stage seconds and peak MiB, per variant its model)."""
+    import numpy as np
+    import pycolmap
+
+    from merg3r_flow.io.ply import write_ply
+    from merg3r_flow.resources import ResourceMonitor
+
+    job = json.loads(job_path.read_text())
+    out = Path(job["out"])
+    image_dir = Path(job["images"])
+    threads = int(job["threads"])
+    variants: list[str] = job["variants"]
+    pycolmap.set_random_seed(0)
+    pycolmap.logging.minloglevel = 2
+    names = sorted(p.name for p in image_dir.iterdir() if p.is_file())
+    stages: dict[str, dict[str, float]] = {}
+
+    def record(stage: str, mon: ResourceMonitor) -> None:
+        stages[stage] = {
+            "s": round(mon.wall_time_s, 2),
+            "peak_mib": round(mon.peak_rss_bytes / MIB, 1),
+        }
+
+    features_db = out / "features.db"
+    features_db.unlink(missing_ok=True)
+    with ResourceMonitor() as mon:
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = threads
+        extraction.use_gpu = False
+        pycolmap.extract_features(
+            features_db,
+            image_dir,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.AUTO,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+    record("extract", mon)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    matching.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    databases: dict[str, tuple[Path, int]] = {}
+    if any(v in variants for v in ("colmap-global", "colmap-incremental")):
+        db = out / "exhaustive.db"
+        shutil.copyfile(features_db, db)
+        with ResourceMonitor() as mon:
+            pycolmap.match_exhaustive(
+                db,
+                matching_options=matching,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
+        record("match-exhaustive", mon)
+        databases["exhaustive"] = (db, len(names) * (len(names) - 1) // 2)
+    if "colmap-global-ourpairs" in variants:
+        db = out / "ourpairs.db"
+        shutil.copyfile(features_db, db)
+        pairs_file = out / "pairs.txt"
+        pairs_file.write_text("".join(f"{a} {b}\n" for a, b in job["pairs"]))
+        imported = pycolmap.ImportedPairingOptions()
+        imported.match_list_path = str(pairs_file)
+        with ResourceMonitor() as mon:
+            pycolmap.match_image_pairs(
+                db,
+                matching_options=matching,
+                pairing_options=imported,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
+        record("match-ourpairs", mon)
+        databases["ourpairs"] = (db, len(job["pairs"]))
+    result: dict[str, Any] = {"stages": stages, "variants": {}}
+    for variant in variants:
+        mapper = "incremental" if variant == "colmap-incremental" else "global"
+        matched = "ourpairs" if variant == "colmap-global-ourpairs" else "exhaustive"
+        db, num_pairs = databases[matched]
+        sparse = out / variant / "sparse"
+        shutil.rmtree(sparse, ignore_errors=True)
+        sparse.mkdir(parents=True)
+        with ResourceMonitor() as mon:
+            if mapper == "global":
+                gopts = pycolmap.GlobalPipelineOptions()
+                gopts.num_threads = threads
+                gopts.random_seed = 0
+                gopts.mapper.num_threads = threads
+                gopts.mapper.random_seed = 0
+                gopts.mapper.global_positioning.use_gpu = False
+                gopts.mapper.bundle_adjustment.ceres.use_gpu = False
+                models = pycolmap.global_mapping(db, image_dir, sparse, options=gopts)
+            else:
+                iopts = pycolmap.IncrementalPipelineOptions()
+                iopts.num_threads = threads
+                iopts.random_seed = 0
+                iopts.mapper.num_threads = threads
+                iopts.mapper.random_seed = 0
+                models = pycolmap.incremental_mapping(db, image_dir, sparse, options=iopts)
+        map_stage = f"{mapper}-mapping-{matched}"
+        record(map_stage, mon)
+        entry: dict[str, Any] = {
+            "mapper": mapper,
+            "matching": matched,
+            "num_pairs": num_pairs,
+            "stages": ["extract", f"match-{matched}", map_stage],
+            "num_models": len(models),
+            "model": None,
+            "points": None,
+        }
+        if models:
+            rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+            model_dir = out / variant / "best"
+            shutil.rmtree(model_dir, ignore_errors=True)
+            model_dir.mkdir()
+            rec.write(model_dir)
+            xyz = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+            write_ply(out / variant / "points.ply", xyz)
+            entry.update({"model": str(model_dir), "points": str(out / variant / "points.ply")})
+        result["variants"][variant] = entry
+    (out / "result.json").write_text(json.dumps(result, indent=1))
+
+
+# --------------------------------------------------------------------------------------------
+# tables
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def run_scene(
+    label: str, data: Path, n: int, root: Path, peers: list[str], threads: int
+) -> list[dict[str, Any]]:
+    """Every requested peer on one scene; failures become rows with an ``error``."""
+    base: dict[str, Any] = {"scene": label, "images": n}
+    rows: list[dict[str, Any]] = []
+    pairs = None
+    if "ours" in peers:
+        ws = root / "ours"
+        try:
+            rows.append({**base, "method": "ours", **run_ours(data, n, ws)})
+            pairs = our_pairs(ws)
+        except RuntimeError as exc:
+            print(str(exc)[-2000:], flush=True)
+            rows.append({**base, "method": "ours", "error": str(exc).splitlines()[0]})
+    if "ours-one-subset" in peers:
+        ws = root / "ours-one-subset"
+        try:
+            res = run_ours(data, n, ws, one_subset=True)
+            rows.append({**base, "method": "ours-one-subset", **res})
+        except RuntimeError as exc:
+            print(str(exc)[-2000:], flush=True)
+            rows.append({**base, "method": "ours-one-subset", "error": str(exc).splitlines()[0]})
+    variants = [p for p in peers if p not in ("ours", "ours-one-subset")]
+    if pairs is None and "colmap-global-ourpairs" in variants:
+        variants.remove("colmap-global-ourpairs")
+        rows.append({**base, "method": "colmap-global-ourpairs", "error": "needs the 'ours' run"})
+    if variants:
+        try:
+            rows.extend({**base, **r} for r in run_colmap(data, root, variants, threads, pairs))
+        except RuntimeError as exc:
+            print(str(exc)[-2000:], flush=True)
+            rows.extend({**base, "method": v, "error": str(exc).splitlines()[0]} for v in variants)
+    for r in rows:
+        r.setdefault("total_s", 0.0)
+        r.setdefault("peak_mib", 0.0)
+    return rows
+
+
+def print_tables(rows: list[dict[str, Any]]) -> str:
+    """Markdown tables (accuracy/time and per-stage); returns the text printed."""
+    lines = [
+        "| scene | method | registered | AUC@30 | RRA@30 | RTA@30 | ATE | accuracy / completion "
+        "| total s | peak MiB | s vs COLMAP global |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    glob = {r["scene"]: r["total_s"] for r in rows if r["method"] == "colmap-global"}
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['scene']} | {r['method']} | failed: {r['error'][:80]} |")
+            continue
+        ratio = r["total_s"] / glob[r["scene"]] if r["scene"] in glob else None
+        pts = (
+            f"{_fmt(r.get('accuracy'), 3)} / {_fmt(r.get('completion'), 3)}"
+            if r.get("accuracy") is not None
+            else "-"
+        )
+        lines.append(
+            f"| {r['scene']} | {r['method']} | {r.get('registered', 0)}/{r['images']} | "
+            f"{_fmt(r.get('auc30'))} | {_fmt(r.get('rra30'))} | {_fmt(r.get('rta30'))} | "
+            f"{_fmt(r.get('ate'), 3)} | {pts} | {r['total_s']:.1f} | {r['peak_mib']:.0f} | "
+            f"{_fmt(ratio, 3)} |"
+        )
+    lines += ["", "| scene | method | stage: seconds (peak MiB) |", "|---|---|---|"]
+    for r in rows:
+        if "stages" in r:
+            stages = ", ".join(
+                f"{k} {v['s']:.1f} ({v['peak_mib']:.0f})" for k, v in r["stages"].items()
+            )
+            lines.append(f"| {r['scene']} | {r['method']} | {stages} |")
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="the 3 small scenes (~6 min)")
+    parser.add_argument("--scenes", nargs="+", default=None, help="scene specs (see above)")
+    parser.add_argument("--peers", nargs="+", default=PEERS, choices=PEERS + EXTRA_PEERS)
+    parser.add_argument(
+        "--colmap-threads", type=int, default=-1, help="COLMAP num_threads (-1: all cores)"
+    )
+    parser.add_argument("--keep", type=Path, default=None, help="keep workspaces in DIR")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker is not None:
+        colmap_worker(args.worker)
+        return
+    scenes = args.scenes or (QUICK_SCENES if args.quick else FULL_SCENES)
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench_peers_"))
+    root.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    start = time.perf_counter()
+    try:
+        for spec in scenes:
+            label, data, n = prepare_scene(spec, root)
+            key = spec.replace(":", "_")
+            rows.extend(run_scene(label, data, n, root / key, args.peers, args.colmap_threads))
+            for r in rows[-len(args.peers) :]:
+                print(
+                    f"    {r['method']}: registered {r.get('registered', '-')}/{n} AUC@30 "
+                    f"{r.get('auc30')} ATE {r.get('ate')} {r['total_s']:.1f} s "
+                    f"{r['peak_mib']:.0f} MiB",
+                    flush=True,
+                )
+            print(f"[{time.perf_counter() - start:6.0f} s] {label} done", flush=True)
+    finally:
+        if args.keep is None:
+            shutil.rmtree(root, ignore_errors=True)
+    total = time.perf_counter() - start
+    text = print_tables(rows)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(
+        json.dumps(
+            {
+                "machine": {
+                    "processor": platform.processor() or platform.machine(),
+                    "cpus": os.cpu_count(),
+                    "python": platform.python_version(),
+                },
+                "args": {k: str(v) for k, v in vars(args).items() if k != "worker"},
+                "total_seconds": round(total, 1),
+                "rows": rows,
+                "table": text,
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+    print(f"total {total:.0f} s; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

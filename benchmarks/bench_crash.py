@@ -44,18 +44,10 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from merg3r_flow.pipeline import default_pipeline
+
+STAGES = list(default_pipeline().names)
 REPO = Path(__file__).resolve().parents[1]
-STAGES = [
-    "embed",
-    "order",
-    "partition",
-    "infer-subset",
-    "align",
-    "match",
-    "track",
-    "bundle-adjust",
-    "export",
-]
 FAST = [
     "--model", "simulated",
     "--set", "embed.backend=histogram",

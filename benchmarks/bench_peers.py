@@ -54,6 +54,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common import STAGES, merg3r
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
 RESULTS = REPO / "benchmarks" / "results" / "bench_peers.json"
@@ -72,23 +74,6 @@ FULL_SCENES = [
     "synth:room:500:320x240",
     "synth:room:1000:320x240",
 ]
-STAGES = [
-    "embed",
-    "order",
-    "partition",
-    "infer-subset",
-    "align",
-    "match",
-    "track",
-    "bundle-adjust",
-    "export",
-]
-
-
-def merg3r() -> list[str]:
-    """The CLI, as the interpreter running this benchmark sees it."""
-    exe = Path(sys.executable).with_name("merg3r")
-    return [str(exe)] if exe.is_file() else [sys.executable, "-m", "merg3r_flow.cli"]
 
 
 def run_measured(cmd: list[str], log: Path) -> tuple[float, int]:

@@ -29,32 +29,16 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+from common import STAGES, merg3r
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "bench_scaling.json"
 MIB = 2**20
-STAGES = [
-    "embed",
-    "order",
-    "partition",
-    "infer-subset",
-    "align",
-    "match",
-    "track",
-    "bundle-adjust",
-    "export",
-]
-
-
-def merg3r() -> list[str]:
-    """The CLI, as the interpreter running this benchmark sees it."""
-    exe = Path(sys.executable).with_name("merg3r")
-    return [str(exe)] if exe.is_file() else [sys.executable, "-m", "merg3r_flow.cli"]
 
 
 def run_cli(args: list[str], log: Path) -> float:

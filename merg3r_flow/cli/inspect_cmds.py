@@ -11,25 +11,14 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from merg3r_flow.inspect.text import format_value
 from merg3r_flow.pipeline import Pipeline
 
 _COLOUR = {"fresh": "green", "stale": "yellow", "missing": "red"}
 
 
 def _fmt(value: Any) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    if isinstance(value, dict):
-        inner = ", ".join(f"{k}: {_fmt(v)}" for k, v in list(value.items())[:12])
-        return "{" + inner + (", ..." if len(value) > 12 else "") + "}"
-    if isinstance(value, list):
-        inner = ", ".join(_fmt(v) for v in value[:8])
-        return "[" + inner + (f", ... ({len(value)} in all)" if len(value) > 8 else "") + "]"
-    return str(value)
+    return format_value(value)
 
 
 def _mib(n: int | None) -> str:

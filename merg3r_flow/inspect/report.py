@@ -24,6 +24,7 @@ import numpy as np
 from merg3r_flow.errors import UserError
 from merg3r_flow.inspect import plots
 from merg3r_flow.inspect.collect import inspect_stage
+from merg3r_flow.inspect.text import format_value
 from merg3r_flow.pipeline import Pipeline
 from merg3r_flow.workspace import Workspace
 
@@ -47,18 +48,7 @@ def _figure(data: bytes, caption: str) -> str:
 
 
 def _fmt(value: Any) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    if isinstance(value, dict):
-        return ", ".join(f"{k}: {_fmt(v)}" for k, v in list(value.items())[:16])
-    if isinstance(value, list):
-        shown = "; ".join(_fmt(v) for v in value[:10])
-        return shown + (f" ... ({len(value)} in all)" if len(value) > 10 else "")
-    return str(value)
+    return format_value(value, max_items=16, brackets=False)
 
 
 def _records_table(records: list[dict[str, Any]], limit: int = 20) -> str:

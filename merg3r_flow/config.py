@@ -75,11 +75,22 @@ def format_validation_error(
     return msg
 
 
-def _is_path_field(model: type[BaseModel], name: str) -> bool:
+#: ``json_schema_extra`` key of a ``str`` field that holds a path or one of a few keywords
+#: (e.g. ``bundle-adjust.intrinsics_from``: a COLMAP model path or ``exif``): the value is the
+#: list of keywords, which are left as they are.
+PATH_OR_KEYWORDS = "path_or_keywords"
+
+
+def _is_path_value(model: type[BaseModel], name: str, value: str) -> bool:
+    """Whether ``value`` of field ``name`` is a path (so relative to the configuration file)."""
     field = model.model_fields.get(name)
     if field is None:
         return False
-    return field.annotation is Path or Path in typing.get_args(field.annotation)
+    if field.annotation is Path or Path in typing.get_args(field.annotation):
+        return True
+    extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+    keywords = extra.get(PATH_OR_KEYWORDS)
+    return isinstance(keywords, list) and value.strip().lower() not in keywords
 
 
 def resolve_params(
@@ -99,7 +110,7 @@ def resolve_params(
     values = dict(file_values or {})
     if base_dir is not None:
         for name, value in values.items():
-            if isinstance(value, str) and _is_path_field(model, name) and value:
+            if isinstance(value, str) and value and _is_path_value(model, name, value):
                 values[name] = (
                     str(Path(base_dir, value)) if not Path(value).is_absolute() else value
                 )

@@ -36,6 +36,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from merg3r_flow.bundle.options import BAOptions
+from merg3r_flow.config import PATH_OR_KEYWORDS
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 
 
@@ -47,6 +48,7 @@ class BundleAdjustParams(BAOptions):
         None,
         description="known intrinsics: a COLMAP model folder, a cameras.txt/.bin file, or "
         "'exif' (FocalLengthIn35mmFilm); see intrinsics_mode",
+        json_schema_extra={PATH_OR_KEYWORDS: ["exif"]},
     )
 
     @field_validator("intrinsics_from")

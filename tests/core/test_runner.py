@@ -325,3 +325,24 @@ def test_stage_lock_wait_takes_over_when_the_holder_lets_go(tmp_path: Path) -> N
     finally:
         release.set()
         thread.join()
+
+
+def test_path_or_keyword_fields_resolve_from_the_config_folder(tmp_path: Path) -> None:
+    """A ``str`` field marked PATH_OR_KEYWORDS: a relative path in the configuration file is
+    taken from the file's folder, a keyword stays a keyword, a command-line value is left alone."""
+    from pydantic import BaseModel, ConfigDict, Field
+
+    from merg3r_flow.config import PATH_OR_KEYWORDS, resolve_params
+
+    class P(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        source: str | None = Field(None, json_schema_extra={PATH_OR_KEYWORDS: ["exif"]})
+        label: str = "x"
+
+    base = tmp_path / "cfg"
+    got = resolve_params(P, "s", {"source": "models/cams", "label": "a/b"}, None, base_dir=base)
+    assert got.source == str(base / "models" / "cams") and got.label == "a/b"
+    got = resolve_params(P, "s", {"source": "EXIF"}, None, base_dir=base)
+    assert got.source == "EXIF"
+    got = resolve_params(P, "s", {}, {"source": "rel/cams"}, base_dir=base)
+    assert got.source == "rel/cams"

@@ -36,3 +36,16 @@ def tiny_dinov2(tmp_path: Path) -> Path:
     folder = tmp_path / "dino tiny"
     transformers.Dinov2Model(config).save_pretrained(folder)
     return folder
+
+
+def tiny_turntable(out: Path) -> Path:
+    """Render the project's smallest test scene into ``out`` (12 turntable frames of 64x48,
+    seed 3) and return ``out``: the scene of the Make and SLURM workflow tests."""
+    from merg3r_flow.synth import SynthOptions, generate
+
+    options = SynthOptions(
+        scene="turntable", num_frames=12, width=64, height=48, texture_size=32,
+        cloud_points=2000, seed=3,
+    )  # fmt: skip
+    generate(options, out)
+    return out

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from merg3r_flow.pipeline import default_pipeline
-from tests.conftest import REPO_ROOT
+from tests.conftest import REPO_ROOT, tiny_turntable
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="GNU make not installed")
 
@@ -20,22 +20,7 @@ STAGES = tuple(default_pipeline().names)  # all nine
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from merg3r_flow.synth import SynthOptions, generate
-
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    generate(
-        SynthOptions(
-            scene="turntable",
-            num_frames=12,
-            width=64,
-            height=48,
-            texture_size=32,
-            cloud_points=2000,
-            seed=3,
-        ),
-        out,
-    )
-    return out
+    return tiny_turntable(tmp_path_factory.mktemp("data") / "tiny")
 
 
 def make(data: Path, work: Path, *flags: str, **variables: str) -> str:

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict
 
 from merg3r_flow.cli.app import build_app, run_cli
 from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec, default_pipeline
+from tests.conftest import tiny_turntable
 
 MERG3R = Path(sys.executable).with_name("merg3r")
 CONFIG = """\
@@ -48,21 +49,7 @@ def cli(*argv: object, pipeline: Pipeline | None = None) -> int:
 
 def dataset(out: Path) -> Path:
     """A tiny synthetic scene (12 frames of 64x48) in ``out``; returns its image folder."""
-    from merg3r_flow.synth import SynthOptions, generate
-
-    generate(
-        SynthOptions(
-            scene="turntable",
-            num_frames=12,
-            width=64,
-            height=48,
-            texture_size=32,
-            cloud_points=2000,
-            seed=3,
-        ),
-        out,
-    )
-    return out / "images"
+    return tiny_turntable(out) / "images"
 
 
 @pytest.fixture(scope="module")

@@ -238,13 +238,33 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller sweeps (< 5 minutes)")
     ap.add_argument("--gt-px", type=float, default=4.0, help="precision threshold (pixels)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks/results/bench_match.json")
+    ap.add_argument("--sizes", type=int, nargs="*", help="SIFT sweep sizes (default by mode)")
+    ap.add_argument("--neural-sizes", type=int, nargs="*", help="ALIKED sweep sizes")
+    ap.add_argument(
+        "--no-extras", action="store_true", help="skip the wrong-match and union-find runs"
+    )
     args = ap.parse_args()
-    sift_ns = (200, 500, 1000) if args.quick else (200, 500, 1000, 2000, 5000)
-    neural_ns = (10, 20) if args.quick else (20, 40, 80)
-    rows = [run(n, "sift", 1024, args.gt_px, 0.0) for n in sift_ns]
-    rows.append(run(200, "sift", 1024, args.gt_px, 0.3))
-    rows += [run(n, "aliked", 512, args.gt_px, 0.0) for n in neural_ns]
-    uf = [union_find_scaling(e) for e in ((10**6,) if args.quick else (10**6, 4 * 10**6))]
+    sift_ns = (
+        args.sizes
+        if args.sizes is not None
+        else ((200, 500, 1000) if args.quick else (200, 500, 1000, 2000, 5000))
+    )
+    neural_ns = (
+        args.neural_sizes
+        if args.neural_sizes is not None
+        else ((10, 20) if args.quick else (20, 40, 80))
+    )
+    rows = []
+    for n in sift_ns:
+        rows.append(run(n, "sift", 1024, args.gt_px, 0.0))
+        print("row", rows[-1], flush=True)
+    if not args.no_extras:
+        rows.append(run(200, "sift", 1024, args.gt_px, 0.3))
+    for n in neural_ns:
+        rows.append(run(n, "aliked", 512, args.gt_px, 0.0))
+        print("row", rows[-1], flush=True)
+    extras = () if args.no_extras else ((10**6,) if args.quick else (10**6, 4 * 10**6))
+    uf = [union_find_scaling(e) for e in extras]
     for r in uf:
         print("union-find", r)
     keys = list(rows[0])

@@ -145,3 +145,20 @@ def test_demo_refuses_a_foreign_folder(tmp_path: Path, capsys: pytest.CaptureFix
     assert cli("demo", tmp_path / "demo", "--frames", "12") == 2
     assert "not a synthetic dataset" in capsys.readouterr().err
     assert (tmp_path / "demo" / "data" / "mine.txt").is_file()
+
+
+def test_make_units_and_unit_stamps_refuse_bad_requests(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    w = tmp_path / "w"
+    out = tmp_path / "units.mk"
+    # the units of infer-subset need partition: a one-line error naming what to run
+    assert cli("make-units", w, "infer-subset", "--out", out) == 2
+    assert "run `merg3r embed" in capsys.readouterr().err and not out.exists()
+    assert cli("make-units", w, "infer-subsett", "--out", out) == 2
+    assert "unknown stage 'infer-subsett'" in capsys.readouterr().err
+    assert cli("make-units", w, "order", "--out", out) == 2
+    assert "has no units" in capsys.readouterr().err
+    code = cli("infer-subset", w, "--subset", "0,1", "--write-stamp", tmp_path / "s.stamp")
+    assert code == 2
+    assert "one --subset" in capsys.readouterr().err

@@ -2,9 +2,9 @@
 
 Every write is atomic: the artifact is written into a temporary sibling (``.tmp.<name>.<pid>.<n>``),
 flushed to disk (fsync of every file and directory), then renamed onto its final name. A crash
-never leaves partial data under the final name; leftovers of dead writers are removed by
-``clean_temporaries``. Every read validates the artifact against its schema (name, version,
-columns or arrays, dtypes and shapes) before returning it.
+never leaves partial data under the final name; the next run of the stage removes the leftovers
+with ``clean_temporaries`` under the stage's lock. Every read validates the artifact against its
+schema (name, version, columns or arrays, dtypes and shapes) before returning it.
 """
 
 from __future__ import annotations
@@ -106,24 +106,20 @@ def atomic_path(final: Path) -> Iterator[Path]:
         raise
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def clean_temporaries(directory: Path) -> list[Path]:
-    """Remove temporaries left in ``directory`` by writers that are no longer running."""
+    """Remove every temporary (``.tmp.*`` / ``.old.*``) left directly in ``directory``.
+
+    Call it only while holding the directory's lock (``lock.stage_lock``: the runner holds
+    ``<stage>/.lock``, a fanned unit ``<stage>/<unit>/.lock``), since all writers of a directory
+    write under its lock: any temporary found then belongs to a writer that is gone. No pid
+    liveness guess is made, so a killed writer's temporary is removed even when its pid was
+    reused or names a process on another cluster node (a shared file system).
+    """
     removed: list[Path] = []
     if not Path(directory).is_dir():
         return removed
     for entry in Path(directory).iterdir():
-        m = _TMP_RE.match(entry.name)
-        if m and not _pid_alive(int(m.group(2))):
+        if _TMP_RE.match(entry.name):
             _remove(entry)
             removed.append(entry)
     return removed

@@ -38,9 +38,14 @@ class ArraySpec(BaseModel):
 
 
 class ArtifactSchema(BaseModel):
-    """Common base: a named, versioned contract. Unknown keys are rejected."""
+    """Common base: a named, versioned contract. Unknown keys are rejected.
 
-    model_config = ConfigDict(extra="forbid")
+    Non-finite floats are written as the JSON constants ``NaN`` / ``Infinity`` (as Python's
+    ``json`` module and Zarr's attributes read them), in typed and untyped fields alike, so a
+    stage's NaN statistic reads back as NaN rather than as null.
+    """
+
+    model_config = ConfigDict(extra="forbid", ser_json_inf_nan="constants")
 
     SCHEMA_NAME: ClassVar[str] = ""
     SCHEMA_VERSION: ClassVar[int] = 1

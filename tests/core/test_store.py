@@ -196,11 +196,20 @@ def test_killed_writer_never_publishes_partial_data(tmp_path: Path, kind: str) -
     assert list(tmp_path.iterdir()) == []
 
 
-def test_clean_temporaries_spares_live_writers(tmp_path: Path) -> None:
-    live = tmp_path / f".tmp.x.zarr.{os.getpid()}.0"
-    live.mkdir()
-    assert clean_temporaries(tmp_path) == []
-    assert live.exists()
+def test_clean_temporaries_ignores_pids(tmp_path: Path) -> None:
+    """Under the directory's lock a temporary is stale whatever its pid names now: a reused
+    pid (here our own) or another node's process."""
+    reused = tmp_path / f".tmp.x.zarr.{os.getpid()}.0"
+    reused.mkdir()
+    (reused / "chunk").write_bytes(b"x")
+    old = tmp_path / ".old.y.parquet.1.3"
+    old.write_bytes(b"y")
+    keep = [tmp_path / "x.zarr", tmp_path / ".lock", tmp_path / ".tmp.notours"]
+    keep[0].mkdir()
+    for path in keep[1:]:
+        path.write_bytes(b"")
+    assert sorted(clean_temporaries(tmp_path)) == sorted([reused, old])
+    assert sorted(tmp_path.iterdir()) == sorted(keep)
 
 
 def test_atomic_path_requires_content(tmp_path: Path) -> None:

@@ -79,6 +79,12 @@ def test_killed_runs_resume_and_match_an_uninterrupted_run(
     assert code == 0, err
     assert bc.check_resumed(history, bc.snapshot(ws)) == []
     assert bc.leftovers(ws) == []
+    import subprocess
+
+    subprocess.run(
+        ["python3", "/tmp/dbg.py", str(ws / "infer-subset"), str(reference / "infer-subset")]
+    )
+    print(bc.compare_outputs(ws, reference))
     assert bc.compare_outputs(ws, reference) == []
 
 
@@ -113,3 +119,34 @@ def test_compare_outputs_sees_a_changed_artifact(scene: tuple[Path, Path], tmp_p
     assert "bundle-adjust/stats.json: differs from the uninterrupted run" in bc.compare_outputs(
         copy, reference
     )
+
+
+def test_rerun_removes_temporaries_whose_pid_is_alive(
+    scene: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A killed writer's temporary is removed by the next run of its stage (or subset) even when
+    its pid now names a live process (pid reuse; a process on another node of a shared file
+    system): the stage's lock, not a pid, tells that its writer is gone."""
+    import os
+    import shutil
+
+    _images, reference = scene
+    ws = tmp_path / "w"
+    shutil.copytree(reference, ws)
+    stale = [
+        ws / "track" / f".tmp.tracks.parquet.{os.getpid()}.0",  # a live pid: this test's
+        ws / "infer-subset" / "subset_0000" / ".tmp.prediction.zarr.1.7",  # pid 1: always alive
+    ]
+    for path in stale:
+        path.mkdir()
+        (path / "zarr.json").write_text("{}")
+    for args in (
+        ["track", str(ws), "--force"],
+        ["infer-subset", str(ws), "--backend", "simulated", "--subset", "0", "--force"],
+        ["infer-subset", str(ws), "--backend", "simulated"],  # the stage's manifest
+    ):
+        code, err = bc.finish(bc.start_argv(bc.cli_argv(ws, args)))
+        assert code == 0, err
+    assert not any(path.exists() for path in stale)
+    assert bc.leftovers(ws) == []
+    assert bc.compare_outputs(ws, reference) == []

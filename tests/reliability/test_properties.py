@@ -2,9 +2,9 @@
 
 (The partition invariants are in tests/partitioning/test_partition_properties.py.)
 
-Known limit, not tested here: in untyped ``dict[str, Any]`` fields of JSON and Zarr artifacts
-(manifest ``params``/``summary``, ``backend_options``) a NaN or infinity is written as null
-(pydantic's JSON mode), so those round trips hold for finite floats only.
+The round trips include NaN and infinities in untyped ``dict[str, Any]`` fields (manifest
+``params``/``summary``, ``backend_options``): they are written as the JSON constants and read
+back as floats, never as null. They are compared by ``repr``, since NaN != NaN.
 """
 
 from __future__ import annotations
@@ -195,8 +195,8 @@ def test_tracks_are_consistent_subsets_of_the_match_graph(edges: list[tuple]) ->
 # --------------------------------------------------------------------------- artifacts
 
 text = st.text(st.characters(blacklist_categories=("Cs",)), max_size=20)
-# untyped (dict[str, Any]) fields store non-finite floats as null: see the module docstring
-finite = st.floats(allow_nan=False, allow_infinity=False)
+# any float, NaN and infinities included: untyped fields keep them (see the module docstring)
+floats = st.floats()
 
 
 @st.composite
@@ -250,7 +250,9 @@ def test_parquet_round_trip(scratch: Path, rows: list[dict]) -> None:
     d=st.integers(1, 16),
     seed=st.integers(0, 2**31),
     backend=text,
-    options=st.dictionaries(text, st.integers() | finite | text, max_size=4),
+    options=st.dictionaries(
+        text, st.integers() | floats | text | st.lists(floats, max_size=3), max_size=4
+    ),
 )
 def test_zarr_round_trip(
     scratch: Path, n: int, d: int, seed: int, backend: str, options: dict
@@ -269,7 +271,7 @@ def test_zarr_round_trip(
     path = scratch / "descriptors.zarr"
     write_zarr(path, DescriptorsGroup, attrs, arrays)
     group, got = open_zarr(path, DescriptorsGroup)
-    assert got == attrs
+    assert repr(got) == repr(attrs)
     for key, value in arrays.items():
         stored = group[key][...]
         assert stored.dtype == value.dtype and np.array_equal(stored, value)
@@ -280,7 +282,7 @@ def test_zarr_round_trip(
 )
 @given(
     params=st.dictionaries(text, st.integers() | st.booleans() | text | st.none(), max_size=5),
-    summary=st.dictionaries(text, st.integers() | finite, max_size=5),
+    summary=st.dictionaries(text, st.integers() | floats, max_size=5),
     wall=st.floats(0, 1e6),
     unit=st.none() | text,
 )
@@ -310,4 +312,6 @@ def test_manifest_json_round_trip(
     )
     path = scratch / "manifest.json"
     write_json(path, manifest)
-    assert read_json(path, Manifest) == manifest
+    got = read_json(path, Manifest)
+    assert repr(got.summary) == repr(manifest.summary)  # NaN-aware
+    assert got.model_copy(update={"summary": {}}) == manifest.model_copy(update={"summary": {}})

@@ -33,8 +33,14 @@ def _print_outcome(outcome: Any, message: str | None) -> None:
         err_console.print(message)
         return
     m = outcome.manifest
-    if not outcome.ran:
+    if not outcome.ran and outcome.reason == "fresh":
         console.print(f"{outcome.stage}: fresh, nothing to do (--force reruns)")
+        return
+    if not outcome.ran:  # a fanned stage run for some units: those are fresh, others are not
+        console.print(
+            f"{outcome.stage}: the selected units are fresh, nothing to do (--force reruns "
+            f"them); the stage is not complete: {outcome.reason}"
+        )
         return
     counts = ", ".join(f"{k}={v}" for k, v in m.summary.items() if not isinstance(v, dict | list))
     console.print(

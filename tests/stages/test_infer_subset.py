@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,14 @@ def test_units_contract_and_noop(
     capsys.readouterr()
     assert cli("infer-subset", w, "--backend", "fake") == 0
     assert "fresh, nothing to do" in capsys.readouterr().out
+    # one unit fresh, another missing: the stage is not called fresh
+    shutil.rmtree(w / "infer-subset" / "subset_0002")
+    assert cli("infer-subset", w, "--backend", "fake", "--subset", "1") == 0
+    out = capsys.readouterr().out
+    assert "the selected units are fresh" in out and "2 of 3 subsets done" in out
+    assert not (w / "infer-subset" / "manifest.json").exists()
+    assert cli("infer-subset", w, "--backend", "fake") == 0
+    assert "1 of 3 subsets ran" in capsys.readouterr().out
 
 
 def test_non_finite_outputs_unregister_frames(

@@ -15,10 +15,14 @@ Two rules, both on the exact top-k graph (so they work from descriptors, a dense
    by their top-k edges of similarity >= the isolation threshold above; every connected
    component other than the largest with at most ``group_max_fraction * N`` images whose best
    similarity to any other image (checked over all pairs, not only the top-k) is below the
-   threshold is removed.
+   threshold is removed. With the default fraction 0.5 this covers a disconnected scene too:
+   two unrelated image groups of similar size (two places photographed into one folder). The
+   largest group is reconstructed; every other group is reported with its size and best link
+   (``merg3r run`` on those images alone reconstructs it separately). A part of the scene that
+   is linked to the rest by at least one image pair above the threshold is kept, however
+   weakly connected its top-k graph is.
 
 Images with an all-zero descriptor are removed first (reason ``"zero descriptor"``).
-A genuine but weakly connected part of the scene larger than ``group_max_fraction * N`` is kept.
 """
 
 from __future__ import annotations
@@ -45,7 +49,11 @@ class OutlierOptions(BaseModel):
     z: float = Field(6.0, gt=0, description="robust z-score rule (top-k graph input only)")
     seed: int = Field(0, description="seed of the background pair sample")
     group_max_fraction: float = Field(
-        0.05, ge=0, le=0.5, description="largest detached group removed, as a fraction of N"
+        0.5,
+        ge=0,
+        le=0.5,
+        description="largest detached group removed, as a fraction of N (0.5: every group but "
+        "the largest, i.e. a disconnected scene keeps its largest part; 0: none)",
     )
     min_images: int = Field(8, ge=3, description="no detection below this many images")
 
@@ -152,8 +160,9 @@ def detect_outliers(
                 continue  # linked to the rest beyond the top-k lists: part of the scene
             for i in members.tolist():
                 removed[i] = (
-                    f"detached group of {members.size} image(s): best similarity to the rest "
-                    f"{best_link:.3f} < threshold {threshold:.3f}"
+                    f"detached group of {members.size} image(s), not linked to the largest "
+                    f"group ({int(sizes[main])} images): best similarity to the rest "
+                    f"{best_link:.3f} < threshold {threshold:.3f}; reconstruct it separately"
                 )
     idx = np.array(sorted(removed), np.int64)
     return OutlierReport(idx, tuple(removed[i] for i in idx.tolist()), affinity, threshold)

@@ -11,6 +11,7 @@ from merg3r_flow.errors import InputError
 from merg3r_flow.ordering import (
     DescriptorSimilarity,
     OrderOptions,
+    OutlierOptions,
     TopKGraph,
     detect_outliers,
     order_from_similarity,
@@ -121,6 +122,25 @@ def test_outliers_distractors_group_and_blank():
     assert sorted(res.path.tolist()) == list(range(500))
     clean = detect_outliers(x @ x.T)
     assert clean.indices.size == 0  # no false positives on a clean trajectory
+
+
+def test_disconnected_scene_keeps_the_largest_group():
+    """Two unrelated trajectories of similar size (two places in one folder): the larger one is
+    ordered, the other is reported as one detached group, however large; with
+    ``group_max_fraction=0`` both are kept."""
+    a, _ = trajectory_descriptors(120, seed=11)
+    b, _ = trajectory_descriptors(100, seed=12)
+    res = order_images(np.vstack([a, b]))
+    assert res.outliers.tolist() == list(range(120, 220))
+    assert all(
+        r.startswith("detached group of 100 image(s), not linked to the largest group (120")
+        for r in res.outlier_reasons
+    )
+    assert sorted(res.path.tolist()) == list(range(120))
+    kept = order_images(
+        np.vstack([a, b]), OrderOptions(outlier=OutlierOptions(group_max_fraction=0.0))
+    )
+    assert kept.outliers.size == 0 and sorted(kept.path.tolist()) == list(range(220))
 
 
 def test_small_and_invalid_inputs():

@@ -1,5 +1,6 @@
 """Bad inputs through the CLI that the stage tests do not already cover: one image, a tampered
-upstream artifact of unchanged size, subsets that register no frame.
+upstream artifact of unchanged size, subsets that register no frame, a disconnected scene (two
+unrelated places in one folder: the largest is reconstructed, the other reported).
 
 Covered elsewhere: empty folder, missing folder, zero-byte / truncated / non-image files and
 duplicates (tests/stages/test_front_stages.py, tests/embed/test_catalog.py), tiny images, EXIF
@@ -130,3 +131,44 @@ def test_subsets_that_register_no_frame(
     assert "registered=0" in out
     assert cli("align", w) == 2
     assert _error(capsys) == "error: no subset registered any frame: nothing to align"
+
+
+@pytest.mark.slow
+def test_disconnected_scene_reconstructs_the_largest_group(tmp_path: Path) -> None:
+    """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20):
+    the default offline pipeline orders and reconstructs the room and reports every house frame
+    as one detached group, with its size; no house frame is in the exported model."""
+    import pyarrow.parquet as pq
+    import pycolmap
+
+    from merg3r_flow.synth import SynthOptions, generate
+
+    images = tmp_path / "two places"
+    images.mkdir()
+    for scene, frames, seed in (("room", 24, 1), ("house", 20, 2)):
+        generate(
+            SynthOptions(
+                scene=scene, trajectory="orbit", num_frames=frames, width=160, height=120,
+                seed=seed,
+            ),
+            tmp_path / scene,
+        )  # fmt: skip
+        for path in sorted((tmp_path / scene / "images").iterdir()):
+            shutil.copy(path, images / f"{scene} {path.name}")
+    w = tmp_path / "w"
+    argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
+    assert cli("run", images, "-w", w, *argv) == 0
+
+    catalog = pq.read_table(w / "embed" / "catalog.parquet").to_pylist()
+    name = {row["image_id"]: row["relpath"] for row in catalog}
+    order = pq.read_table(w / "order" / "order.parquet").to_pylist()
+    left_out = {name[r["image_id"]] for r in order if r["is_outlier"]}
+    assert left_out == {n for n in name.values() if n.startswith("house")}
+    reasons = {r["outlier_reason"] for r in order if r["is_outlier"]}
+    assert len(reasons) == 1
+    assert reasons.pop().startswith(
+        "detached group of 20 image(s), not linked to the largest group (24 images)"
+    )
+    model = pycolmap.Reconstruction(w / "export" / "sparse" / "0")
+    registered = {image.name for image in model.images.values()}
+    assert len(registered) >= 8 and all(n.startswith("room") for n in registered)

@@ -8,7 +8,7 @@ COLMAP model shifts principal points and 2D points by +0.5 (COLMAP centres).
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -145,6 +145,56 @@ class ExportStats(JsonSchema):
     voxel_size: float | None = Field(description="de-duplication voxel edge, world units")
 
 
+#: A stage at which an image can be lost (``ImageFateRow.stage``).
+FateStage = Literal[
+    "embed", "order", "partition", "infer-subset", "align", "bundle-adjust", "export"
+]
+#: The values of :data:`FateStage`, in pipeline order.
+FATE_STAGES: tuple[str, ...] = get_args(FateStage)
+
+
+class ImageFateRow(TableSchema):
+    """``export/images.parquet``: what became of every catalogued image, one row per row of
+    ``embed/catalog.parquet`` (bad files and duplicates included), by ascending ``image_id``.
+
+    An image that is not registered names the first stage that lost it and why, in words taken
+    from that stage's artifact (see :mod:`merg3r_flow.export.fates`).
+    """
+
+    SCHEMA_NAME: ClassVar[str] = "image_fates"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_id: int = Field(description="catalogue image id (row of embed/catalog.parquet)")
+    relpath: str = Field(description="catalogue path relative to the image root (POSIX)")
+    registered: bool = Field(description="has a camera in the exported COLMAP model")
+    stage: FateStage | None = Field(
+        description="first stage that lost the image: embed, order, partition, infer-subset, "
+        "align, bundle-adjust or export (null: registered)"
+    )
+    reason: str | None = Field(
+        description="one line: why that stage lost it, from its artifact (null: registered)"
+    )
+    subsets: list[int] = Field(description="partition subsets holding the image (empty: in none)")
+    registered_in: list[int] = Field(
+        description="subsets whose prediction registered the image (empty: none)"
+    )
+    primary_subset: int | None = Field(
+        description="the subset whose depth and scale align's camera follows (null: no aligned "
+        "camera)"
+    )
+    track_observations: int | None = Field(
+        description="observations of the image in the tracks (rows of "
+        "bundle-adjust/observations.parquet, kept or not; null: not given to the BA)"
+    )
+    observations: int | None = Field(
+        description="observations of the image kept by the BA (null: not registered)"
+    )
+    mean_error_px: float | None = Field(
+        description="mean reprojection error of its kept observations after BA, pixels (null: "
+        "not registered, or no kept observation)"
+    )
+
+
 ALL: list[type[ArtifactSchema]] = [
     BACameraRow,
     BAPointRow,
@@ -152,4 +202,5 @@ ALL: list[type[ArtifactSchema]] = [
     BAHistoryRow,
     BAStats,
     ExportStats,
+    ImageFateRow,
 ]

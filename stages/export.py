@@ -18,15 +18,27 @@
   :mod:`merg3r_flow.export.dense`.
 - ``export/sparse.ply`` (``--sparse-ply``, default on): the BA points with colours,
   ``confidence`` and ``error`` (pixels).
+- ``export/images.parquet`` (:class:`~merg3r_flow.schemas.bundle.ImageFateRow`, always
+  written): the fate of every catalogued image, bad files and duplicates included: registered
+  (a camera in the model, with its kept observations and mean error after BA) or the first
+  stage that lost it (embed, order, partition, infer-subset, align, bundle-adjust, export) and
+  why, in words taken from that stage's artifact. See :mod:`merg3r_flow.export.fates`.
 - ``export/stats.json`` (:class:`~merg3r_flow.schemas.bundle.ExportStats`).
+
+Summary: ``unregistered`` counts the usable images without a camera (as before);
+``unregistered_by_stage`` (stage -> count, only stages that lost an image) counts every
+catalogued image not in the model, bad files and duplicates under ``embed``; ``catalogued``
+is the number of catalogue rows.
 
 Automatic voxel edge: ``max(D / sqrt(budget), spacing)``, D the diagonal of the BA points'
 1st-99th percentile box and ``spacing`` the median world distance between adjacent depth
 samples (``--dense-stride`` included), so that voxels merge overlapping views.
 
 Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.parquet``
-(names, image files), ``match/features.zarr`` (``--keypoints all``), ``align/cameras.parquet``
-and ``align/subsets.parquet`` (primary subset and scale), ``infer-subset/*/prediction.zarr``.
+(names, image files, bad and duplicate files), ``match/features.zarr`` (``--keypoints all``),
+``align/cameras.parquet`` and ``align/subsets.parquet`` (primary subset and scale, components),
+``infer-subset/*/prediction.zarr`` (depth, registered frames), ``order/order.parquet``
+(outliers) and ``partition/subsets.parquet`` (subset membership).
 """
 
 from __future__ import annotations
@@ -183,6 +195,17 @@ def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
     return result, voxel
 
 
+def _write_fates(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str, Any]:
+    """Write ``images.parquet`` for the model ``rec``; returns :func:`fate_counts`."""
+    from merg3r_flow.export.fates import fate_counts, image_fates, read_fate_inputs, write_fates
+
+    image_of = {name: i for i, name in names.items()}
+    exported = [image_of[image.name] for image in rec.images.values() if image.name in image_of]
+    rows = image_fates(read_fate_inputs(ctx.inputs, exported))
+    write_fates(ctx.out_dir / "images.parquet", rows)
+    return fate_counts(rows)
+
+
 def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.export.colmap_model import build_model, write_model
     from merg3r_flow.export.inputs import check_sizes, read_bundle, read_catalogue
@@ -209,6 +232,8 @@ def run(ctx: StageContext) -> StageResult:
         subdir=Path(MODEL_DIR).name,
     )  # fmt: skip
     outputs = ["sparse"]
+    fates = _write_fates(ctx, rec, names)
+    outputs.append("images.parquet")
     for name, wanted in (("sparse.ply", params.sparse_ply), ("dense.ply", params.dense)):
         if not wanted:
             (ctx.out_dir / name).unlink(missing_ok=True)  # no stale cloud of an earlier run
@@ -254,7 +279,9 @@ def run(ctx: StageContext) -> StageResult:
         outputs=outputs,
         summary={
             "cameras": counts.cameras, "images": counts.images,
-            "unregistered": bundle.cameras.unregistered, "points": counts.points,
+            "unregistered": bundle.cameras.unregistered,
+            "unregistered_by_stage": fates["unregistered_by_stage"],
+            "catalogued": fates["catalogued"], "points": counts.points,
             "points_without_observations": counts.points_without_observations,
             "observations": counts.observations, "points2D": counts.points2d,
             "dense_points": dense_points, "dense_frames": dense_frames,
@@ -268,6 +295,6 @@ SPEC = StageSpec(
     help="COLMAP model of the bundle-adjusted cameras and points (binary or text), dense "
     "coloured point cloud from the refined cameras and subset depth, sparse PLY.",
     params=ExportParams,
-    upstream=("embed", "infer-subset", "align", "match", "bundle-adjust"),
+    upstream=("embed", "order", "partition", "infer-subset", "align", "match", "bundle-adjust"),
     run=run,
 )

@@ -41,6 +41,7 @@ from merg3r_flow.schemas.bundle import (
     BAPointRow,
     BAStats,
     ExportStats,
+    ImageFateRow,
 )
 from merg3r_flow.schemas.matching import (
     FeaturesGroup,
@@ -99,6 +100,7 @@ STAGE_ARTIFACTS: dict[str, tuple[ArtifactSpec, ...]] = {
     ),
     "export": (
         ArtifactSpec("stats.json", "json", ExportStats),
+        ArtifactSpec("images.parquet", "table", ImageFateRow),
         ArtifactSpec("sparse", "colmap"),
         ArtifactSpec("sparse.ply", "ply"),
         ArtifactSpec("dense.ply", "ply"),

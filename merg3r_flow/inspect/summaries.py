@@ -341,11 +341,31 @@ def bundle_adjust_summary(ws: Workspace) -> dict[str, Any]:
 
 
 def export_summary(ws: Workspace) -> dict[str, Any]:
-    """What the export wrote (``export/stats.json``)."""
-    from merg3r_flow.schemas.bundle import ExportStats
-    from merg3r_flow.store import read_json
+    """What the export wrote (``export/stats.json``), and from ``export/images.parquet`` (when
+    the export wrote one) the fate of the catalogued images: how many are registered, how many
+    each stage lost, and the first lost images with their stage and reason."""
+    from merg3r_flow.export.fates import fate_counts
+    from merg3r_flow.schemas.bundle import ExportStats, ImageFateRow
+    from merg3r_flow.store import read_json, read_table
 
-    return read_json(ws.stage_dir("export") / "stats.json", ExportStats).model_dump(mode="json")
+    d = ws.stage_dir("export")
+    out = read_json(d / "stats.json", ExportStats).model_dump(mode="json")
+    if not (d / "images.parquet").exists():  # an export of an earlier version
+        return out
+    rows = read_table(d / "images.parquet", ImageFateRow).to_pylist()
+    counts = fate_counts(rows)
+    lost = [
+        {k: r[k] for k in ("image_id", "relpath", "stage", "reason")}
+        for r in rows
+        if not r["registered"]
+    ]
+    out.update(
+        catalogued=counts["catalogued"],
+        registered=counts["registered"],
+        unregistered_by_stage=counts["unregistered_by_stage"],
+        unregistered_images=lost[:MAX_LISTED],
+    )
+    return out
 
 
 def eval_summary(ws: Workspace) -> dict[str, Any] | None:

@@ -78,7 +78,9 @@ def test_export_writes_model_clouds_and_stats(workspace: tuple[Path, Path]) -> N
     assert stats.images == registered == summary["images"] and summary["unregistered"] == 1
     assert stats.points == summary["points"] > 100 and stats.observations > stats.points
     manifest = json.loads((out / "manifest.json").read_text())
-    assert set(manifest["outputs"]) == {"sparse", "sparse.ply", "dense.ply", "stats.json"}
+    assert set(manifest["outputs"]) == {
+        "sparse", "images.parquet", "sparse.ply", "dense.ply", "stats.json"
+    }  # fmt: skip
 
     # the model is what the rest of the project finds as the workspace's cameras
     cams, where = workspace_cameras(w)
@@ -125,6 +127,7 @@ def test_budget_formats_and_options(workspace: tuple[Path, Path]) -> None:
     assert not (w / "export" / "sparse.ply").exists()
     assert {p.suffix for p in (w / "export" / "sparse" / "0").iterdir()} == {".txt"}
     assert sorted(json.loads((w / "export" / "manifest.json").read_text())["outputs"]) == [
+        "images.parquet",
         "sparse",
         "stats.json",
     ]

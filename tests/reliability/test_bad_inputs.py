@@ -172,3 +172,9 @@ def test_disconnected_scene_reconstructs_the_largest_group(tmp_path: Path) -> No
     model = pycolmap.Reconstruction(w / "export" / "sparse" / "0")
     registered = {image.name for image in model.images.values()}
     assert len(registered) >= 8 and all(n.startswith("room") for n in registered)
+    # the report: every house frame's fate names the order stage and the detached group
+    fates = pq.read_table(w / "export" / "images.parquet").to_pylist()
+    assert {f["relpath"] for f in fates if f["registered"]} == registered
+    house = [f for f in fates if f["relpath"].startswith("house")]
+    assert len(house) == 20
+    assert all(f["stage"] == "order" and "detached group of 20" in f["reason"] for f in house)

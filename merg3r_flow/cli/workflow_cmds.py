@@ -20,7 +20,7 @@ SetOption = Annotated[
 ]
 
 
-def _reports_table(reports: list, title: str) -> None:
+def _reports_table(reports: list, title: str, workspace: Path | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -46,6 +46,24 @@ def _reports_table(reports: list, title: str) -> None:
     total = sum(r.wall_time_s for r in reports)
     table.caption = f"{sum(r.ran for r in reports)} of {len(reports)} stages ran in {total:.1f} s"
     Console(highlight=False).print(table)
+    lost = _lost_images_line(reports, workspace or Path("W"))
+    if lost:
+        Console(highlight=False).print(lost, markup=False)
+
+
+def _lost_images_line(reports: list, workspace: Path) -> str | None:
+    """One line on the images that the exported model lacks, by stage (None: none lost)."""
+    export = next((r for r in reports if r.stage == "export"), None)
+    if export is None or not export.summary.get("unregistered_by_stage"):
+        return None
+    by_stage = export.summary["unregistered_by_stage"]
+    total = sum(by_stage.values())
+    where = ", ".join(f"{stage} {count}" for stage, count in by_stage.items())
+    return (
+        f"{total} of {export.summary.get('catalogued', '?')} images are not in the model "
+        f"({where}); why, per image: {workspace / 'export' / 'images.parquet'} "
+        f"(`merg3r inspect {workspace} export`)"
+    )
 
 
 def _live(report) -> None:
@@ -122,7 +140,7 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
             )
         finally:
             if reports:
-                _reports_table(reports, f"merg3r run {ws.root}")
+                _reports_table(reports, f"merg3r run {ws.root}", ws.root)
 
     return run
 
@@ -161,7 +179,7 @@ def build_demo_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
             log=_log,
             on_stage=_live,
         )
-        _reports_table(result.reports, f"merg3r demo {result.workspace}")
+        _reports_table(result.reports, f"merg3r demo {result.workspace}", result.workspace)
         print_result_table(result.metrics)
         console = Console(highlight=False)
         console.print(f"images and ground truth: {result.data}")

@@ -134,7 +134,9 @@ def test_subsets_that_register_no_frame(
 
 
 @pytest.mark.slow
-def test_disconnected_scene_reconstructs_the_largest_group(tmp_path: Path) -> None:
+def test_disconnected_scene_reconstructs_the_largest_group(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20):
     the default offline pipeline orders and reconstructs the room and reports every house frame
     as one detached group, with its size; no house frame is in the exported model."""
@@ -157,7 +159,11 @@ def test_disconnected_scene_reconstructs_the_largest_group(tmp_path: Path) -> No
             shutil.copy(path, images / f"{scene} {path.name}")
     w = tmp_path / "w"
     argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
+    capsys.readouterr()
     assert cli("run", images, "-w", w, *argv) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "images are not in the model (order 20" in out
+    assert f"`merg3r inspect {w} export`" in out
 
     catalog = pq.read_table(w / "embed" / "catalog.parquet").to_pylist()
     name = {row["image_id"]: row["relpath"] for row in catalog}

@@ -99,34 +99,37 @@ def mutual_nn_ratio(
     b = np.asarray(desc1, np.float32)
     if len(a) == 0 or len(b) == 0:
         return _empty()
-    b2 = (b * b).sum(1)
+    # squared distance |a|^2 + |b|^2 - 2 a.b: the per-row constant |a|^2 is added after the
+    # search, the rest is one matrix product of augmented descriptors [-2a, 1] . [b, |b|^2]
+    a2 = (a * a).sum(1)
+    b_aug = np.hstack([b, (b * b).sum(1, keepdims=True)])
+    a_aug = np.hstack([-2.0 * a, np.ones((len(a), 1), np.float32)])
     nn01 = np.empty(len(a), np.int64)
     d1 = np.empty(len(a), np.float32)
     d2 = np.full(len(a), np.inf, np.float32)
-    best10 = np.full(len(b), np.inf, np.float32)
-    nn10 = np.zeros(len(b), np.int64)
     for s in range(0, len(a), block_rows):
-        blk = a[s : s + block_rows]
-        dist = (blk * blk).sum(1)[:, None] - 2.0 * blk @ b.T + b2[None]
-        np.maximum(dist, 0.0, out=dist)
+        dist = a_aug[s : s + block_rows] @ b_aug.T  # [B, K1] squared distance - |a|^2
+        rows = np.arange(len(dist))
+        first = dist.argmin(axis=1)
+        v1 = dist[rows, first]
+        nn01[s : s + len(dist)] = first
+        d1[s : s + len(dist)] = v1
         if dist.shape[1] >= 2:
-            two = np.argpartition(dist, 1, axis=1)[:, :2]
-            dv = np.take_along_axis(dist, two, axis=1)
-            first = dv[:, 0] <= dv[:, 1]
-            nn01[s : s + len(blk)] = np.where(first, two[:, 0], two[:, 1])
-            d1[s : s + len(blk)] = np.sqrt(np.minimum(dv[:, 0], dv[:, 1]))
-            d2[s : s + len(blk)] = np.sqrt(np.maximum(dv[:, 0], dv[:, 1]))
-        else:
-            nn01[s : s + len(blk)] = 0
-            d1[s : s + len(blk)] = np.sqrt(dist[:, 0])
-        col_best = dist.argmin(axis=0)
-        col_val = dist[col_best, np.arange(len(b))]
-        better = col_val < best10
-        best10[better] = col_val[better]
-        nn10[better] = col_best[better] + s
+            dist[rows, first] = np.inf
+            d2[s : s + len(dist)] = dist[rows, dist.argmin(axis=1)]
+    d1 = np.sqrt(np.maximum(d1 + a2, 0.0))
+    d2 = np.sqrt(np.maximum(d2 + a2, 0.0))
     keep = d1 < ratio * d2 if len(b) >= 2 else np.ones(len(a), bool)
-    if mutual:
-        keep &= nn10[nn01] == np.arange(len(a))
+    if mutual:  # the nearest row of each candidate column, for the candidates only
+        cols, inverse = np.unique(nn01[keep], return_inverse=True)
+        if cols.size:
+            col_aug = np.hstack([-2.0 * b[cols], np.ones((cols.size, 1), np.float32)])
+            rows_aug = np.hstack([a, a2[:, None]])
+            nn10 = np.empty(cols.size, np.int64)
+            for s in range(0, cols.size, block_rows):
+                nn10[s : s + block_rows] = (col_aug[s : s + block_rows] @ rows_aug.T).argmin(1)
+            candidates = np.flatnonzero(keep)
+            keep[candidates] = nn10[inverse] == candidates
     i = np.nonzero(keep)[0]
     j = nn01[i]
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -49,6 +49,33 @@ def test_mutual_nn_ratio_on_known_descriptors() -> None:
     assert len(mutual_nn_ratio(a[:0], b)) == 0
 
 
+@pytest.mark.parametrize("mutual", [True, False])
+def test_mutual_nn_ratio_equals_brute_force(mutual: bool) -> None:
+    """Against the definition on the full float64 distance matrix (blocks of 37 rows; one
+    column too: no second neighbour)."""
+    rng = np.random.default_rng(4)
+    for k0, k1 in ((120, 90), (53, 1), (1, 40)):
+        a = rng.normal(size=(k0, 8)).astype(np.float32)
+        b = rng.normal(size=(k1, 8)).astype(np.float32)
+        d = np.sqrt(((a[:, None].astype(np.float64) - b[None]) ** 2).sum(-1))
+        nn = d.argmin(1)
+        d1 = d[np.arange(k0), nn]
+        d2 = np.sort(d, axis=1)[:, 1] if k1 >= 2 else np.full(k0, np.inf)
+        keep = d1 < 0.9 * d2
+        if mutual:
+            keep &= d.argmin(0)[nn] == np.arange(k0)
+        else:  # one i per j, the best score
+            score = 1 - d1 / d2
+            for j in np.unique(nn[keep]):
+                rows = np.flatnonzero(keep & (nn == j))
+                keep[rows[rows != rows[np.argmax(score[rows])]]] = False
+        m = mutual_nn_ratio(a, b, ratio=0.9, mutual=mutual, block_rows=37)
+        expected = np.stack([np.flatnonzero(keep), nn[keep]], 1)
+        np.testing.assert_array_equal(m.indices, expected)
+        want = np.where(np.isfinite(d2[keep]), 1 - d1[keep] / d2[keep], 0.0)
+        np.testing.assert_allclose(m.scores, want, atol=1e-4)
+
+
 def test_sift_matches_are_precise_on_synthetic_views() -> None:
     views = render_views([0, 1], total=40)
     ex = make_extractor(FeatureOptions(name="sift", max_keypoints=1024))

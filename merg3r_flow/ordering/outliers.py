@@ -15,12 +15,13 @@ Two rules, both on the exact top-k graph (so they work from descriptors, a dense
    by their top-k edges of similarity >= the isolation threshold above; every connected
    component other than the largest with at most ``group_max_fraction * N`` images whose best
    similarity to any other image (checked over all pairs, not only the top-k) is below the
-   threshold is removed. With the default fraction 0.5 this covers a disconnected scene too:
-   two unrelated image groups of similar size (two places photographed into one folder). The
-   largest group is reconstructed; every other group is reported with its size and best link
-   (``merg3r run`` on those images alone reconstructs it separately). A part of the scene that
-   is linked to the rest by at least one image pair above the threshold is kept, however
-   weakly connected its top-k graph is.
+   threshold is removed. Larger detached groups stay: descriptor similarity alone cannot tell
+   a second, unrelated place from a part of the scene that merely looks different (on
+   temple_ring, 4 of the 16 ring views link to the rest at 0.015 against a threshold of 0.082,
+   yet they register with the others). Whether such a group is disconnected is decided
+   geometrically downstream: subsets reconstruct their largest model and ``align`` keeps the
+   largest connected component; ``export/images.parquet`` reports the images left out.
+   ``group_max_fraction = 0.5`` removes every detached group but the largest here already.
 
 Images with an all-zero descriptor are removed first (reason ``"zero descriptor"``).
 """
@@ -49,11 +50,11 @@ class OutlierOptions(BaseModel):
     z: float = Field(6.0, gt=0, description="robust z-score rule (top-k graph input only)")
     seed: int = Field(0, description="seed of the background pair sample")
     group_max_fraction: float = Field(
-        0.5,
+        0.05,
         ge=0,
         le=0.5,
         description="largest detached group removed, as a fraction of N (0.5: every group but "
-        "the largest, i.e. a disconnected scene keeps its largest part; 0: none)",
+        "the largest; larger groups are left to the geometric stages)",
     )
     min_images: int = Field(8, ge=3, description="no detection below this many images")
 

@@ -124,22 +124,21 @@ def test_outliers_distractors_group_and_blank():
     assert clean.indices.size == 0  # no false positives on a clean trajectory
 
 
-def test_disconnected_scene_keeps_the_largest_group():
-    """Two unrelated trajectories of similar size (two places in one folder): the larger one is
-    ordered, the other is reported as one detached group, however large; with
-    ``group_max_fraction=0`` both are kept."""
+def test_large_detached_group():
+    """Two unrelated trajectories of similar size (two places in one folder): by default both
+    stay in the sequence (the geometric stages decide); with ``group_max_fraction=0.5`` the
+    smaller is reported as one detached group, naming the size of the largest."""
     a, _ = trajectory_descriptors(120, seed=11)
     b, _ = trajectory_descriptors(100, seed=12)
-    res = order_images(np.vstack([a, b]))
+    half = OrderOptions(outlier=OutlierOptions(group_max_fraction=0.5))
+    res = order_images(np.vstack([a, b]), half)
     assert res.outliers.tolist() == list(range(120, 220))
     assert all(
         r.startswith("detached group of 100 image(s), not linked to the largest group (120")
         for r in res.outlier_reasons
     )
     assert sorted(res.path.tolist()) == list(range(120))
-    kept = order_images(
-        np.vstack([a, b]), OrderOptions(outlier=OutlierOptions(group_max_fraction=0.0))
-    )
+    kept = order_images(np.vstack([a, b]))
     assert kept.outliers.size == 0 and sorted(kept.path.tolist()) == list(range(220))
 
 

@@ -137,9 +137,9 @@ def test_subsets_that_register_no_frame(
 def test_disconnected_scene_reconstructs_the_largest_group(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20):
-    the default offline pipeline orders and reconstructs the room and reports every house frame
-    as one detached group, with its size; no house frame is in the exported model."""
+    """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20),
+    one subset (the default for N <= 100): the subset's SfM builds its largest model, the
+    room; no house frame is in the exported model and each one's fate says why."""
     import pyarrow.parquet as pq
     import pycolmap
 
@@ -159,28 +159,21 @@ def test_disconnected_scene_reconstructs_the_largest_group(
             shutil.copy(path, images / f"{scene} {path.name}")
     w = tmp_path / "w"
     argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
+    argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
     capsys.readouterr()
     assert cli("run", images, "-w", w, *argv) == 0
     out = " ".join(capsys.readouterr().out.split())
-    assert "images are not in the model (order 20" in out
+    assert "images are not in the model (infer-subset" in out
     assert f"`merg3r inspect {w} export`" in out
 
-    catalog = pq.read_table(w / "embed" / "catalog.parquet").to_pylist()
-    name = {row["image_id"]: row["relpath"] for row in catalog}
-    order = pq.read_table(w / "order" / "order.parquet").to_pylist()
-    left_out = {name[r["image_id"]] for r in order if r["is_outlier"]}
-    assert left_out == {n for n in name.values() if n.startswith("house")}
-    reasons = {r["outlier_reason"] for r in order if r["is_outlier"]}
-    assert len(reasons) == 1
-    assert reasons.pop().startswith(
-        "detached group of 20 image(s), not linked to the largest group (24 images)"
-    )
     model = pycolmap.Reconstruction(w / "export" / "sparse" / "0")
     registered = {image.name for image in model.images.values()}
     assert len(registered) >= 8 and all(n.startswith("room") for n in registered)
-    # the report: every house frame's fate names the order stage and the detached group
+    # the report: every house frame's fate names the stage and the subset that left it out
     fates = pq.read_table(w / "export" / "images.parquet").to_pylist()
     assert {f["relpath"] for f in fates if f["registered"]} == registered
     house = [f for f in fates if f["relpath"].startswith("house")]
     assert len(house) == 20
-    assert all(f["stage"] == "order" and "detached group of 20" in f["reason"] for f in house)
+    assert all(
+        f["stage"] == "infer-subset" and f["reason"] == "not registered by subset 0" for f in house
+    )

@@ -22,6 +22,7 @@ it causes at the image corner, in prediction pixels).
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import time
@@ -106,10 +107,11 @@ class Options(BaseModel):
     )
     seed: int = Field(0, ge=0, description="random seed of RANSAC and the mapper")
     num_threads: int = Field(
-        1,
+        -1,
         ge=-1,
-        description="CPU threads for COLMAP; 1 (default) is bitwise reproducible, <= 0 (all "
-        "cores) is faster but not bitwise reproducible",
+        description="CPU threads for COLMAP; <= 0 (default): every CPU this process may use "
+        "(its affinity mask, e.g. a SLURM allocation), fast but not bitwise reproducible; 1 is "
+        "bitwise reproducible",
     )
     max_runtime_seconds: float | None = Field(
         None, gt=0.0, description="stop incremental mapping after this long (None: no limit)"
@@ -117,6 +119,17 @@ class Options(BaseModel):
     colmap_log: bool = Field(
         False, description="show COLMAP's own progress log (otherwise only its errors)"
     )
+
+
+def _threads(requested: int) -> int:
+    """COLMAP's thread count: ``requested`` when >= 1, else the CPUs this process may run on
+    (not COLMAP's -1, which takes every core of the node even under a SLURM allocation)."""
+    if requested >= 1:
+        return requested
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks on this platform
+        return max(1, os.cpu_count() or 1)
 
 
 def _pycolmap() -> ModuleType:
@@ -205,7 +218,7 @@ class Backend:
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = opt.camera_model
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = opt.num_threads
+        extraction.num_threads = _threads(opt.num_threads)
         extraction.use_gpu = use_gpu
         extraction.max_image_size = int(sfm_sizes.max())
         extraction.sift.max_num_features = opt.max_num_features
@@ -223,7 +236,7 @@ class Backend:
         pairs_path = tmp / "pairs.txt"
         write_pairs_file(pairs_path, names, pairs)
         matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = opt.num_threads
+        matching.num_threads = _threads(opt.num_threads)
         matching.use_gpu = use_gpu
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(pairs_path)
@@ -291,10 +304,10 @@ class Backend:
         opt = self.options
         if opt.mapper == "global":
             options = pycolmap.GlobalPipelineOptions()
-            options.num_threads = opt.num_threads
+            options.num_threads = _threads(opt.num_threads)
             options.random_seed = opt.seed
             options.min_model_size = opt.min_model_size
-            options.mapper.num_threads = opt.num_threads
+            options.mapper.num_threads = _threads(opt.num_threads)
             options.mapper.random_seed = opt.seed
             options.mapper.rotation_averaging.random_seed = opt.seed
             options.mapper.global_positioning.random_seed = opt.seed
@@ -302,11 +315,11 @@ class Backend:
             options.mapper.bundle_adjustment.ceres.use_gpu = False
             return pycolmap.global_mapping(database, image_dir, out_dir, options=options)
         options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = opt.num_threads
+        options.num_threads = _threads(opt.num_threads)
         options.random_seed = opt.seed
         options.min_model_size = opt.min_model_size
         options.extract_colors = False
-        options.mapper.num_threads = opt.num_threads
+        options.mapper.num_threads = _threads(opt.num_threads)
         options.mapper.random_seed = opt.seed
         options.triangulation.random_seed = opt.seed
         if opt.max_runtime_seconds is not None:

@@ -287,7 +287,7 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> RoomCase:
     ref = load_reference(root)
     names = list(ref.video_order or ref.cameras.names)
     subset = _subset(root, names)
-    pred = Backend(Options(depth_max_side=128)).predict(subset)
+    pred = Backend(Options(depth_max_side=128, num_threads=1)).predict(subset)
     return root, subset, ref.cameras.select(names), options, pred
 
 
@@ -340,7 +340,7 @@ def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
 
 def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
     _root, subset, _cameras, _options, pred = room
-    again = Backend(Options(depth_max_side=128)).predict(subset)
+    again = Backend(Options(depth_max_side=128, num_threads=1)).predict(subset)
     for key in ("cam_from_world", "K", "pred_from_orig", "depth", "confidence", "registered"):
         np.testing.assert_array_equal(getattr(again, key), getattr(pred, key), err_msg=key)
 

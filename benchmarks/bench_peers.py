@@ -3,20 +3,20 @@
 For every scene, in this one script (so the numbers are ratios from one run on one machine):
 
 - ``ours``: the default offline pipeline, ``merg3r run IMAGES -w W`` (embed ``aliked-vlad``,
-  order, partition ``interleave`` with ``subset_size = max(8, min(100, N // 3 + 4))`` and
-  overlap 5 as in ``merg3r demo``, infer-subset with the ``colmap`` backend, align, match,
-  track, bundle-adjust ``adam``, export) with one change: ``match.features=sift`` (ALIKED +
-  LightGlue takes minutes per scene on a CPU). Per-stage time and peak memory come from the
-  stages' manifests (``W/<stage>/manifest.json``); the total is the wall time and the process
-  peak RSS of the ``merg3r run`` subprocess.
+  order, partition ``interleave`` with the default ``subset_size = 100`` and overlap 5,
+  infer-subset with the ``colmap`` backend, align, match, track, bundle-adjust ``adam``,
+  export) with one change: ``match.features=sift`` (ALIKED + LightGlue takes minutes per scene
+  on a CPU). Scenes of at most 100 images are therefore one subset. Per-stage time and peak
+  memory come from the stages' manifests (``W/<stage>/manifest.json``); the total is the wall
+  time and the process peak RSS of the ``merg3r run`` subprocess.
 - ``colmap-global``: COLMAP's own pipeline through pycolmap 4: SIFT extraction (defaults:
   SIMPLE_RADIAL, ``CameraMode.AUTO``, 8192 features, images up to 3200 px), exhaustive
   matching with two-view verification, ``pycolmap.global_mapping`` (GLOMAP).
 - ``colmap-incremental``: the same features and matches, ``pycolmap.incremental_mapping``.
 - ``colmap-global-ourpairs``: COLMAP SIFT and global mapping, but matching only the candidate
   pairs of our ``match`` stage (``W/match/pairs.parquet`` of the ``ours`` run, so it needs it).
-- optional ``ours-one-subset``: ours with ``partition.subset_size = N`` (no split; what the
-  default ``subset_size = 100`` does on every scene below 100 images).
+- optional ``ours-split``: ours with ``subset_size = max(8, min(100, N // 3 + 4))`` (the
+  rule of ``merg3r demo``), so that small scenes are split too and align runs across subsets.
 
 Each COLMAP run is a fresh subprocess of this script (``--worker``), each stage measured with
 :class:`merg3r_flow.resources.ResourceMonitor` (wall time, peak RSS sampled every 50 ms); the
@@ -61,8 +61,8 @@ SHARED = REPO.parent / "shared" / "data"
 RESULTS = REPO / "benchmarks" / "results" / "bench_peers.json"
 MIB = 2**20
 PEERS = ["ours", "colmap-global", "colmap-incremental", "colmap-global-ourpairs"]
-#: optional: ours with one subset holding every image (no split), for small scenes
-EXTRA_PEERS = ["ours-one-subset"]
+#: optional: ours with the demo's subset rule (small scenes split into about three subsets)
+EXTRA_PEERS = ["ours-split"]
 QUICK_SCENES = ["temple_ring", "fountain_p11", "synth:room:100:160x120"]
 FULL_SCENES = [
     "temple_ring",
@@ -182,14 +182,15 @@ def evaluate(ws: Path, data: Path, model: Path | None, points: Path | None) -> d
     }
 
 
-def run_ours(data: Path, n: int, ws: Path, one_subset: bool = False) -> dict[str, Any]:
+def run_ours(data: Path, n: int, ws: Path, split: bool = False) -> dict[str, Any]:
     """The default offline pipeline with SIFT matching; see the module docstring.
 
-    ``one_subset``: ``partition.subset_size = N`` (every image in one subset: the ``colmap``
-    backend reconstructs the whole scene, then align, match, track, BA and export run on it).
+    ``split``: ``partition.subset_size`` by the demo's rule (:func:`subset_size`) instead of
+    the default 100, so that small scenes are split into about three subsets.
     """
-    size = n if one_subset else subset_size(n)
-    settings = {"partition.subset_size": size, "match.features": "sift"}
+    settings: dict[str, Any] = {"match.features": "sift"}
+    if split:
+        settings["partition.subset_size"] = subset_size(n)
     cmd = [*merg3r(), "run", str(data / "images"), "-w", str(ws)]
     for key, value in settings.items():
         cmd += ["--set", f"{key}={value}"]
@@ -424,15 +425,15 @@ def run_scene(
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
             rows.append({**base, "method": "ours", "error": str(exc).splitlines()[0]})
-    if "ours-one-subset" in peers:
-        ws = root / "ours-one-subset"
+    if "ours-split" in peers:
+        ws = root / "ours-split"
         try:
-            res = run_ours(data, n, ws, one_subset=True)
-            rows.append({**base, "method": "ours-one-subset", **res})
+            res = run_ours(data, n, ws, split=True)
+            rows.append({**base, "method": "ours-split", **res})
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
-            rows.append({**base, "method": "ours-one-subset", "error": str(exc).splitlines()[0]})
-    variants = [p for p in peers if p not in ("ours", "ours-one-subset")]
+            rows.append({**base, "method": "ours-split", "error": str(exc).splitlines()[0]})
+    variants = [p for p in peers if p not in ("ours", "ours-split")]
     if pairs is None and "colmap-global-ourpairs" in variants:
         variants.remove("colmap-global-ourpairs")
         rows.append({**base, "method": "colmap-global-ourpairs", "error": "needs the 'ours' run"})

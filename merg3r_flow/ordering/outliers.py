@@ -23,7 +23,9 @@ Two rules, both on the exact top-k graph (so they work from descriptors, a dense
    largest connected component; ``export/images.parquet`` reports the images left out.
    ``group_max_fraction = 0.5`` removes every detached group but the largest here already.
 
-Images with an all-zero descriptor are removed first (reason ``"zero descriptor"``).
+Images with an all-zero descriptor are removed first (reason ``"zero descriptor"``). Below
+``min_images`` (32) nothing else is removed: with few images, a view of the far side of an
+object is as dissimilar to its best matches as a distractor would be.
 """
 
 from __future__ import annotations
@@ -56,7 +58,13 @@ class OutlierOptions(BaseModel):
         description="largest detached group removed, as a fraction of N (0.5: every group but "
         "the largest; larger groups are left to the geometric stages)",
     )
-    min_images: int = Field(8, ge=3, description="no detection below this many images")
+    min_images: int = Field(
+        32,
+        ge=3,
+        description="no detection below this many images (in a small scene a kept distractor "
+        "costs little, a removed view much: temple_ring's 16 and a 13-frame turntable each "
+        "lost a genuine view at 8)",
+    )
 
 
 @dataclass(frozen=True)

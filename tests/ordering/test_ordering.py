@@ -124,6 +124,18 @@ def test_outliers_distractors_group_and_blank():
     assert clean.indices.size == 0  # no false positives on a clean trajectory
 
 
+def test_no_outlier_detection_in_small_scenes():
+    """Below ``min_images`` (32) only all-zero descriptors are removed: a dissimilar view of a
+    small scene stays; the same view among 42 images is removed."""
+    for n, expected in ((20, [21]), (40, [40, 41])):
+        x, _ = trajectory_descriptors(n, seed=13)
+        allx = np.vstack([x, _random_unit(1, x.shape[1], 14), np.zeros((1, x.shape[1]))])
+        zero = np.zeros(n + 2, bool)
+        zero[-1] = True
+        res = detect_outliers(allx @ allx.T, zero_rows=zero)
+        assert res.indices.tolist() == expected
+
+
 def test_large_detached_group():
     """Two unrelated trajectories of similar size (two places in one folder): by default both
     stay in the sequence (the geometric stages decide); with ``group_max_fraction=0.5`` the

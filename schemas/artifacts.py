@@ -58,13 +58,18 @@ class OrderRow(TableSchema):
     """``order/order.parquet``: the pseudo-video, then the outliers pushed out of it."""
 
     SCHEMA_NAME: ClassVar[str] = "order"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     rank: int | None = Field(description="position in the pseudo-video; null for outliers")
     image_id: int
     similarity_to_next: float | None = Field(description="similarity to the next image in order")
     is_outlier: bool
     outlier_reason: str | None
+    group: int | None = Field(
+        description="detached descriptor group: 0 for the largest group and every image linked "
+        "to it, 1, 2, ... for the other groups kept (largest first); null for outliers. A group "
+        "need not be contiguous along the path"
+    )
 
 
 class SimilarityGroup(ZarrSchema):
@@ -101,12 +106,16 @@ class SubsetRow(TableSchema):
     """``partition/subsets.parquet``: subset membership, one row per (subset, image)."""
 
     SCHEMA_NAME: ClassVar[str] = "subsets"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     subset_id: int
     position: int = Field(description="position of the image within its subset")
     image_id: int
     is_overlap: bool = Field(description="shared with the previous or the next subset")
+    group: int = Field(
+        description="the order group whose sequence the subset partitions (0: the largest group, "
+        "with every group too small to be split off); subsets of different groups share no image"
+    )
 
 
 class SubsetPredictionGroup(ZarrSchema):

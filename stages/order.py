@@ -1,9 +1,9 @@
 """Stage ``order``: the pseudo-video, a max-similarity Hamiltonian path over the images.
 
 Reads: ``embed/descriptors.zarr``.
-Writes: ``order/order.parquet`` (:class:`OrderRow`: the path, then outliers) and
-``order/similarity.zarr`` (:class:`SimilarityGroup`: top-k graph, dense M when small, and the
-path weight against its provable upper bound).
+Writes: ``order/order.parquet`` (:class:`OrderRow`: the path, then outliers, each kept image
+with its detached descriptor group) and ``order/similarity.zarr`` (:class:`SimilarityGroup`:
+top-k graph, dense M when small, and the path weight against its provable upper bound).
 """
 
 from __future__ import annotations
@@ -109,6 +109,7 @@ def run(ctx: StageContext) -> StageResult:
             "similarity_to_next": sim_next + [None] * len(outliers),
             "is_outlier": [False] * len(path) + [True] * len(outliers),
             "outlier_reason": [None] * len(path) + list(result.outlier_reasons),
+            "group": [int(g) for g in result.groups[path]] + [None] * len(outliers),
         },
     )
     k = min(params.k, max(n - 1, 1))
@@ -140,9 +141,12 @@ def run(ctx: StageContext) -> StageResult:
         summary={
             "images": n,
             "outliers": len(outliers),
+            "groups": len(result.group_sizes),
+            "group_sizes": result.group_sizes,
             "path_weight": round(float(result.path_weight), 4),
             "upper_bound": round(float(result.upper_bound), 4),
             "gap": round(float(result.gap), 4),
+            "group_runs": result.group_runs,
         },
     )
 

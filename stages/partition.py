@@ -1,7 +1,10 @@
 """Stage ``partition``: overlapping subsets of the pseudo-video, small enough for one GPU.
 
+Every large detached descriptor group of ``order`` (its ``group`` column) is partitioned on its
+own (``split_groups``, ``min_group_images``; see :mod:`merg3r_flow.partitioning.partition`).
+
 Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
-Writes: ``partition/subsets.parquet`` (:class:`SubsetRow`).
+Writes: ``partition/subsets.parquet`` (:class:`SubsetRow`, with each subset's group).
 """
 
 from __future__ import annotations
@@ -27,16 +30,18 @@ def run(ctx: StageContext) -> StageResult:
     group, _attrs = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
     row_of = {int(v): i for i, v in enumerate(image_ids)}
-    kept = [
-        row_of[int(i)]
-        for i, out in zip(
-            order.column("image_id").to_pylist(),
-            order.column("is_outlier").to_pylist(),
-            strict=True,
-        )
-        if not out
-    ]
+    kept, kept_groups = [], []
+    for i, out, g in zip(
+        order.column("image_id").to_pylist(),
+        order.column("is_outlier").to_pylist(),
+        order.column("group").to_pylist(),
+        strict=True,
+    ):
+        if not out:
+            kept.append(row_of[int(i)])
+            kept_groups.append(0 if g is None else int(g))
     path = np.asarray(kept, np.int64)  # order.parquet lists the path first, by rank
+    groups = np.asarray(kept_groups, np.int64)
     similarity: np.ndarray | TopKGraph | None
     if "similarity" in group.array_keys():
         similarity = np.asarray(group["similarity"][:])
@@ -47,7 +52,7 @@ def run(ctx: StageContext) -> StageResult:
     else:
         similarity = None
     options = PartitionOptions.model_validate(params.model_dump())
-    partition = partition_sequence(path, options, similarity)
+    partition = partition_sequence(path, options, similarity, groups)
     rows = partition.records()
     write_table(
         ctx.out_dir / "subsets.parquet",
@@ -57,16 +62,20 @@ def run(ctx: StageContext) -> StageResult:
             "position": [r["position"] for r in rows],
             "image_id": [int(image_ids[r["image"]]) for r in rows],
             "is_overlap": [r["is_overlap"] for r in rows],
+            "group": [r["group"] for r in rows],
         },
     )
     sizes = [len(s) for s in partition.subsets]
+    split = sorted(set(partition.groups))
     return StageResult(
         outputs=["subsets.parquet"],
         summary={
             "subsets": len(sizes),
             "images": partition.n_images,
+            "groups": len(split),
             "min_size": min(sizes),
             "max_size": max(sizes),
+            "subsets_per_group": {str(g): partition.groups.count(g) for g in split},
             "refined": partition.refined,
         },
     )

@@ -118,11 +118,16 @@ def order_summary(ws: Workspace) -> dict[str, Any]:
         {"rank": rank, "image_id": a, "next_image_id": b, "similarity": finite_or_none(s)}
         for s, rank, a, b in sorted(links)[:5]
     ]
+    groups = Counter(int(r["group"]) for r in ranked if r["group"] is not None)
+    path_groups = [r["group"] for r in ranked]
     return {
         "images": len(rows),
         "ordered": len(ranked),
         "outliers": len(outliers),
         "outlier_images": outliers[:MAX_LISTED],
+        "groups": len(groups),
+        "group_sizes": {str(g): groups[g] for g in sorted(groups)},
+        "group_runs": sum(1 for _ in itertools.groupby(path_groups)),
         "similarity_to_next": _stats(np.array([s for s, *_ in links], dtype=np.float64)),
         "weakest_links": weakest,
         "representation": sim.representation,
@@ -145,6 +150,9 @@ def partition_summary(ws: Workspace) -> dict[str, Any]:
     overlap = _column(table, "is_overlap").astype(bool)
     ids = np.unique(subset)
     sizes = {int(s): int(np.count_nonzero(subset == s)) for s in ids}
+    group_of = dict(
+        zip(subset.tolist(), _column(table, "group").astype(np.int64).tolist(), strict=True)
+    )
     overlap_images = {int(s): int(np.count_nonzero((subset == s) & overlap)) for s in ids}
     by_image: dict[int, list[int]] = {}
     for s, i in zip(subset.tolist(), image.tolist(), strict=True):
@@ -162,6 +170,8 @@ def partition_summary(ws: Workspace) -> dict[str, Any]:
         "memberships": int(table.num_rows),
         "size": _stats(size_values),
         "sizes": {str(k): v for k, v in sizes.items()},
+        "groups": len(set(group_of.values())),
+        "subset_groups": {str(k): group_of[k] for k in sizes},
         "overlap_images": {str(k): v for k, v in overlap_images.items()},
         "images_in_several_subsets": sum(1 for v in by_image.values() if len(set(v)) > 1),
         "shared_pairs": [

@@ -66,6 +66,12 @@ class OrderResult:
         path: [N_kept] int64 image indices (into the input) in pseudo-video order.
         outliers: [N_out] int64 removed image indices (sorted).
         outlier_reasons: one-line reason per removed image, matching ``outliers``.
+        groups: [N] int64 detached-group label of every input image (see
+            :mod:`~merg3r_flow.ordering.outliers`): 0 for the largest group and every image
+            linked to it, 1, 2, ... for the other detached groups (largest first), -1 for the
+            removed images; all kept images are 0 when detection did not run. The path is not
+            guaranteed to keep a group contiguous (a max-weight path usually does, since the
+            links between groups are weak, but nothing forces it).
         similarity_to_next: [N_kept] float64 similarity of path[i] to path[i+1]; last is NaN.
         path_weight: sum of ``similarity_to_next`` (a lower bound for ``"graph"``).
         upper_bound: provable upper bound on the best path weight over the kept images.
@@ -80,6 +86,7 @@ class OrderResult:
     path: np.ndarray
     outliers: np.ndarray
     outlier_reasons: tuple[str, ...]
+    groups: np.ndarray
     similarity_to_next: np.ndarray
     path_weight: float
     upper_bound: float
@@ -98,6 +105,19 @@ class OrderResult:
             return 0.0
         return float(max(0.0, 1.0 - self.path_weight / self.upper_bound))
 
+    @property
+    def group_sizes(self) -> list[int]:
+        """Kept images per group, indexed by group label (group 0 first)."""
+        kept = self.groups[self.groups >= 0]
+        return np.bincount(kept).astype(int).tolist() if kept.size else []
+
+    @property
+    def group_runs(self) -> int:
+        """Contiguous runs of one group along the path (the number of groups when every group is
+        contiguous)."""
+        g = self.groups[self.path]
+        return int(g.size > 0) + int(np.count_nonzero(g[1:] != g[:-1]))
+
 
 def _order(
     sim: Similarity,
@@ -111,11 +131,15 @@ def _order(
     if options.outliers:
         report = detect_outliers(sim, options.outlier, zero_rows=zero_rows)
         out_idx, reasons = report.indices, report.reasons
-    elif zero_rows is not None and zero_rows.any():
-        out_idx = np.flatnonzero(zero_rows).astype(np.int64)
-        reasons = tuple("zero descriptor" for _ in out_idx)
+        groups = report.groups
     else:
-        out_idx, reasons = np.zeros(0, np.int64), ()
+        if zero_rows is not None and zero_rows.any():
+            out_idx = np.flatnonzero(zero_rows).astype(np.int64)
+            reasons = tuple("zero descriptor" for _ in out_idx)
+        else:
+            out_idx, reasons = np.zeros(0, np.int64), ()
+        groups = np.zeros(n, np.int64)
+        groups[out_idx] = -1
     mask = np.ones(n, bool)
     mask[out_idx] = False
     kept = np.flatnonzero(mask).astype(np.int64)
@@ -150,6 +174,7 @@ def _order(
         path=kept[sol.path],
         outliers=out_idx,
         outlier_reasons=tuple(reasons),
+        groups=np.asarray(groups, np.int64),
         similarity_to_next=consecutive_similarities(sol.path, sub),
         path_weight=sol.weight,
         upper_bound=float(ub),

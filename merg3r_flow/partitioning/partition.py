@@ -3,6 +3,26 @@
 Strategies (see their modules for the exact constructions): ``"interleave"`` (paper; refined
 interleaving automatically above ``refined_min_images``), ``"sliding"`` and ``"graph"``.
 All share the window layout of :mod:`.layout` and the :class:`~.types.Partition` result.
+
+Groups (``split_groups``): given the detached descriptor group of every path image (``order``'s
+``group``), each group other than 0 with at least ``min_group_images`` images is partitioned on
+its own: the path restricted to the group, in path order (a group need not be contiguous along
+the path), with the same strategy, T and O (automatic refinement is decided per sequence, on
+its length). Group 0's sequence holds group 0 and every group too small to be split off (a
+weakly similar part of one scene is still reconstructed with it). The
+sequences are partitioned in turn (group 0, then the split groups by label), their subsets
+numbered consecutively; subsets of different sequences share no image, so each sequence's
+invariants are those of a whole partition, and a group is split off even when N <= T. Two
+unrelated places then never share a subset: each subset reconstructs one place instead of
+whichever of the two is larger, and ``align`` keeps the largest connected component.
+
+Caveat: descriptors cannot tell an unrelated place from a part of one scene that merely looks
+different, and subsets of different groups share no frame, so ``align`` cannot join them even
+when they are one scene. On fox (67 frames of one object) order finds groups of 28, 28 and 9;
+with ``subset_size=40`` the two groups of 28 are split apart and 37 of the 67 frames are aligned
+instead of 65 with ``split_groups=False``. The default ``min_group_images`` (T // 2 = 50 at the
+default T = 100) splits nothing there. ``split_groups`` is therefore off by default: turn it on
+(``--set partition.split_groups=true``) for a folder known to hold several unrelated places.
 """
 
 from __future__ import annotations
@@ -39,6 +59,17 @@ class PartitionOptions(BaseModel):
     refined_min_images: int = Field(1000, ge=1)
     refined_lookahead: int | None = Field(None, ge=1, description="None = 2 x subsets")
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")
+    split_groups: bool = Field(
+        False,
+        description="partition every large detached descriptor group (order's 'group') on its "
+        "own, so that no subset mixes two unrelated places",
+    )
+    min_group_images: int | None = Field(
+        None,
+        ge=1,
+        description="smallest group split off; smaller groups stay with group 0 "
+        "(None = subset_size // 2)",
+    )
     seed: int = 0
 
     @model_validator(mode="after")
@@ -65,34 +96,36 @@ def _to_similarity(
     raise InputError("similarity must be a dense [N, N] matrix, a TopKGraph or a Similarity object")
 
 
-def partition_sequence(
-    path: np.ndarray,
-    options: PartitionOptions | None = None,
-    similarity: np.ndarray | TopKGraph | Similarity | None = None,
-) -> Partition:
-    """Split the pseudo-video ``path`` into overlapping subsets.
+def group_sequences(
+    path: np.ndarray, groups: np.ndarray | None, options: PartitionOptions
+) -> list[tuple[int, np.ndarray]]:
+    """The sequences partitioned separately, as ``(group, sub-path)`` in partition order.
 
     Args:
-        path: [N] int64 image indices in pseudo-video order (distinct).
-        options: partition options.
-        similarity: over the image indices of ``path`` (dense [N_all, N_all] matrix, top-k
-            graph, or Similarity); needed by ``"graph"`` and refined interleaving.
+        path: [N] int64 image indices in pseudo-video order.
+        groups: [N] int group of each path image (aligned with ``path``), or None; negative
+            labels count as group 0.
+        options: ``split_groups`` and ``min_group_images`` decide what is split off.
 
-    Raises:
-        ConfigError: a strategy needs a similarity that was not given.
-        InputError: empty path or repeated images.
+    Returns:
+        group 0's sequence (group 0 and every group too small to be split off, in path order;
+        left out when empty), then each split group's sub-path, by ascending group label.
     """
-    opts = options or PartitionOptions()
-    path = np.asarray(path, np.int64)
-    if path.ndim != 1 or path.size == 0:
-        raise InputError("path must be a non-empty 1-D array of image indices")
-    if np.unique(path).size != path.size:
-        raise InputError("path repeats an image index; each image must appear once")
-    sim = _to_similarity(similarity)
-    if sim is not None and path.max() >= sim.n:
-        raise InputError(f"path holds image {path.max()} but the similarity has {sim.n} images")
+    if groups is None or not options.split_groups:
+        return [(0, path)]
+    labels, counts = np.unique(groups, return_counts=True)
+    least = options.min_group_images or options.subset_size // 2
+    split = [int(g) for g, c in zip(labels, counts, strict=True) if g > 0 and c >= least]
+    rest = ~np.isin(groups, split)
+    out = [(0, path[rest])] if rest.any() else []
+    return out + [(g, path[groups == g]) for g in split]
+
+
+def _members(
+    path: np.ndarray, opts: PartitionOptions, sim: Similarity | None
+) -> tuple[list[np.ndarray], bool]:
+    """Member images of the subsets of one sequence, and whether it was refined."""
     t, o = opts.subset_size, opts.overlap
-    refined = False
     if opts.strategy == "interleave":
         refined = opts.refined if opts.refined is not None else path.size > opts.refined_min_images
         if refined and sim is None:
@@ -102,13 +135,59 @@ def partition_sequence(
                 )
             refined = False
         if refined:
-            members = refined_members(path, sim, t, o, opts.refined_lookahead)
-        else:
-            members = interleave_members(path, t, o)
-    elif opts.strategy == "sliding":
-        members = sliding_members(path, t, o)
-    else:
-        if sim is None:
-            raise ConfigError("strategy 'graph' needs a similarity matrix or top-k graph")
-        members = graph_members(path, sim, t, o, opts.graph_k)
-    return make_partition(members, path, opts.strategy, refined, t, o)
+            return refined_members(path, sim, t, o, opts.refined_lookahead), True
+        return interleave_members(path, t, o), False
+    if opts.strategy == "sliding":
+        return sliding_members(path, t, o), False
+    if sim is None:
+        raise ConfigError("strategy 'graph' needs a similarity matrix or top-k graph")
+    return graph_members(path, sim, t, o, opts.graph_k), False
+
+
+def partition_sequence(
+    path: np.ndarray,
+    options: PartitionOptions | None = None,
+    similarity: np.ndarray | TopKGraph | Similarity | None = None,
+    groups: np.ndarray | None = None,
+) -> Partition:
+    """Split the pseudo-video ``path`` into overlapping subsets.
+
+    Args:
+        path: [N] int64 image indices in pseudo-video order (distinct).
+        options: partition options.
+        similarity: over the image indices of ``path`` (dense [N_all, N_all] matrix, top-k
+            graph, or Similarity); needed by ``"graph"`` and refined interleaving.
+        groups: optional [N] int detached group of each path image (aligned with ``path``;
+            ``order``'s ``group``); large groups are partitioned on their own (module
+            docstring). None: one sequence.
+
+    Raises:
+        ConfigError: a strategy needs a similarity that was not given.
+        InputError: empty path, repeated images, or ``groups`` not aligned with ``path``.
+    """
+    opts = options or PartitionOptions()
+    path = np.asarray(path, np.int64)
+    if path.ndim != 1 or path.size == 0:
+        raise InputError("path must be a non-empty 1-D array of image indices")
+    if np.unique(path).size != path.size:
+        raise InputError("path repeats an image index; each image must appear once")
+    if groups is not None:
+        groups = np.asarray(groups)
+        if groups.shape != path.shape or not np.issubdtype(groups.dtype, np.integer):
+            raise InputError(
+                f"groups must be [N] integers aligned with the path ({path.size} images), got "
+                f"shape {groups.shape} of {groups.dtype}"
+            )
+    sim = _to_similarity(similarity)
+    if sim is not None and path.max() >= sim.n:
+        raise InputError(f"path holds image {path.max()} but the similarity has {sim.n} images")
+    members: list[np.ndarray] = []
+    subset_groups: list[int] = []
+    refined = False
+    for g, seq in group_sequences(path, groups, opts):
+        m, r = _members(seq, opts, sim)
+        members += m
+        subset_groups += [g] * len(m)
+        refined = refined or r
+    t, o = opts.subset_size, opts.overlap
+    return make_partition(members, path, opts.strategy, refined, t, o, subset_groups)

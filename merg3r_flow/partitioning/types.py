@@ -42,11 +42,13 @@ class Partition:
     """Overlapping subsets of the kept images.
 
     Attributes:
-        subsets: the subsets; subset s and s + 1 share ``overlap`` images where N allows.
+        subsets: the subsets; subset s and s + 1 of one group share ``overlap`` images where
+            the group's size allows; subsets of different groups share none.
         strategy: ``"interleave"``, ``"sliding"`` or ``"graph"``.
-        refined: whether refined interleaving was used.
+        refined: whether refined interleaving was used (for any group).
         subset_size / overlap: the T and O the partition was built with.
         n_images: number of images partitioned.
+        groups: the group of each subset (non-decreasing; all 0 when nothing was split off).
     """
 
     subsets: tuple[Subset, ...]
@@ -55,11 +57,19 @@ class Partition:
     subset_size: int
     overlap: int
     n_images: int
+    groups: tuple[int, ...]
 
     def records(self) -> list[dict[str, int | bool]]:
-        """Flat rows ``{subset, position, image, is_overlap}`` (one per entry, for Parquet)."""
+        """Flat rows ``{subset, position, image, is_overlap, group}`` (one per entry, for
+        Parquet)."""
         return [
-            {"subset": s, "position": e.position, "image": e.image, "is_overlap": e.is_overlap}
+            {
+                "subset": s,
+                "position": e.position,
+                "image": e.image,
+                "is_overlap": e.is_overlap,
+                "group": self.groups[s],
+            }
             for s, sub in enumerate(self.subsets)
             for e in sub.entries
         ]
@@ -72,9 +82,11 @@ def make_partition(
     refined: bool,
     subset_size: int,
     overlap: int,
+    groups: list[int] | None = None,
 ) -> Partition:
     """Build a Partition from member image lists: entries are ordered by path position and
-    ``is_overlap`` marks images that also belong to the previous or the next subset."""
+    ``is_overlap`` marks images that also belong to the previous or the next subset.
+    ``groups``: the group of each member list (default: all 0)."""
     rank = {int(v): i for i, v in enumerate(np.asarray(path).tolist())}
     sets = [set(np.asarray(m).tolist()) for m in members]
     subsets = []
@@ -86,4 +98,12 @@ def make_partition(
             shared |= sets[s] & sets[s + 1]
         ordered = sorted(sets[s], key=rank.__getitem__)
         subsets.append(Subset(tuple(SubsetEntry(p, v, v in shared) for p, v in enumerate(ordered))))
-    return Partition(tuple(subsets), strategy, refined, subset_size, overlap, len(rank))
+    return Partition(
+        subsets=tuple(subsets),
+        strategy=strategy,
+        refined=refined,
+        subset_size=subset_size,
+        overlap=overlap,
+        n_images=len(rank),
+        groups=tuple(int(g) for g in groups) if groups is not None else (0,) * len(subsets),
+    )

@@ -64,14 +64,15 @@ def _scene() -> FateInputs:
     usable = [r["image_id"] for r in catalog if r["usable"]]
     order = [
         {"rank": k, "image_id": i, "similarity_to_next": 0.9, "is_outlier": False,
-         "outlier_reason": None}
+         "outlier_reason": None, "group": 0}
         for k, i in enumerate(i for i in usable if i != OUTLIER)
     ] + [{"rank": None, "image_id": OUTLIER, "similarity_to_next": None, "is_outlier": True,
-          "outlier_reason": "isolated: mean top-5 similarity 0.31 < threshold 0.5"}]  # fmt: skip
+          "outlier_reason": "isolated: mean top-5 similarity 0.31 < threshold 0.5",
+          "group": None}]  # fmt: skip
     members = {0: [OK, REFUSED, BA_DROP, NOT_WRITTEN, NO_OBS], 1: [REFUSED, OK], 2: [NO_PRED],
                3: [OTHER_COMP]}  # fmt: skip
     memberships = [
-        {"subset_id": s, "position": p, "image_id": i, "is_overlap": i in (OK, REFUSED)}
+        {"subset_id": s, "position": p, "image_id": i, "is_overlap": i in (OK, REFUSED), "group": 0}
         for s, ids in members.items()
         for p, i in enumerate(ids)
     ]

@@ -42,7 +42,10 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
         data,
     )
     w = root / "w"
-    assert cli("run", data / "images", "-w", w, *FAST) == 0
+    # outlier detection below its default 32 images and at the old contrast, so that this small
+    # scene has an ordering outlier for the report and the viewer to draw
+    sensitive = ["--set", "order.outlier={min_images: 8, min_contrast: 0.5}"]
+    assert cli("run", data / "images", "-w", w, *FAST, *sensitive) == 0
     assert cli("eval", w, "--reference", data) == 0
     return w
 

@@ -113,7 +113,10 @@ def test_outliers_distractors_group_and_blank():
     singles = _random_unit(6, x.shape[1], 9)
     group = np.tile(_random_unit(1, x.shape[1], 10), (8, 1)) + 0.02 * rng.normal(size=(8, 64))
     allx = np.vstack([x, singles, group, np.zeros((1, 64))]).astype(np.float32)
-    res = order_images(allx)
+    # at the default contrast (0.25, conservative) a subset of them, and no scene image
+    default = set(order_images(allx).outliers.tolist())
+    assert allx.shape[0] - 1 in default and default <= set(range(500, allx.shape[0]))
+    res = order_images(allx, OrderOptions(outlier=OutlierOptions(min_contrast=0.5)))
     expected = set(range(500, allx.shape[0]))
     assert set(res.outliers.tolist()) == expected
     assert len(res.outlier_reasons) == len(expected)

@@ -1,18 +1,25 @@
-"""Invariants of every partition strategy across many N, T, O, plus exact small cases."""
+"""Invariants of every partition strategy across many N, T, O, plus exact small cases; with
+detached groups (``split_groups``), the same invariants per group's sequence."""
 
 from __future__ import annotations
 
 import itertools
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from merg3r_flow.errors import ConfigError
+from merg3r_flow.errors import ConfigError, InputError
 from merg3r_flow.ordering.oracle import DenseSimilarity
 from merg3r_flow.ordering.synthetic import trajectory_descriptors
-from merg3r_flow.partitioning import PartitionOptions, partition_sequence, window_layout
+from merg3r_flow.partitioning import (
+    PartitionOptions,
+    group_sequences,
+    partition_sequence,
+    window_layout,
+)
 from merg3r_flow.partitioning.interleave import interleaved_sequence
 
 
@@ -167,3 +174,141 @@ def test_graph_clusters_are_similar_inside():
 
     # clustering groups similar images; interleaving spreads them over the whole sequence
     assert mean_inner(g) > mean_inner(i)
+
+
+# --------------------------------------------------------------------------- groups
+
+
+def _check_grouped(part, path: np.ndarray, groups: np.ndarray, opts: PartitionOptions) -> None:
+    """Every sequence of :func:`group_sequences` is partitioned as a whole path would be: its
+    subsets form one block of consecutive ids with its group, and satisfy the invariants on the
+    sub-path; subsets of different groups share no image; small groups stay with group 0."""
+    t, o = opts.subset_size, opts.overlap
+    least = opts.min_group_images or t // 2
+    sequences = group_sequences(path, groups, opts)
+    assert sequences[0][0] == 0 or not np.isin(groups, [0]).any()
+    assert sorted(np.concatenate([seq for _, seq in sequences]).tolist()) == sorted(path.tolist())
+    labels = list(part.groups)
+    assert labels == sorted(labels)  # group 0's subsets first, then the split groups by label
+    assert len(labels) == len(part.subsets)
+    group_of = dict(zip(path.tolist(), groups.tolist(), strict=True))
+    start = 0
+    for g, seq in sequences:
+        count = labels.count(g)
+        assert labels[start : start + count] == [g] * count
+        block = part.subsets[start : start + count]
+        _check_invariants(SimpleNamespace(subsets=block), seq, t, o)
+        rank = {v: i for i, v in enumerate(path.tolist())}
+        for sub in block:
+            images = sub.images.tolist()
+            assert images == sorted(images, key=rank.__getitem__)  # path order
+            for v in images:
+                if g == 0:
+                    assert group_of[v] == 0 or np.count_nonzero(groups == group_of[v]) < least
+                else:
+                    assert group_of[v] == g
+        start += count
+    assert start == len(part.subsets)
+    for a, b in itertools.combinations(range(len(part.subsets)), 2):
+        if labels[a] != labels[b]:
+            assert not set(part.subsets[a].images.tolist()) & set(part.subsets[b].images.tolist())
+
+
+grouped = st.tuples(
+    params,
+    st.integers(1, 4),  # number of labels
+    st.one_of(st.none(), st.integers(1, 80)),  # min_group_images
+    st.integers(0, 3),  # seed
+)
+
+
+def _grouped_case(n: int, labels: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A shuffled path and random (non-contiguous) group labels, skewed towards group 0."""
+    rng = np.random.default_rng(seed)
+    path = rng.permutation(n)
+    p = np.array([3.0] + [1.0] * (labels - 1))
+    return path, rng.choice(labels, size=n, p=p / p.sum())
+
+
+@settings(max_examples=150, deadline=None)
+@given(grouped, st.sampled_from(["interleave", "sliding"]))
+def test_invariants_per_group_interleave_sliding(case, strategy):
+    (n, t, o), labels, least, seed = case
+    path, groups = _grouped_case(n, labels, seed)
+    opts = PartitionOptions(
+        split_groups=True, strategy=strategy, subset_size=t, overlap=o, min_group_images=least
+    )
+    part = partition_sequence(path, opts, groups=groups)
+    _check_grouped(part, path, groups, opts)
+
+
+@settings(max_examples=40, deadline=None)
+@given(grouped)
+def test_invariants_per_group_refined_and_graph(case):
+    (n, t, o), labels, least, seed = case
+    path, groups = _grouped_case(n, labels, seed)
+    sim = _sim(n)
+    for opts in (
+        PartitionOptions(
+            split_groups=True, refined=True, subset_size=t, overlap=o, min_group_images=least
+        ),
+        PartitionOptions(
+            split_groups=True, strategy="graph", subset_size=t, overlap=o, min_group_images=least
+        ),
+    ):
+        part = partition_sequence(path, opts, similarity=sim, groups=groups)
+        _check_grouped(part, path, groups, opts)
+
+
+def test_groups_split_off_by_size_even_when_n_is_at_most_t():
+    """Two places of 24 and 20 images: with T = 100 and the default min_group_images (50) they
+    stay in one subset; with min_group_images = 20 each is a subset; split_groups off (or no
+    groups) ignores them; with T = 20 each place is partitioned on its own. (``split_groups`` is
+    off by default.)"""
+    path = np.arange(44)
+    groups = np.array([0] * 24 + [1] * 20)
+    one = partition_sequence(path, PartitionOptions(split_groups=True), groups=groups)
+    assert [s.images.tolist() for s in one.subsets] == [list(range(44))] and one.groups == (0,)
+    two = partition_sequence(
+        path, PartitionOptions(split_groups=True, min_group_images=20), groups=groups
+    )
+    assert [s.images.tolist() for s in two.subsets] == [list(range(24)), list(range(24, 44))]
+    assert two.groups == (0, 1) and not any(s.is_overlap.any() for s in two.subsets)
+    assert [r["group"] for r in two.records()] == [0] * 24 + [1] * 20
+    off = PartitionOptions(min_group_images=20, split_groups=False)
+    assert PartitionOptions().split_groups is False
+    assert partition_sequence(path, off, groups=groups).groups == (0,)
+    assert partition_sequence(
+        path, PartitionOptions(split_groups=True, min_group_images=20)
+    ).groups == (0,)
+    split = partition_sequence(
+        path, PartitionOptions(split_groups=True, subset_size=20), groups=groups
+    )
+    assert split.groups == (0, 0, 1)  # 24 images in two subsets (T = 20, O = 5), then 20
+    assert set().union(*(s.images.tolist() for s in split.subsets[:2])) == set(range(24))
+    assert split.subsets[2].images.tolist() == list(range(24, 44))
+
+
+def test_small_groups_stay_with_group_zero_in_path_order():
+    """A group below min_group_images is partitioned with group 0, interleaved in path order
+    with it; a large group scattered along the path is gathered in path order."""
+    path = np.array([9, 3, 7, 1, 8, 0, 6, 2, 5, 4])
+    groups = np.array([0, 2, 1, 0, 1, 2, 1, 0, 1, 1])  # group 1: 5 images, group 2: 2
+    opts = PartitionOptions(split_groups=True, subset_size=4, overlap=1, min_group_images=3)
+    part = partition_sequence(path, opts, groups=groups)
+    assert part.groups[-1] == 1 and set(part.groups) == {0, 1}
+    zero = [s.images.tolist() for s, g in zip(part.subsets, part.groups, strict=True) if g == 0]
+    assert sorted(set().union(*zero)) == [0, 1, 2, 3, 9]
+    ones = [s.images.tolist() for s, g in zip(part.subsets, part.groups, strict=True) if g == 1]
+    assert sorted(set().union(*ones)) == [4, 5, 6, 7, 8]
+    seq = dict(group_sequences(path, groups, opts))
+    assert seq[0].tolist() == [9, 3, 1, 0, 2] and seq[1].tolist() == [7, 8, 6, 5, 4]
+
+
+def test_groups_must_align_with_the_path():
+    with pytest.raises(InputError, match="aligned with the path"):
+        partition_sequence(
+            np.arange(5), PartitionOptions(split_groups=True), groups=np.zeros(4, np.int64)
+        )
+    with pytest.raises(InputError, match="aligned with the path"):
+        partition_sequence(np.arange(5), PartitionOptions(split_groups=True), groups=np.zeros(5))

@@ -1,6 +1,7 @@
 """Bad inputs through the CLI that the stage tests do not already cover: one image, a tampered
 upstream artifact of unchanged size, subsets that register no frame, a disconnected scene (two
-unrelated places in one folder: the largest is reconstructed, the other reported).
+unrelated places in one folder: the largest is reconstructed, the other reported), in one subset
+and split into several (each place partitioned on its own).
 
 Covered elsewhere: empty folder, missing folder, zero-byte / truncated / non-image files and
 duplicates (tests/stages/test_front_stages.py, tests/embed/test_catalog.py), tiny images, EXIF
@@ -121,8 +122,12 @@ def test_subsets_that_register_no_frame(
     )
     w = tmp_path / "w"
     shutil.copytree(front, w)
-    sizes = pq.read_table(w / "partition" / "subsets.parquet")["subset_id"].to_numpy()
-    positions = list(range(int(np.bincount(sizes).min())))
+    # subsets of equal size (12 frames, T = 6, O = 3: three of 6), so that NaN at every position
+    # of the smallest subset is NaN for every frame (front's T = 6, O = 2 gives sizes 6, 5, 5)
+    assert cli("partition", w, "--subset-size", "6", "--overlap", "3") == 0
+    sizes = np.bincount(pq.read_table(w / "partition" / "subsets.parquet")["subset_id"].to_numpy())
+    assert sizes.min() == sizes.max()
+    positions = list(range(int(sizes.min())))
     (w / "merg3r.yaml").write_text(
         f"infer-subset:\n  backend: fake\n  backend_options:\n    nan_frames: {positions}\n"
     )
@@ -133,16 +138,9 @@ def test_subsets_that_register_no_frame(
     assert _error(capsys) == "error: no subset registered any frame: nothing to align"
 
 
-@pytest.mark.slow
-def test_disconnected_scene_reconstructs_the_largest_group(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20),
-    one subset (the default for N <= 100): the subset's SfM builds its largest model, the
-    room; no house frame is in the exported model and each one's fate says why."""
-    import pyarrow.parquet as pq
-    import pycolmap
-
+def _two_places(tmp_path: Path) -> Path:
+    """A folder with two unrelated places: a room orbit of 24 frames and a house orbit of 20
+    (160x120), named ``room ...`` and ``house ...``."""
     from merg3r_flow.synth import SynthOptions, generate
 
     images = tmp_path / "two places"
@@ -157,6 +155,21 @@ def test_disconnected_scene_reconstructs_the_largest_group(
         )  # fmt: skip
         for path in sorted((tmp_path / scene / "images").iterdir()):
             shutil.copy(path, images / f"{scene} {path.name}")
+    return images
+
+
+@pytest.mark.slow
+def test_disconnected_scene_reconstructs_the_largest_group(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20),
+    one subset (the default for N <= 100; both descriptor groups are below min_group_images =
+    50, so they stay together): the subset's SfM builds its largest model, the room; no house
+    frame is in the exported model and each one's fate says why."""
+    import pyarrow.parquet as pq
+    import pycolmap
+
+    images = _two_places(tmp_path)
     w = tmp_path / "w"
     argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
     argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
@@ -177,3 +190,54 @@ def test_disconnected_scene_reconstructs_the_largest_group(
     assert all(
         f["stage"] == "infer-subset" and f["reason"] == "not registered by subset 0" for f in house
     )
+
+
+@pytest.mark.slow
+def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The same two places with subsets of at most 20 images and ``partition.split_groups``
+    (off by default). order labels the house frames as a detached descriptor group; both
+    groups (24 and 20 >= 20 // 2) are partitioned on their own, so no subset mixes the places:
+    the room's subsets reconstruct the room and align keeps their component. Without the split
+    every interleaved subset mixed both places and kept whichever model was larger: 6 of the 44
+    frames registered, all of the house, none of the room; with it all 24 room frames
+    register and no house frame (measured)."""
+    import pyarrow.parquet as pq
+    import pycolmap
+
+    images = _two_places(tmp_path)
+    w = tmp_path / "w"
+    argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
+    argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
+    argv += ["--set", "partition.subset_size=20", "--set", "partition.split_groups=true"]
+    capsys.readouterr()
+    assert cli("run", images, "-w", w, *argv) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"`merg3r inspect {w} export`" in out
+
+    rows = pq.read_table(w / "embed" / "catalog.parquet").to_pylist()
+    catalog = {r["image_id"]: r["relpath"] for r in rows}
+    order = pq.read_table(w / "order" / "order.parquet").to_pylist()
+    assert not any(r["is_outlier"] for r in order)
+    place_group = {(catalog[r["image_id"]].split()[0], r["group"]) for r in order}
+    assert place_group == {("room", 0), ("house", 1)}
+    subsets: dict[int, set[str]] = {}
+    for r in pq.read_table(w / "partition" / "subsets.parquet").to_pylist():
+        subsets.setdefault(r["subset_id"], set()).add(catalog[r["image_id"]].split()[0])
+        assert r["group"] == (0 if catalog[r["image_id"]].startswith("room") else 1)
+    assert all(len(places) == 1 for places in subsets.values())  # no subset mixes the places
+    assert len(subsets) == 3  # the room's 24 frames in two subsets, the house's 20 in one
+
+    model = pycolmap.Reconstruction(w / "export" / "sparse" / "0")
+    registered = {image.name for image in model.images.values()}
+    assert all(n.startswith("room") for n in registered)
+    assert len(registered) >= 12  # measured 24 of 24
+    fates = pq.read_table(w / "export" / "images.parquet").to_pylist()
+    assert {f["relpath"] for f in fates if f["registered"]} == registered
+    house = [f for f in fates if f["relpath"].startswith("house")]
+    assert len(house) == 20
+    for f in house:
+        assert f["stage"] in ("align", "infer-subset") and f["reason"]
+        if f["stage"] == "align":  # the house's subset formed its own component
+            assert "not in the largest aligned component" in f["reason"]

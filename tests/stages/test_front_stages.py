@@ -18,7 +18,7 @@ from merg3r_flow.schemas.artifacts import (
     SimilarityGroup,
     SubsetRow,
 )
-from merg3r_flow.store import open_zarr, read_table
+from merg3r_flow.store import open_zarr, read_table, write_table
 
 
 def cli(*argv: str) -> int:
@@ -63,6 +63,7 @@ def test_front_half_end_to_end(scene: Path, tmp_path: Path) -> None:
     ids = order.column("image_id").to_pylist()
     assert sorted(ids) == list(range(24))
     kept = [i for i, o in zip(ids, order.column("is_outlier").to_pylist(), strict=True) if not o]
+    assert order.column("group").to_pylist() == [0] * 24  # below 32 images: no detection
     sim, sattrs = open_zarr(w / "order" / "similarity.zarr", SimilarityGroup)
     assert sim["similarity"].shape == (24, 24)
     assert sattrs.path_weight <= sattrs.upper_bound + 1e-6
@@ -76,6 +77,56 @@ def test_front_half_end_to_end(scene: Path, tmp_path: Path) -> None:
     assert all(len(m) <= 10 for m in members.values())
     for s in range(len(members) - 1):
         assert len(set(members[s]) & set(members[s + 1])) == 3
+    assert {row["group"] for row in subsets} == {0}
+
+
+def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> None:
+    """order.parquet's ``group`` column drives the partition stage: with the groups rewritten
+    (image ids >= 14, scattered along the path, as group 1; ids 12 and 13 as group 2), group 1
+    (10 images >= T // 2 = 5) is partitioned on its own and group 2 (2 images) stays with group
+    0; ``split_groups=False`` mixes them again. (The stage's ``run`` is called directly: the CLI
+    refuses a modified upstream artifact.)"""
+    from merg3r_flow.pipeline import StageContext
+    from merg3r_flow.stages.partition import PartitionParams
+    from merg3r_flow.stages.partition import run as run_partition
+    from merg3r_flow.workspace import Workspace
+
+    w = tmp_path / "w"
+    assert cli("embed", w, "--images", scene / "images", "--backend", "histogram") == 0
+    assert cli("order", w) == 0
+    order_dir = tmp_path / "order"
+    shutil.copytree(w / "order", order_dir)
+    rows = read_table(order_dir / "order.parquet", OrderRow).to_pylist()
+    for r in rows:
+        r["group"] = 1 if r["image_id"] >= 14 else 2 if r["image_id"] >= 12 else 0
+    write_table(
+        order_dir / "order.parquet",
+        OrderRow,
+        {k: [r[k] for r in rows] for k in OrderRow.model_fields},
+    )
+
+    def partition(**params: object) -> tuple[dict[int, set[int]], dict[int, int], dict]:
+        out = tmp_path / "partition"
+        out.mkdir(exist_ok=True)
+        opts = PartitionParams(**{"subset_size": 10, "overlap": 3, "split_groups": True, **params})
+        result = run_partition(StageContext(Workspace(w), opts, out, {"order": order_dir}))
+        members: dict[int, set[int]] = {}
+        group: dict[int, int] = {}
+        for row in read_table(out / "subsets.parquet", SubsetRow).to_pylist():
+            members.setdefault(row["subset_id"], set()).add(row["image_id"])
+            assert group.setdefault(row["subset_id"], row["group"]) == row["group"]
+        return members, group, result.summary
+
+    members, group, summary = partition()
+    ids = sorted(members)
+    assert [group[s] for s in ids] == sorted(group[s] for s in ids)  # group 0's subsets first
+    assert set().union(*(members[s] for s in ids if group[s] == 1)) == set(range(14, 24))
+    assert set().union(*(members[s] for s in ids if group[s] == 0)) == set(range(14))
+    assert set(group.values()) == {0, 1} and all(len(m) <= 10 for m in members.values())
+    assert summary["groups"] == 2 and summary["subsets"] == len(ids)
+    members, group, summary = partition(split_groups=False)
+    assert set(group.values()) == {0} and summary["groups"] == 1
+    assert any(min(m) < 14 <= max(m) for m in members.values())
 
 
 def test_one_subset_when_n_is_at_most_t(scene: Path, tmp_path: Path) -> None:
@@ -174,6 +225,11 @@ def test_default_backend_on_a_real_scene(shared_data: Path, tmp_path: Path) -> N
     name = {r["image_id"]: Path(r["relpath"]).name for r in catalog}
     order = read_table(w / "order" / "order.parquet", OrderRow).to_pylist()
     path = [name[r["image_id"]] for r in order if not r["is_outlier"]]
+    # one descriptor group (16 images: below order's 32, no detection), so one subset as before
+    assert [r["group"] for r in order] == [0] * 16
+    assert cli("partition", w) == 0
+    subsets = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+    assert {(r["subset_id"], r["group"]) for r in subsets} == {(0, 0)} and len(subsets) == 16
     centres = dict(zip(ref.cameras.names, ref.cameras.centers(), strict=True))
     step = np.mean([np.linalg.norm(centres[a] - centres[b]) for a, b in itertools.pairwise(path)])
     rng = np.random.default_rng(0)

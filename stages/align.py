@@ -7,7 +7,8 @@ and compared, on left-out shared cameras, with the shared cameras' own transform
 without the depth maps' scale); the best is used (``pair.evidence``). The pairwise transforms
 are combined into ``world_from_subset`` per subset: chained along a maximum-weight spanning
 tree from the best-connected reference subset, then refined by a robust Sim(3) pose graph
-when the subset graph has cycles. Disconnected components: the largest is kept, the others
+when the subset graph has cycles. Disconnected components: the one with the most distinct
+registered images is kept (then the most subsets), the others
 are reported. Images in several subsets get one fused camera (not from a subset whose
 estimate every pair check rejected, when another subset has one); images no subset
 registered stay unregistered.
@@ -58,6 +59,7 @@ def run(ctx: StageContext) -> StageResult:
         Edge,
         chain,
         overlap_pairs,
+        rank_components,
         solve_world_frames,
         spanning_tree,
     )
@@ -99,6 +101,7 @@ def run(ctx: StageContext) -> StageResult:
     results = solve_world_frames(
         nodes, edges, params.pose_graph, reference=params.reference, centres=centres
     )
+    results = rank_components(results, registered)
     kept = results[0]
     world = dict(kept.world_from_subset)
     if params.solver == "chain" and len(world) > 1:

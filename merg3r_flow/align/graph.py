@@ -585,3 +585,17 @@ def solve_world_frames(
         else:
             out.append(optimise_centred(ref, sub, init, centres, options))
     return out
+
+
+def rank_components(
+    results: Sequence[PoseGraphResult], registered: Mapping[int, np.ndarray]
+) -> list[PoseGraphResult]:
+    """Components best first: most distinct registered images, then most subsets, then the
+    lowest subset id (``registered``: subset id -> [R] image ids it registered). The first is
+    the one ``align`` keeps: the place with the most images, not the most subsets."""
+
+    def key(res: PoseGraphResult) -> tuple[int, int, int]:
+        images = set().union(*(registered[s].tolist() for s in res.world_from_subset))
+        return (-len(images), -len(res.world_from_subset), min(res.world_from_subset))
+
+    return sorted(results, key=key)

@@ -253,3 +253,22 @@ def test_far_away_subset_origins_do_not_bias_the_pose_graph() -> None:
     assert camera_error(centred.world_from_subset) < camera_error(init)
     # the reported per-edge errors refer to the original (un-centred) edges
     assert centred.edges == edges and np.all(centred.rotation_error_deg < 1.0)
+
+
+def test_rank_components_prefers_images_over_subsets() -> None:
+    """Two interleaved subsets of 40 images of one place against three subsets of 12 images of
+    another (sharing frames): the place with the most distinct images comes first; on a tie of
+    images, the component with more subsets, then the lowest subset id."""
+    from merg3r_flow.align.graph import PoseGraphResult, rank_components
+    from merg3r_flow.geometry.sim3 import identity_sim3
+
+    def comp(*subsets: int) -> PoseGraphResult:
+        return PoseGraphResult(subsets[0], {s: identity_sim3() for s in subsets}, "tree")
+
+    registered = {
+        0: np.arange(0, 40), 1: np.arange(20, 60),  # place A: 60 images
+        2: np.arange(100, 112), 3: np.arange(106, 118), 4: np.arange(112, 124),  # B: 24
+        5: np.arange(200, 260),  # C: 60 images, one subset
+    }  # fmt: skip
+    ranked = rank_components([comp(2, 3, 4), comp(5), comp(0, 1)], registered)
+    assert [sorted(r.world_from_subset) for r in ranked] == [[0, 1], [5], [2, 3, 4]]

@@ -17,7 +17,7 @@ Usage:
         [--width 160 --height 120] [--subset-size 100] [--embed aliked-vlad] [--keep DIR]
 
 Prints a table, writes JSON (default benchmarks/results/bench_scaling.json) and two plots next
-to it: ``bench_scaling_time.png`` and ``bench_scaling_memory.png`` (log-log, one line per
+to it: ``<out stem>_time.png`` and ``<out stem>_memory.png`` (log-log, one line per
 stage, a dashed line of slope 1 for reference).
 """
 
@@ -113,8 +113,9 @@ def measure(n: int, root: Path, args: argparse.Namespace) -> dict[str, Any]:
     return row
 
 
-def plot(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
-    """Log-log plots of time and peak memory per stage versus N."""
+def plot(rows: list[dict[str, Any]], out_dir: Path, stem: str = "bench_scaling") -> list[Path]:
+    """Log-log plots of time and peak memory per stage versus N: ``<stem>_time.png`` and
+    ``<stem>_memory.png`` in ``out_dir``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,8 +124,8 @@ def plot(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
     ns = [r["n"] for r in rows]
     paths = []
     for key, label, name in (
-        ("s", "wall time (s)", "bench_scaling_time.png"),
-        ("peak_mib", "peak RSS (MiB)", "bench_scaling_memory.png"),
+        ("s", "wall time (s)", f"{stem}_time.png"),
+        ("peak_mib", "peak RSS (MiB)", f"{stem}_memory.png"),
     ):
         fig, ax = plt.subplots(figsize=(7, 5))
         for stage in STAGES:
@@ -203,7 +204,7 @@ def main() -> None:
     text = table(rows)
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    pngs = plot(rows, args.out.parent)
+    pngs = plot(rows, args.out.parent, args.out.stem)
     args.out.write_text(
         json.dumps(
             {

@@ -7,7 +7,7 @@ a temporary folder removed afterwards:
 2. SIFT features (one shared camera when all images have the same size, else one per image);
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
    or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
-4. global (GLOMAP, default) or incremental mapping; the reconstruction with most registered images
+4. incremental (default) or global (GLOMAP) mapping; the reconstruction with most registered images
    wins, images outside it are unregistered;
 5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
    prediction resolution and sparse z-depth/confidence maps from the triangulated points
@@ -91,10 +91,11 @@ class Options(BaseModel):
         15, ge=5, description="fewest verified inlier matches for a pair to be used"
     )
     mapper: Literal["incremental", "global"] = Field(
-        "global",
-        description="global (GLOMAP) mapping (default: as good or better than incremental on "
-        "temple_ring, fountain_p11 and a synthetic room, see BENCHMARKS.md) or COLMAP "
-        "incremental mapping",
+        "incremental",
+        description="COLMAP incremental mapping (default) or global (GLOMAP) mapping; global "
+        "is better on a whole scene in one subset (temple_ring 16/16 vs 13/16) but "
+        "triangulates far fewer points, too few to align subsets through their shared frames "
+        "(the demo's three subsets: AUC@30 62.9 vs 99.97)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"

@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import tempfile
@@ -45,7 +44,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import STAGES, merg3r
+from common import STAGES, merg3r, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "bench_ablations.json"
@@ -287,34 +286,23 @@ def save(
 ) -> str:
     """Write the JSON results so far (after every configuration); returns the tables."""
     text = tables(splits, bas, frames, width, height, subset, args.overlap)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps(
-            {
-                "machine": {
-                    "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                },
-                "args": {k: str(v) for k, v in vars(args).items()},
-                "complete": final,
-                "scene": {
-                    "scene": args.scene,
-                    "frames": frames,
-                    "width": width,
-                    "height": height,
-                    "subset_size": subset,
-                    "overlap": args.overlap,
-                },
-                "embed_order": prefix,
-                "total_seconds": round(time.perf_counter() - start, 1),
-                "splitting": splits,
-                "bundle_adjustment": bas,
-                "table": text,
-            },
-            indent=1,
-        )
-        + "\n"
+    write_results(
+        args.out,
+        args,
+        complete=final,
+        scene={
+            "scene": args.scene,
+            "frames": frames,
+            "width": width,
+            "height": height,
+            "subset_size": subset,
+            "overlap": args.overlap,
+        },
+        embed_order=prefix,
+        total_seconds=round(time.perf_counter() - start, 1),
+        splitting=splits,
+        bundle_adjustment=bas,
+        table=text,
     )
     return text
 

@@ -45,7 +45,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -54,7 +53,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import STAGES, merg3r
+from common import STAGES, merg3r, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -523,23 +522,8 @@ def main() -> None:
             shutil.rmtree(root, ignore_errors=True)
     total = time.perf_counter() - start
     text = print_tables(rows)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps(
-            {
-                "machine": {
-                    "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                },
-                "args": {k: str(v) for k, v in vars(args).items() if k != "worker"},
-                "total_seconds": round(total, 1),
-                "rows": rows,
-                "table": text,
-            },
-            indent=1,
-        )
-        + "\n"
+    write_results(
+        args.out, args, skip=("worker",), total_seconds=round(total, 1), rows=rows, table=text
     )
     print(f"total {total:.0f} s; wrote {args.out}")
 

@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import subprocess
 import tempfile
@@ -34,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import STAGES, merg3r
+from common import STAGES, merg3r, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "bench_scaling.json"
@@ -205,23 +203,13 @@ def main() -> None:
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     pngs = plot(rows, args.out.parent, args.out.stem)
-    args.out.write_text(
-        json.dumps(
-            {
-                "machine": {
-                    "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                },
-                "args": {k: str(v) for k, v in vars(args).items()},
-                "total_seconds": round(time.perf_counter() - start, 1),
-                "rows": rows,
-                "plots": [p.name for p in pngs],
-                "table": text,
-            },
-            indent=1,
-        )
-        + "\n"
+    write_results(
+        args.out,
+        args,
+        total_seconds=round(time.perf_counter() - start, 1),
+        rows=rows,
+        plots=[p.name for p in pngs],
+        table=text,
     )
     print(f"wrote {args.out} and {', '.join(str(p) for p in pngs)}")
 

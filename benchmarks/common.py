@@ -6,8 +6,13 @@ import this module as ``common``.
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import platform
 import sys
 from pathlib import Path
+from typing import Any
 
 from merg3r_flow.pipeline import default_pipeline
 
@@ -19,3 +24,28 @@ def merg3r() -> list[str]:
     """The CLI, as the interpreter running this benchmark sees it."""
     exe = Path(sys.executable).with_name("merg3r")
     return [str(exe)] if exe.is_file() else [sys.executable, "-m", "merg3r_flow.cli"]
+
+
+def machine() -> dict[str, Any]:
+    """The machine a result was measured on (processor, CPU count, Python version)."""
+    return {
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+    }
+
+
+def write_results(
+    out: Path, args: argparse.Namespace, skip: tuple[str, ...] = (), **fields: Any
+) -> None:
+    """Write a benchmark's JSON results: ``machine``, ``args`` (as strings, without ``skip``)
+    and ``fields``, in that order; written to a temporary sibling, then renamed onto ``out``."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    document = {
+        "machine": machine(),
+        "args": {k: str(v) for k, v in vars(args).items() if k not in skip},
+        **fields,
+    }
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(document, indent=1) + "\n")
+    os.replace(tmp, out)

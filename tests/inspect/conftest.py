@@ -11,15 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.bench_crash import FAST  # the project's tiny, fast pipeline settings
 from merg3r_flow.cli.app import build_app, run_cli
-
-FAST = [
-    "--model", "simulated",
-    "--set", "embed.backend=histogram",
-    "--set", "partition.subset_size=6",
-    "--set", "partition.overlap=2",
-    "--set", "match.features=sift",
-]  # fmt: skip
 
 FRAMES = 12
 

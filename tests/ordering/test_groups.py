@@ -118,3 +118,12 @@ def test_links_from_a_top_k_graph_match_the_dense_ones() -> None:
     assert _links(DenseSimilarity(m), labels, alive, 1, 3).tolist() == [0.3, -np.inf, 0.45]
     sparse = GraphSimilarity(topk_from_matrix(m, 2))  # the cross pairs are not listed
     assert _links(sparse, labels, alive, 1, 3).tolist() == [-1.0, -np.inf, -1.0]
+
+
+def test_group_contrast_sets_the_group_threshold_alone() -> None:
+    """``group_contrast`` moves only the group threshold: at 0 (the background level) the three
+    places link into one group, while the isolation rule (``min_contrast``) removes nothing."""
+    x, _place = _places(50, 30, 40)
+    res = detect_outliers(x @ x.T, OutlierOptions(group_contrast=0.0))
+    assert res.indices.size == 0 and res.group_sizes == [120]
+    assert detect_outliers(x @ x.T).group_sizes == [50, 40, 30]

@@ -58,6 +58,9 @@ def list_units(ctx: StageContext) -> list[Unit]:
     for row in rows:
         members.setdefault(row["subset_id"], []).append(row)
     root = Path(attrs.image_root)
+    subsets_of: dict[int, set[int]] = {}
+    for row in rows:
+        subsets_of.setdefault(int(row["image_id"]), set()).add(int(row["subset_id"]))
     units = []
     for sid in sorted(members):
         entries = sorted(members[sid], key=lambda r: r["position"])
@@ -70,9 +73,13 @@ def list_units(ctx: StageContext) -> list[Unit]:
             sizes=np.array([[r["width"], r["height"]] for r in recs], np.int64),
             names=tuple(r["relpath"] for r in recs),
             dataset_root=root,
+            shares_frames=any(len(subsets_of[i]) > 1 for i in ids),
         )
         fingerprint = hash_json(
-            {"images": [[i, r["sha256"]] for i, r in zip(ids, recs, strict=True)]}
+            {
+                "images": [[i, r["sha256"]] for i, r in zip(ids, recs, strict=True)],
+                "shares_frames": subset.shares_frames,
+            }
         )
         units.append(Unit(sid, f"subset_{sid:04d}", fingerprint, payload=subset))
     return units

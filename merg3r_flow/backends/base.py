@@ -40,6 +40,10 @@ class SubsetInput:
         sizes: [T, 2] int original (width, height) after EXIF orientation.
         names: T catalogue relative paths (for backends that key ground truth by name).
         dataset_root: the folder the images live in (its parent may hold ground truth).
+        shares_frames: True when some of its images also belong to another subset, so that
+            ``align`` must register this subset to others through them (its reconstruction then
+            needs depth on those frames); False for a subset that stands alone (a whole scene,
+            or a group of its own).
     """
 
     subset_id: int
@@ -48,6 +52,7 @@ class SubsetInput:
     sizes: np.ndarray
     names: tuple[str, ...]
     dataset_root: Path
+    shares_frames: bool = False
 
     def __len__(self) -> int:
         return len(self.paths)

@@ -7,8 +7,9 @@ a temporary folder removed afterwards:
 2. SIFT features (one shared camera when all images have the same size, else one per image);
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
    or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
-4. incremental (default) or global (GLOMAP) mapping; the reconstruction with most registered images
-   wins, images outside it are unregistered;
+4. incremental or global (GLOMAP) mapping (``auto``, the default: global for a subset that
+   stands alone, incremental for one that shares frames with others, see :func:`chosen_mapper`);
+   the reconstruction with most registered images wins, images outside it are unregistered;
 5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
    prediction resolution and sparse z-depth/confidence maps from the triangulated points
    (each point observed by a frame is projected into its nearest pixel, the nearest depth wins;
@@ -90,12 +91,12 @@ class Options(BaseModel):
     min_num_inliers: int = Field(
         15, ge=5, description="fewest verified inlier matches for a pair to be used"
     )
-    mapper: Literal["incremental", "global"] = Field(
-        "incremental",
-        description="COLMAP incremental mapping (default) or global (GLOMAP) mapping; global "
-        "is better on a whole scene in one subset (temple_ring 16/16 vs 13/16) but "
-        "triangulates far fewer points, too few to align subsets through their shared frames "
-        "(the demo's three subsets: AUC@30 62.9 vs 99.97)",
+    mapper: Literal["auto", "incremental", "global"] = Field(
+        "auto",
+        description="COLMAP incremental or global (GLOMAP) mapping; auto (default): global for "
+        "a subset that shares no frame with another (a whole scene: temple_ring 16/16 vs "
+        "13/16), incremental for one that must align through shared frames (GLOMAP "
+        "triangulates too few points for that: the demo's three subsets, AUC@30 62.9 vs 99.97)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"
@@ -134,6 +135,15 @@ def _threads(requested: int) -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # no affinity masks on this platform
         return max(1, os.cpu_count() or 1)
+
+
+def chosen_mapper(option: str, subset: SubsetInput) -> Literal["incremental", "global"]:
+    """The mapper that runs on ``subset``: ``option`` unless it is ``auto``, which means global
+    for a subset that stands alone (``shares_frames`` False) and incremental for one that
+    ``align`` must register to others through its shared frames."""
+    if option == "global" or (option == "auto" and not subset.shares_frames):
+        return "global"
+    return "incremental"
 
 
 def _pycolmap() -> ModuleType:
@@ -260,7 +270,8 @@ class Backend:
             return self._empty(t, h, w, pred_from_orig, "no image pair passed verification")
         out_dir = tmp / "sparse"
         out_dir.mkdir()
-        models = self._map(pycolmap, database, image_dir, out_dir)
+        mapper = chosen_mapper(opt.mapper, subset)
+        models = self._map(pycolmap, database, image_dir, out_dir, mapper)
         models = {k: r for k, r in models.items() if r.num_reg_images() >= opt.min_model_size}
         if not models:
             return self._empty(t, h, w, pred_from_orig, "mapping built no model")
@@ -291,7 +302,7 @@ class Backend:
                 "num_models": len(models),
                 "mean_reprojection_error_px": float(sparse.mean_reprojection_error),
                 "camera_model": opt.camera_model,
-                "mapper": opt.mapper,
+                "mapper": mapper,
                 "k1_max_abs": float(np.max(np.abs(k1))),
                 "k1_max_disp_px": float(np.max(disp_px)),
                 "extract_seconds": float(extract_s),
@@ -302,11 +313,11 @@ class Backend:
         return prediction
 
     def _map(
-        self, pycolmap: ModuleType, database: Path, image_dir: Path, out_dir: Path
+        self, pycolmap: ModuleType, database: Path, image_dir: Path, out_dir: Path, mapper: str
     ) -> dict[int, pycolmap.Reconstruction]:
-        """Run the chosen mapper; returns COLMAP's reconstructions by index (maybe none)."""
+        """Run ``mapper``; returns COLMAP's reconstructions by index (maybe none)."""
         opt = self.options
-        if opt.mapper == "global":
+        if mapper == "global":
             options = pycolmap.GlobalPipelineOptions()
             options.num_threads = _threads(opt.num_threads)
             options.random_seed = opt.seed

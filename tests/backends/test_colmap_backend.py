@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from merg3r_flow.backends.colmap_pairs import (  # noqa: E402
     window_pairs,
     write_pairs_file,
 )
-from merg3r_flow.backends.colmap_sfm import Backend, Options  # noqa: E402
+from merg3r_flow.backends.colmap_sfm import Backend, Options, chosen_mapper  # noqa: E402
 from merg3r_flow.backends.registry import backend_options, create_backend  # noqa: E402
 from merg3r_flow.errors import ConfigError  # noqa: E402
 from merg3r_flow.geometry.cameras import CameraSet  # noqa: E402
@@ -287,7 +288,7 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> RoomCase:
     ref = load_reference(root)
     names = list(ref.video_order or ref.cameras.names)
     subset = _subset(root, names)
-    pred = Backend(Options(depth_max_side=128, num_threads=1)).predict(subset)
+    pred = Backend(Options(mapper="incremental", depth_max_side=128, num_threads=1)).predict(subset)
     return root, subset, ref.cameras.select(names), options, pred
 
 
@@ -340,14 +341,29 @@ def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
 
 def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
     _root, subset, _cameras, _options, pred = room
-    again = Backend(Options(depth_max_side=128, num_threads=1)).predict(subset)
+    again = Backend(Options(mapper="incremental", depth_max_side=128, num_threads=1)).predict(
+        subset
+    )
     for key in ("cam_from_world", "K", "pred_from_orig", "depth", "confidence", "registered"):
         np.testing.assert_array_equal(getattr(again, key), getattr(pred, key), err_msg=key)
 
 
+def test_auto_mapper_is_global_alone_and_incremental_when_sharing_frames() -> None:
+    alone = SubsetInput(
+        0, np.arange(2), (Path("a"), Path("b")), np.ones((2, 2)), ("a", "b"), Path()
+    )
+    shared = dataclasses.replace(alone, shares_frames=True)
+    assert chosen_mapper("auto", alone) == "global"
+    assert chosen_mapper("auto", shared) == "incremental"
+    for option in ("incremental", "global"):
+        assert chosen_mapper(option, alone) == chosen_mapper(option, shared) == option
+
+
 def test_room_global_mapper(room: RoomCase) -> None:
+    """The default (auto) mapper on a subset that shares no frame is GLOMAP."""
     _root, subset, cameras, _options, _pred = room
-    pred = Backend(Options(mapper="global", depth_max_side=64)).predict(subset)
+    pred = Backend(Options(depth_max_side=64)).predict(subset)
+    assert pred.info["mapper"] == "global"
     pred.validate(len(subset))
     assert pred.registered.mean() >= 0.8
     rot_err, centre_err, _s, spread = _aligned_errors(pred, cameras)

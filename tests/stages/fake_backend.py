@@ -45,4 +45,5 @@ class Backend:
             registered=np.ones(t, bool),
             model="fake",
             version="1",
+            info={"shares_frames": int(subset.shares_frames)},
         )

@@ -19,6 +19,7 @@ default :class:`OrderOptions` are run, and measured:
   of the path (``ceil(0.1 * len(path))`` positions each).
 
 Usage: ``python benchmarks/bench_ordering_quality.py [--quick] [--backends a,b] [--out FILE]``.
+A backend may carry options: ``--backends aliked-vlad,aliked-vlad@max_side=384+max_keypoints=512``.
 ``--quick`` (two small synthetic scenes and three small shared ones, histogram + tiny) takes
 about two minutes on two cores; the full run (ALIKED on CPU dominates) takes 15-20 minutes.
 Prints a table and writes JSON (default ``benchmarks/results/bench_ordering_quality.json``).
@@ -197,11 +198,26 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b
 
 
-def embed(images: Path, backend_name: str, device: str | None, tmp: Path) -> tuple[list[str], Any]:
+def parse_backend_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``NAME`` or ``NAME@key=value+key=value`` (values parsed as YAML scalars) -> the backend
+    name and its options, e.g. ``aliked-vlad@max_side=384``."""
+    import yaml
+
+    name, _, rest = spec.partition("@")
+    opts: dict[str, Any] = {}
+    for item in filter(None, rest.split("+")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--backends: {item!r} in {spec!r} is not key=value")
+        opts[key] = yaml.safe_load(value)
+    return name, opts
+
+
+def embed(images: Path, backend_spec: str, device: str | None, tmp: Path) -> tuple[list[str], Any]:
     """The embed engine as ``stages/embed.py`` runs it: usable relpaths and descriptors."""
     scan = catalog_input(images, frames_dir=tmp / "frames", options=CatalogOptions(), fps=2.0)
     usable = scan.usable()
-    opts: dict[str, Any] = {}
+    backend_name, opts = parse_backend_spec(backend_spec)
     if device and backend_name == "aliked-vlad":
         opts["device"] = device
     backend = create_backend(backend_name, backend_options(backend_name, opts))

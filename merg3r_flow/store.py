@@ -292,32 +292,46 @@ def write_rows(
     return write_table(path, schema, {k: [r[k] for r in rows] for k in schema.model_fields})
 
 
-def read_table(path: Path, schema: type[TableSchema]) -> pa.Table:
-    """Read a Parquet table and check its stamp, columns, types and nulls."""
+def read_table(
+    path: Path, schema: type[TableSchema], columns: Sequence[str] | None = None
+) -> pa.Table:
+    """Read a Parquet table and check its stamp, columns, types and nulls.
+
+    Args:
+        path: the ``.parquet`` file.
+        schema: the row schema it must match (all its columns, whatever ``columns`` says).
+        columns: read only these columns of the schema, in this order (None: all, in the
+            schema's order); the others are checked in the file's footer but not loaded.
+    """
     path = Path(path)
     _require(path)
+    target = arrow_schema(schema)
+    if columns is not None:
+        unknown = sorted(set(columns) - set(target.names))
+        if unknown:
+            raise ValueError(f"read_table: {unknown} are not columns of '{schema.SCHEMA_NAME}'")
     try:
-        table = pq.read_table(path)
+        file_schema = pq.read_schema(path)
+        table = pq.read_table(path, columns=list(columns) if columns is not None else None)
     except (OSError, pa.ArrowException) as exc:
         raise ArtifactError(
             f"{path}: unreadable Parquet ({exc}); rerun the stage that wrote it with --force"
         ) from exc
-    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    meta = {k.decode(): v.decode() for k, v in (file_schema.metadata or {}).items()}
     _check_stamp(path, meta.get(SCHEMA_KEY), meta.get(VERSION_KEY, 0), schema)
-    target = arrow_schema(schema)
-    if set(table.column_names) != set(target.names):
+    if set(file_schema.names) != set(target.names):
         raise ArtifactError(
-            f"{path}: columns {sorted(set(table.column_names) ^ set(target.names))} do not match "
+            f"{path}: columns {sorted(set(file_schema.names) ^ set(target.names))} do not match "
             f"schema '{schema.SCHEMA_NAME}'; rerun the stage that wrote it with --force"
         )
     for field in target:
-        if table.schema.field(field.name).type != field.type:
+        if file_schema.field(field.name).type != field.type:
             raise ArtifactError(
-                f"{path}: column '{field.name}' is {table.schema.field(field.name).type}, schema "
+                f"{path}: column '{field.name}' is {file_schema.field(field.name).type}, schema "
                 f"'{schema.SCHEMA_NAME}' says {field.type}"
             )
     _check_nulls(schema, table, str(path))
-    return table.select(target.names)
+    return table.select(list(columns) if columns is not None else target.names)
 
 
 # --------------------------------------------------------------------------- Zarr

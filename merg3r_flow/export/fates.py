@@ -224,7 +224,7 @@ def _observation_counts(path: Path) -> dict[int, tuple[int, int]]:
     from merg3r_flow.schemas.bundle import BAObservationRow
     from merg3r_flow.store import read_table
 
-    table = read_table(path, BAObservationRow)
+    table = read_table(path, BAObservationRow, columns=("image_id", "kept"))
     image = np.asarray(table.column("image_id").to_numpy(), np.int64)
     kept = np.asarray(table.column("kept").to_numpy(zero_copy_only=False), bool)
     if image.size == 0:

@@ -106,6 +106,22 @@ def test_zarr_rejects_inconsistent_dims_and_unknown_arrays(tmp_path: Path) -> No
     assert list(tmp_path.iterdir()) == []  # temporaries removed
 
 
+def test_parquet_column_selection_still_checks_the_whole_file(tmp_path: Path) -> None:
+    path = tmp_path / "t.parquet"
+    write_table(path, SumRow, {"index": [0, 1], "value": [0.5, 1.5], "label": ["a", "b"]})
+    table = read_table(path, SumRow, columns=("label", "index"))
+    assert table.column_names == ["label", "index"]
+    assert table.column("index").to_pylist() == [0, 1]
+    with pytest.raises(ValueError, match="not columns of 'toy_sums'"):
+        read_table(path, SumRow, columns=("index", "missing"))
+    # a column that is not read is still checked against the schema (in the footer)
+    full = pq.read_table(path)
+    wrong = full.set_column(1, "value", full.column("value").cast("float32"))
+    pq.write_table(wrong.replace_schema_metadata(full.schema.metadata), tmp_path / "w.parquet")
+    with pytest.raises(ArtifactError, match="column 'value' is float"):
+        read_table(tmp_path / "w.parquet", SumRow, columns=("index",))
+
+
 def test_refuses_other_schema_version(tmp_path: Path) -> None:
     class ValuesV2(ValuesGroup):
         SCHEMA_VERSION: ClassVar[int] = 2

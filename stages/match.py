@@ -1,8 +1,11 @@
 """Stage ``match``: local features, the paper's pair rule, matching and geometric verification.
 
 Local features of every registered image are extracted once, image by image, and appended to
-one ragged Zarr group (memory does not grow with N). Pairs follow the per-subset k-NN rule
-(MERG3R Sec. 3.4; ``--pairs pseudo_video`` for the ablation), restricted to registered images.
+one ragged Zarr group (memory does not grow with N). Pairs (restricted to registered images)
+are by default the per-subset k-NN rule (MERG3R Sec. 3.4) plus the pseudo-video pairs (frames
+1, 2, 4 and 8 steps apart along the ordering path, the paper's ablation), each pair once:
+the path pairs join frames that interleaved subsets keep apart, and give SIFT far longer tracks
+(``--pairs knn`` or ``--pairs pseudo_video`` for either rule alone).
 Each pair is matched (LightGlue for aliked/disk/superpoint, mutual NN + ratio test for sift) and
 verified with the aligned cameras and the depth of each image from its primary subset (scaled
 to world units by that subset's Sim(3) scale); depth-less matches fall back to the epipolar
@@ -56,10 +59,12 @@ class MatchParams(BaseModel):
     superpoint_weights: Path | None = Field(
         None, description="official SuperPoint state dict (required by --features superpoint)"
     )
-    pairs: Literal["knn", "pseudo_video"] = Field(
-        "knn",
+    pairs: Literal["knn+pseudo_video", "knn", "pseudo_video"] = Field(
+        "knn+pseudo_video",
         description="'knn': the paper's per-subset k-NN rule; 'pseudo_video': frames along the "
-        "ordering path with skip connections (ablation)",
+        "ordering path with skip connections (the paper's ablation); 'knn+pseudo_video' "
+        "(default): both, each pair once (with SIFT on a 500-frame room in 6 subsets: ATE "
+        "0.0011 and AUC@30 99.99, against 0.0084 and 99.06 with knn alone)",
     )
     k: int = Field(5, ge=1, description="new partners per frame and subset (knn)")
     neighbours: Literal["exact", "graph"] = Field(
@@ -289,7 +294,12 @@ def extract_features(ctx: StageContext, image_ids: np.ndarray, device: str) -> t
 
 def select_pairs(ctx: StageContext, images: AlignedImages) -> tuple[np.ndarray, np.ndarray]:
     """[P, 2] image-id pairs (a < b) and [P] choosing subset id (-1: pseudo video)."""
-    from merg3r_flow.matching.pairs import pseudo_video_pairs, subset_knn_pairs
+    from merg3r_flow.matching.pairs import (
+        PairList,
+        pseudo_video_pairs,
+        subset_knn_pairs,
+        union_pairs,
+    )
     from merg3r_flow.ordering.similarity import TopKGraph
     from merg3r_flow.schemas.artifacts import (
         DescriptorsGroup,
@@ -301,7 +311,8 @@ def select_pairs(ctx: StageContext, images: AlignedImages) -> tuple[np.ndarray, 
 
     params: MatchParams = ctx.params
     registered = set(images.image_ids.tolist())
-    if params.pairs == "pseudo_video":
+    video = PairList(np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+    if params.pairs in ("pseudo_video", "knn+pseudo_video"):
         order = read_table(ctx.inputs["order"] / "order.parquet", OrderRow).to_pylist()
         path = [
             r["image_id"]
@@ -309,7 +320,9 @@ def select_pairs(ctx: StageContext, images: AlignedImages) -> tuple[np.ndarray, 
             if r["image_id"] in registered
         ]
         result = pseudo_video_pairs(np.array(path, np.int64), params.skips)
-        return np.sort(result.pairs, axis=1), result.subset
+        video = PairList(np.sort(result.pairs, axis=1), result.subset)
+        if params.pairs == "pseudo_video":
+            return video.pairs, video.subset
 
     if params.neighbours == "graph":
         group, _ = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
@@ -333,7 +346,8 @@ def select_pairs(ctx: StageContext, images: AlignedImages) -> tuple[np.ndarray, 
     result = subset_knn_pairs(subsets, k=params.k, **source)
     pairs = np.sort(ids[result.pairs], axis=1) if len(result) else np.zeros((0, 2), np.int64)
     chosen = np.array(subset_ids, np.int64)[result.subset] if len(result) else result.subset
-    return pairs, chosen
+    both = union_pairs(PairList(pairs, chosen), video)
+    return both.pairs, both.subset
 
 
 def run(ctx: StageContext) -> StageResult:

@@ -1,4 +1,5 @@
-"""Which image pairs to match: the paper's per-subset k-NN rule, and the pseudo-video variant.
+"""Which image pairs to match: the paper's per-subset k-NN rule, the pseudo-video variant, and
+their union (:func:`union_pairs`, the ``match`` stage's default).
 
 Per-subset k-NN rule (MERG3R, Sec. 3.4): within every subset, each frame (in subset order) walks
 its neighbours by decreasing similarity, restricted to the subset's frames, and takes the first
@@ -139,3 +140,19 @@ def pseudo_video_pairs(path: np.ndarray, skips: Sequence[int] = (1, 2, 4, 8)) ->
     _, first = np.unique(allp, axis=0, return_index=True)
     keep = np.sort(first)
     return PairList(allp[keep], np.full(keep.size, -1, np.int64))
+
+
+def union_pairs(first: PairList, second: PairList) -> PairList:
+    """The pairs of ``first`` (in order, with their subsets) followed by those of ``second``
+    that ``first`` lacks (in order, with theirs); both must hold sorted rows (a < b) in the same
+    index space."""
+    if len(second) == 0:
+        return first
+    if len(first) == 0:
+        return second
+    seen = {(int(a), int(b)) for a, b in first.pairs}
+    new = np.array([(int(a), int(b)) not in seen for a, b in second.pairs], bool)
+    return PairList(
+        np.concatenate([first.pairs, second.pairs[new]]).astype(np.int64),
+        np.concatenate([first.subset, second.subset[new]]).astype(np.int64),
+    )

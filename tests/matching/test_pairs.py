@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from merg3r_flow.errors import InputError
-from merg3r_flow.matching.pairs import pseudo_video_pairs, subset_knn_pairs
+from merg3r_flow.matching.pairs import PairList, pseudo_video_pairs, subset_knn_pairs, union_pairs
 from merg3r_flow.ordering.similarity import TopKGraph
 
 
@@ -140,3 +140,13 @@ def test_pseudo_video_pairs() -> None:
     assert len(pseudo_video_pairs(np.arange(1))) == 0
     with pytest.raises(InputError, match="skip"):
         pseudo_video_pairs(path, skips=(0,))
+
+
+def test_union_pairs_keeps_the_first_list_and_adds_the_missing() -> None:
+    first = PairList(np.array([[0, 3], [1, 2]]), np.array([4, 7]))
+    second = PairList(np.array([[1, 2], [2, 3], [0, 1]]), np.array([-1, -1, -1]))
+    both = union_pairs(first, second)
+    assert both.pairs.tolist() == [[0, 3], [1, 2], [2, 3], [0, 1]]
+    assert both.subset.tolist() == [4, 7, -1, -1]
+    empty = PairList(np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+    assert union_pairs(first, empty) is first and union_pairs(empty, second) is second

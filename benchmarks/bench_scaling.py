@@ -15,6 +15,7 @@ Usage:
     .venv/bin/python benchmarks/bench_scaling.py --quick      # N = 100, 200, 400 at 96x72
     .venv/bin/python benchmarks/bench_scaling.py [--sizes 100 500 1000 5000]
         [--width 160 --height 120] [--subset-size 100] [--embed aliked-vlad] [--keep DIR]
+    .venv/bin/python benchmarks/bench_scaling.py --merge A.json B.json --out C.json  # replot
 
 Prints a table, writes JSON (default benchmarks/results/bench_scaling.json) and two plots next
 to it: ``<out stem>_time.png`` and ``<out stem>_memory.png`` (log-log, one line per
@@ -184,8 +185,18 @@ def main() -> None:
     parser.add_argument("--embed", default="histogram")
     parser.add_argument("--keep", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="earlier result files whose rows join this run's in the table and plots (each "
+        "row keeps its own file's conditions); with --merge and no --sizes nothing is measured",
+    )
     args = parser.parse_args()
-    args.sizes = args.sizes or ([100, 200, 400] if args.quick else [100, 500, 1000, 5000])
+    if args.sizes is None and not args.merge:
+        args.sizes = [100, 200, 400] if args.quick else [100, 500, 1000, 5000]
+    args.sizes = args.sizes or []
     args.width = args.width or (96 if args.quick else 160)
     args.height = args.height or (72 if args.quick else 120)
     args.subset_size = args.subset_size or (40 if args.quick else 100)
@@ -199,6 +210,12 @@ def main() -> None:
     finally:
         if args.keep is None:
             shutil.rmtree(root, ignore_errors=True)
+    measured = {r["n"] for r in rows}
+    for path in args.merge:
+        earlier = json.loads(path.read_text())["rows"]
+        rows += [{**r, "from": path.name} for r in earlier if r["n"] not in measured]
+        measured |= {r["n"] for r in earlier}
+    rows.sort(key=lambda r: r["n"])
     text = table(rows)
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -311,8 +311,9 @@ def read_table(
         if unknown:
             raise ValueError(f"read_table: {unknown} are not columns of '{schema.SCHEMA_NAME}'")
     try:
-        file_schema = pq.read_schema(path)
-        table = pq.read_table(path, columns=list(columns) if columns is not None else None)
+        with pq.ParquetFile(path) as parquet:  # one footer read for the checks and the data
+            file_schema = parquet.schema_arrow
+            table = parquet.read(columns=list(columns) if columns is not None else None)
     except (OSError, pa.ArrowException) as exc:
         raise ArtifactError(
             f"{path}: unreadable Parquet ({exc}); rerun the stage that wrote it with --force"

@@ -174,6 +174,18 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def merge_rows(rows: list[dict[str, Any]], files: list[Path]) -> list[dict[str, Any]]:
+    """``rows`` plus the rows of earlier result ``files`` for sizes not yet present (the first
+    file holding a size wins; each borrowed row names its file in ``from``), sorted by N."""
+    out = list(rows)
+    seen = {r["n"] for r in out}
+    for path in files:
+        earlier = json.loads(Path(path).read_text())["rows"]
+        out += [{**r, "from": Path(path).name} for r in earlier if r["n"] not in seen]
+        seen |= {r["n"] for r in earlier}
+    return sorted(out, key=lambda r: r["n"])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 100, 200, 400 at 96x72")
@@ -210,12 +222,7 @@ def main() -> None:
     finally:
         if args.keep is None:
             shutil.rmtree(root, ignore_errors=True)
-    measured = {r["n"] for r in rows}
-    for path in args.merge:
-        earlier = json.loads(path.read_text())["rows"]
-        rows += [{**r, "from": path.name} for r in earlier if r["n"] not in measured]
-        measured |= {r["n"] for r in earlier}
-    rows.sort(key=lambda r: r["n"])
+    rows = merge_rows(rows, args.merge)
     text = table(rows)
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)

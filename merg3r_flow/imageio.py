@@ -404,3 +404,51 @@ def resize_min_side(image: np.ndarray, min_side: int) -> np.ndarray:
     if s <= 1.0:
         return image
     return resize_to(image, (max(1, round(w * s)), max(1, round(h * s))))
+
+
+#: EXIF tags read by :func:`exif_camera` (TIFF IFD0 Make/Model, Exif IFD focal lengths).
+_EXIF_IFD, _MAKE, _MODEL, _FOCAL, _FOCAL_35MM = 0x8769, 0x010F, 0x0110, 0x920A, 0xA405
+
+
+@dataclass(frozen=True)
+class ExifCamera:
+    """What an image's EXIF says about its camera.
+
+    Attributes:
+        make_model: "Make Model" (stripped), or None when neither tag is present.
+        focal_mm: the lens focal length (FocalLength, mm), or None.
+        focal_35mm: the 35 mm-equivalent focal length (FocalLengthIn35mmFilm, mm), or None.
+    """
+
+    make_model: str | None
+    focal_mm: float | None
+    focal_35mm: float | None
+
+    def focal_px(self, width: int, height: int) -> float | None:
+        """The focal length in pixels of a ``width`` x ``height`` image (after orientation),
+        from the 35 mm-equivalent focal length (the 36 x 24 mm frame's diagonal maps to the
+        image's), or None without one."""
+        if self.focal_35mm is None:
+            return None
+        return self.focal_35mm * math.hypot(width, height) / math.hypot(36.0, 24.0)
+
+
+def _positive(value: object) -> float | None:
+    try:
+        f = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return f if f > 0 and math.isfinite(f) else None
+
+
+def exif_camera(path: Path | str) -> ExifCamera:
+    """The camera identity and focal lengths of an image's EXIF (all None when it has none or
+    cannot be read: EXIF is a hint, never a reason to fail)."""
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            sub = exif.get_ifd(_EXIF_IFD)
+    except (OSError, ValueError, SyntaxError):
+        return ExifCamera(None, None, None)
+    name = " ".join(str(exif.get(t, "")).strip("\x00 ") for t in (_MAKE, _MODEL)).strip()
+    return ExifCamera(name or None, _positive(sub.get(_FOCAL)), _positive(sub.get(_FOCAL_35MM)))

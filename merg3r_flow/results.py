@@ -51,6 +51,41 @@ def read_aligned(align_dir: Path) -> AlignedImages:
     )
 
 
+def read_registered(align_dir: Path, track_dir: Path) -> AlignedImages:
+    """The cameras bundle adjustment starts from: the registered cameras of
+    ``align/cameras.parquet`` and those ``track`` registered against the tracks
+    (``track/cameras.parquet``; ``primary_subset`` -1: no subset depth), by ascending image id.
+    A workspace whose ``track`` wrote no cameras file gives align's cameras alone."""
+    from merg3r_flow.schemas.matching import LocalisedCameraRow
+    from merg3r_flow.store import read_table
+
+    aligned = read_aligned(align_dir)
+    path = Path(track_dir) / "cameras.parquet"
+    if not path.is_file():
+        return aligned
+    extra = [r for r in read_table(path, LocalisedCameraRow).to_pylist() if r["registered"]]
+    extra = [r for r in extra if r["image_id"] not in set(aligned.image_ids.tolist())]
+    if not extra:
+        return aligned
+    ids = np.concatenate([aligned.image_ids, [r["image_id"] for r in extra]]).astype(np.int64)
+    order = np.argsort(ids, kind="stable")
+
+    def join(a: np.ndarray, key: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        b = np.array([r[key] for r in extra], dtype).reshape(-1, *shape)
+        return np.concatenate([a.reshape(-1, *shape), b]).astype(dtype)[order]
+
+    return AlignedImages(
+        image_ids=ids[order],
+        cam_from_world=join(aligned.cam_from_world, "cam_from_world", (3, 4), np.float64),
+        K=join(aligned.K, "K", (3, 3), np.float64),
+        width=join(aligned.width, "width", (), np.int64),
+        height=join(aligned.height, "height", (), np.int64),
+        primary_subset=np.concatenate(
+            [aligned.primary_subset, np.full(len(extra), -1, np.int64)]
+        ).astype(np.int64)[order],
+    )
+
+
 def aligned_cameras(workspace: Path) -> CameraSet:
     """The registered global cameras of ``align/cameras.parquet``, named by catalogue path."""
     from merg3r_flow.schemas.artifacts import CatalogRow

@@ -49,28 +49,39 @@ class MatchPairRow(TableSchema):
     """``match/pairs.parquet``: one row per matched image pair, ``image_a < image_b``."""
 
     SCHEMA_NAME: ClassVar[str] = "match_pairs"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     image_a: int
     image_b: int
-    subset: int | None = Field(description="subset whose k-NN rule chose the pair (null: video)")
+    subset: int | None = Field(
+        description="subset whose k-NN rule chose the pair (null: video, or a pair with an "
+        "image that align left unregistered)"
+    )
     raw_matches: int = Field(description="matches from the descriptor matcher")
     verified_matches: int = Field(description="matches kept by geometric verification")
     bidirectional: int = Field(description="verified with both depths (two-way reprojection)")
     one_way: int = Field(description="verified with the depth of one image only")
     epipolar: int = Field(description="verified with the epipolar (Sampson) distance")
+    fundamental: int = Field(
+        description="verified by a RANSAC fundamental matrix (one image had no aligned camera)"
+    )
     median_error: float | None = Field(description="median error of the raw matches, pixels")
 
 
 #: :attr:`MatchRow.method` codes (those of ``merg3r_flow.matching.verify``).
-MATCH_METHODS: dict[int, str] = {0: "epipolar", 1: "one_way", 2: "bidirectional"}
+MATCH_METHODS: dict[int, str] = {
+    0: "epipolar",
+    1: "one_way",
+    2: "bidirectional",
+    3: "fundamental",
+}
 
 
 class MatchRow(TableSchema):
     """``match/matches.parquet``: the verified matches, grouped by pair (``image_a < image_b``)."""
 
     SCHEMA_NAME: ClassVar[str] = "matches"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     ARROW_TYPES: ClassVar[dict[str, str]] = {
         "kp_a": "int32",
         "kp_b": "int32",
@@ -85,7 +96,9 @@ class MatchRow(TableSchema):
     kp_b: int = Field(description="keypoint id in image_b")
     score: float = Field(description="matcher confidence in [0, 1]")
     error: float = Field(description="verification error, original pixels")
-    method: int = Field(description="verification: 0 epipolar, 1 one-way, 2 bidirectional")
+    method: int = Field(
+        description="verification: 0 epipolar, 1 one-way, 2 bidirectional, 3 fundamental"
+    )
 
 
 class ObservationRow(TableSchema):
@@ -135,4 +148,23 @@ class TrackRow(TableSchema):
     )
 
 
-ALL = [FeaturesGroup, MatchPairRow, MatchRow, ObservationRow, TrackRow]
+class LocalisedCameraRow(TableSchema):
+    """``track/cameras.parquet``: every image ``align`` left without a camera, and whether
+    ``track`` registered it against the tracks (absolute pose; world frame of ``align``)."""
+
+    SCHEMA_NAME: ClassVar[str] = "localised_cameras"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_id: int
+    registered: bool = Field(description="an absolute pose was accepted")
+    cam_from_world: list[float] | None = Field(description="3x4 row-major, world frame")
+    K: list[float] | None = Field(description="3x3 row-major, pixels of the original image")
+    width: int
+    height: int
+    correspondences: int = Field(description="2D-3D correspondences with located tracks")
+    inliers: int = Field(description="RANSAC inliers of the accepted pose (0 when none)")
+    round: int | None = Field(description="the localisation pass that registered it (1, 2, ...)")
+    reason: str | None = Field(description="why it was not registered (null when it was)")
+
+
+ALL = [FeaturesGroup, MatchPairRow, MatchRow, ObservationRow, TrackRow, LocalisedCameraRow]

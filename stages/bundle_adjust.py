@@ -13,7 +13,10 @@ are dropped; tracks left with fewer than 2 observations are dropped; registered 
 kept observation keep their aligned camera. The result is re-anchored to align's world frame (the
 Sim(3) that maps the refined camera centres onto the aligned ones).
 
-Reads: ``track/observations.parquet``, ``track/tracks.parquet``, ``align/cameras.parquet``,
+The registered cameras are align's and those ``track`` registered against the tracks.
+
+Reads: ``track/observations.parquet``, ``track/tracks.parquet``, ``track/cameras.parquet``,
+``align/cameras.parquet``,
 ``embed/catalog.parquet`` (and the images for ``exif``).
 Writes: ``bundle-adjust/cameras.parquet`` (:class:`BACameraRow`, every image of
 ``align/cameras.parquet``), ``points.parquet`` (:class:`BAPointRow`, the kept tracks),
@@ -119,7 +122,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.bundle import BAProblem, bundle_adjust, error_stats
     from merg3r_flow.errors import InputError
     from merg3r_flow.features.base import resolve_torch_device
-    from merg3r_flow.results import read_aligned
+    from merg3r_flow.results import read_registered
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
     from merg3r_flow.schemas.bundle import (
         BACameraRow,
@@ -138,7 +141,7 @@ def run(ctx: StageContext) -> StageResult:
     tracks = read_table(ctx.inputs["track"] / "tracks.parquet", TrackRow)
     o = {k: obs.column(k).to_numpy() for k in obs.column_names}
     t = {k: tracks.column(k).to_numpy() for k in tracks.column_names if k != "method"}
-    images = read_aligned(ctx.inputs["align"])
+    images = read_registered(ctx.inputs["align"], ctx.inputs["track"])
     all_cams = read_table(ctx.inputs["align"] / "cameras.parquet", AlignedCameraRow).to_pylist()
     if not len(o["track_id"]):
         raise InputError(

@@ -38,7 +38,8 @@ Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.
 (names, image files, bad and duplicate files), ``match/features.zarr`` (``--keypoints all``),
 ``align/cameras.parquet`` and ``align/subsets.parquet`` (primary subset and scale, components),
 ``infer-subset/*/prediction.zarr`` (depth, registered frames), ``order/order.parquet``
-(outliers) and ``partition/subsets.parquet`` (subset membership).
+(outliers), ``partition/subsets.parquet`` (subset membership) and ``track/cameras.parquet``
+(the images track registered against the tracks, or why not).
 """
 
 from __future__ import annotations
@@ -295,6 +296,15 @@ SPEC = StageSpec(
     help="COLMAP model of the bundle-adjusted cameras and points (binary or text), dense "
     "coloured point cloud from the refined cameras and subset depth, sparse PLY.",
     params=ExportParams,
-    upstream=("embed", "order", "partition", "infer-subset", "align", "match", "bundle-adjust"),
+    upstream=(
+        "embed",
+        "order",
+        "partition",
+        "infer-subset",
+        "align",
+        "match",
+        "track",
+        "bundle-adjust",
+    ),
     run=run,
 )

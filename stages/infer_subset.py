@@ -5,7 +5,8 @@ its own manifest, so subsets fan out over devices (``--devices``) and cluster jo
 loads only its subset's images: memory depends on the subset size and resolution, never on N.
 
 Reads: ``partition/subsets.parquet``, ``embed/catalog.parquet``, ``embed/descriptors.zarr``
-(for the image root). Writes: ``infer-subset/subset_KKKK/prediction.zarr``
+(the image root, and the subset's global descriptors for backends that pair images by
+similarity). Writes: ``infer-subset/subset_KKKK/prediction.zarr``
 (:class:`SubsetPredictionGroup`).
 """
 
@@ -44,12 +45,15 @@ def list_units(ctx: StageContext) -> list[Unit]:
     """One unit per subset, fingerprinted by its images' ids and content hashes."""
     from merg3r_flow.backends.base import SubsetInput
     from merg3r_flow.catalog import check_relpath
-    from merg3r_flow.hashing import hash_json
+    from merg3r_flow.hashing import hash_bytes, hash_json
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup, SubsetRow
     from merg3r_flow.store import open_zarr, read_table
 
     embed = ctx.inputs["embed"]
-    _group, attrs = open_zarr(embed / "descriptors.zarr", DescriptorsGroup)
+    desc_group, attrs = open_zarr(embed / "descriptors.zarr", DescriptorsGroup)
+    desc_ids = np.asarray(desc_group["image_ids"][:], np.int64)
+    desc_all = np.asarray(desc_group["descriptors"][:], np.float32)
+    desc_row = {int(i): n for n, i in enumerate(desc_ids.tolist())}
     catalog = {
         r["image_id"]: r for r in read_table(embed / "catalog.parquet", CatalogRow).to_pylist()
     }
@@ -66,6 +70,10 @@ def list_units(ctx: StageContext) -> list[Unit]:
         entries = sorted(members[sid], key=lambda r: r["position"])
         ids = [int(r["image_id"]) for r in entries]
         recs = [catalog[i] for i in ids]
+        rows_d = [desc_row.get(i) for i in ids]
+        descriptors = (
+            desc_all[np.array(rows_d, np.int64)] if all(r is not None for r in rows_d) else None
+        )
         subset = SubsetInput(
             subset_id=sid,
             image_ids=np.array(ids, np.int64),
@@ -74,11 +82,14 @@ def list_units(ctx: StageContext) -> list[Unit]:
             names=tuple(r["relpath"] for r in recs),
             dataset_root=root,
             shares_frames=any(len(subsets_of[i]) > 1 for i in ids),
+            descriptors=descriptors,
         )
         fingerprint = hash_json(
             {
                 "images": [[i, r["sha256"]] for i, r in zip(ids, recs, strict=True)],
                 "shares_frames": subset.shares_frames,
+                # the backend may pair images by descriptor similarity: a new embedding reruns
+                "descriptors": None if descriptors is None else hash_bytes(descriptors.tobytes()),
             }
         )
         units.append(Unit(sid, f"subset_{sid:04d}", fingerprint, payload=subset))

@@ -78,6 +78,22 @@ class MatchParams(BaseModel):
     threshold_px: float = Field(
         8.0, gt=0, description="largest verification error kept, original pixels"
     )
+    lost_k: int = Field(
+        10,
+        ge=0,
+        description="pair each image of a subset that align left unregistered with its lost_k "
+        "most similar registered images and lost_k most similar unregistered ones (0: none), "
+        "so that track can register it against the tracks",
+    )
+    fundamental_px: float = Field(
+        4.0,
+        gt=0,
+        description="pairs with an unregistered image: RANSAC fundamental-matrix threshold "
+        "(epipolar distance, original pixels)",
+    )
+    min_fundamental_inliers: int = Field(
+        15, ge=8, description="pairs with an unregistered image: fewest RANSAC inliers kept"
+    )
     depth_interpolation: Literal["nearest", "bilinear"] = Field(
         "bilinear", description="depth lookup at keypoints"
     )
@@ -350,11 +366,47 @@ def select_pairs(ctx: StageContext, images: AlignedImages) -> tuple[np.ndarray, 
     return both.pairs, both.subset
 
 
+def lost_images(ctx: StageContext, images: AlignedImages) -> np.ndarray:
+    """[A] ids of the images given to a subset that ``align`` left without a camera, ascending
+    (those with a global descriptor)."""
+    from merg3r_flow.schemas.artifacts import SubsetRow
+    from merg3r_flow.store import read_table
+
+    table = read_table(ctx.inputs["partition"] / "subsets.parquet", SubsetRow, columns=["image_id"])
+    given = np.unique(table.column("image_id").to_numpy()).astype(np.int64)
+    return np.setdiff1d(given, images.image_ids).astype(np.int64)
+
+
+def select_lost_pairs(ctx: StageContext, images: AlignedImages, lost: np.ndarray) -> np.ndarray:
+    """[P, 2] image-id pairs (a < b) of every lost image with similar registered and lost
+    images (:func:`merg3r_flow.matching.pairs.lost_image_pairs`)."""
+    from merg3r_flow.matching.pairs import lost_image_pairs
+    from merg3r_flow.schemas.artifacts import DescriptorsGroup
+    from merg3r_flow.store import open_zarr
+
+    params: MatchParams = ctx.params
+    group, _ = open_zarr(ctx.inputs["embed"] / "descriptors.zarr", DescriptorsGroup)
+    ids = np.asarray(group["image_ids"][:], np.int64)
+    row = {int(i): n for n, i in enumerate(ids.tolist())}
+    lost_rows = np.array([row[i] for i in lost.tolist() if i in row], np.int64)
+    reg_rows = np.array([row[i] for i in images.image_ids.tolist() if i in row], np.int64)
+    result = lost_image_pairs(
+        lost_rows, reg_rows, np.asarray(group["descriptors"][:], np.float32), params.lost_k
+    )
+    return np.sort(ids[result.pairs], axis=1) if len(result) else np.zeros((0, 2), np.int64)
+
+
 def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.errors import InputError
     from merg3r_flow.features.base import resolve_torch_device
     from merg3r_flow.matching import VerifyOptions, make_matcher, verify_with_depth_views
-    from merg3r_flow.matching.verify import METHOD_BIDIRECTIONAL, METHOD_EPIPOLAR, METHOD_ONE_WAY
+    from merg3r_flow.matching.verify import (
+        METHOD_BIDIRECTIONAL,
+        METHOD_EPIPOLAR,
+        METHOD_FUNDAMENTAL,
+        METHOD_ONE_WAY,
+        verify_fundamental,
+    )
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.schemas.matching import MatchPairRow, MatchRow
     from merg3r_flow.store import TableWriter, table_writer, write_table
@@ -365,8 +417,15 @@ def run(ctx: StageContext) -> StageResult:
     images = read_aligned(ctx.inputs["align"])
     if not len(images.image_ids):
         raise InputError(f"{ctx.inputs['align']}: no registered image; nothing to match")
-    keypoints, used = extract_features(ctx, images.image_ids, device)
+    lost = lost_images(ctx, images) if params.lost_k > 0 else np.zeros(0, np.int64)
+    keypoints, used = extract_features(
+        ctx, np.union1d(images.image_ids, lost).astype(np.int64), device
+    )
     pairs, chosen = select_pairs(ctx, images)
+    extra = select_lost_pairs(ctx, images, lost) if len(lost) else np.zeros((0, 2), np.int64)
+    num_lost_pairs = len(extra)
+    pairs = np.concatenate([pairs.reshape(-1, 2), extra]).astype(np.int64)
+    chosen = np.concatenate([chosen, np.full(len(extra), -1, np.int64)]).astype(np.int64)
 
     feats = FeatureStore(ctx.out_dir / "features.zarr", params.cache_images)
     depth = DepthSource(
@@ -398,14 +457,19 @@ def run(ctx: StageContext) -> StageResult:
         for p, ((a, b), s) in enumerate(zip(pairs.tolist(), chosen.tolist(), strict=True)):
             fa, fb = feats.features(a), feats.features(b)
             m = matcher.match(fa, fb)
-            ia, ib = index[a], index[b]
             xa, xb = fa.keypoints[m.indices[:, 0]], fb.keypoints[m.indices[:, 1]]
-            v = verify_with_depth_views(
-                xa, xb,
-                images.cam_from_world[ia], images.K[ia],
-                images.cam_from_world[ib], images.K[ib],
-                depth.view(a), depth.view(b), verify,
-            )  # fmt: skip
+            if a in index and b in index:
+                ia, ib = index[a], index[b]
+                v = verify_with_depth_views(
+                    xa, xb,
+                    images.cam_from_world[ia], images.K[ia],
+                    images.cam_from_world[ib], images.K[ib],
+                    depth.view(a), depth.view(b), verify,
+                )  # fmt: skip
+            else:  # an image align left out: no camera to verify with yet
+                v = verify_fundamental(
+                    xa, xb, params.fundamental_px, params.min_fundamental_inliers
+                )
             keep = v.mask
             method = v.method[keep]
             finite = v.error[np.isfinite(v.error)]
@@ -415,6 +479,7 @@ def run(ctx: StageContext) -> StageResult:
                 ("bidirectional", int((method == METHOD_BIDIRECTIONAL).sum())),
                 ("one_way", int((method == METHOD_ONE_WAY).sum())),
                 ("epipolar", int((method == METHOD_EPIPOLAR).sum())),
+                ("fundamental", int((method == METHOD_FUNDAMENTAL).sum())),
                 ("median_error", float(np.median(finite)) if finite.size else None),
             ):  # fmt: skip
                 pair_cols[key].append(value)
@@ -437,7 +502,9 @@ def run(ctx: StageContext) -> StageResult:
     return StageResult(
         outputs=["features.zarr", "pairs.parquet", "matches.parquet"],
         summary={
-            "images": len(images.image_ids), "keypoints": keypoints, "features": params.features,
+            "images": len(images.image_ids) + len(lost), "registered_images": len(images.image_ids),
+            "unregistered_images": len(lost), "unregistered_pairs": num_lost_pairs,
+            "keypoints": keypoints, "features": params.features,
             "pairs": len(pairs), "raw_matches": raw, "verified_matches": verified,
             "verified_fraction": round(verified / raw, 4) if raw else 0.0,
             "epipolar_verified": int(sum(pair_cols["epipolar"])),

@@ -10,20 +10,31 @@ are triangulated (multi-view DLT, cheirality and angle checks); tracks that neit
 point are dropped (counted as ``failed``) with their observations. Colours are the mean RGB of
 the observations in the original images.
 
+Images that ``align`` left without a camera but that ``match`` paired with registered images
+(their matches verified by a fundamental matrix) are then registered against the tracks: the
+tracks are located from the registered images' observations, each such image's observations of
+located tracks give 2D-3D correspondences, and an absolute pose (LO-RANSAC, P4Pf when no
+registered image of its size gives intrinsics, then refined) is accepted with enough inliers
+(:mod:`merg3r_flow.tracks.localise`); its inlier observations join the tracks, its outliers
+leave them. Up to ``localise.rounds`` passes run, each on the tracks that the images registered
+in the earlier passes extend. Observations of images that stay unregistered are dropped.
+
 Reads: ``match/matches.parquet``, ``match/features.zarr``, ``align/cameras.parquet``,
 ``align/subsets.parquet``, ``infer-subset/subset_KKKK/prediction.zarr``, ``embed`` (images).
-Writes: ``track/observations.parquet`` (:class:`ObservationRow`, sorted by track) and
-``track/tracks.parquet`` (:class:`TrackRow`).
+Writes: ``track/observations.parquet`` (:class:`ObservationRow`, sorted by track),
+``track/tracks.parquet`` (:class:`TrackRow`) and ``track/cameras.parquet``
+(:class:`LocalisedCameraRow`: every image align left out, registered here or why not).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.tracks.localise import LocaliseOptions
 from merg3r_flow.tracks.triangulate import TriangulationOptions
 
 
@@ -42,6 +53,95 @@ class TrackParams(BaseModel):
         default_factory=TriangulationOptions,
         description="DLT acceptance for tracks without depth",
     )
+    localise: LocaliseOptions = Field(
+        default_factory=LocaliseOptions,
+        description="registration of the images align left out, against the tracks",
+    )
+
+
+def _localise(
+    params: TrackParams,
+    graph: Any,
+    xy: np.ndarray,
+    z: np.ndarray,
+    conf: np.ndarray,
+    images: Any,
+    lost: dict[int, tuple[int, int]],
+) -> tuple[dict[int, dict[str, Any]], np.ndarray, np.ndarray, np.ndarray]:
+    """Register the images of ``lost`` (image id -> (width, height)) against the tracks.
+
+    Returns:
+        (rows of ``track/cameras.parquet`` by image id, cam_from_world [O, 3, 4] and K [O, 3, 3]
+        per observation (NaN for observations of images without a camera), active [O] bool:
+        the observations that stay in the tracks: those of registered images, and the inlier
+        observations of the images registered here).
+    """
+    from merg3r_flow.tracks import locate_tracks
+    from merg3r_flow.tracks.localise import intrinsics_guess, localise_image
+
+    n_obs = graph.track.size
+    index = images.index()
+    cams = np.full((n_obs, 3, 4), np.nan)
+    Ks = np.full((n_obs, 3, 3), np.nan)
+    rows_of = np.array([index.get(int(i), -1) for i in graph.image.tolist()], np.int64)
+    reg = rows_of >= 0
+    cams[reg], Ks[reg] = images.cam_from_world[rows_of[reg]], images.K[rows_of[reg]]
+    active = reg.copy()
+    sizes = np.stack([images.width, images.height], axis=1)
+    obs_of: dict[int, np.ndarray] = {}
+    if n_obs:
+        for image_id in lost:
+            obs_of[image_id] = np.flatnonzero(graph.image == image_id)
+    out: dict[int, dict[str, Any]] = {}
+    for image_id, (w, h) in lost.items():
+        out[image_id] = {
+            "image_id": image_id, "registered": False, "cam_from_world": None, "K": None,
+            "width": int(w), "height": int(h), "correspondences": 0, "inliers": 0,
+            "round": None,
+            "reason": "no verified match with a registered image"
+            if len(obs_of.get(image_id, ())) == 0 else None,
+        }  # fmt: skip
+    pending = [i for i in lost if len(obs_of.get(i, ()))]
+    if not params.localise.enabled:
+        for i in pending:
+            out[i]["reason"] = "not tried (track.localise.enabled is false)"
+        return out, cams, Ks, active
+    for round_ in range(1, params.localise.rounds + 1):
+        if not pending:
+            break
+        points = locate_tracks(
+            graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
+            z[active], conf[active], None, params.triangulation,
+        )  # fmt: skip
+        done = []
+        for image_id in pending:
+            o = obs_of[image_id]
+            o = o[points.valid[graph.track[o]]]
+            w, h = lost[image_id]
+            guess = intrinsics_guess(w, h, sizes, images.K)
+            result = localise_image(xy[o], points.xyz[graph.track[o]], w, h, guess,
+                                    params.localise)  # fmt: skip
+            row = out[image_id]
+            row["correspondences"] = result.correspondences
+            if not result.ok:
+                row["reason"] = result.reason
+                continue
+            keep = o[result.inliers]
+            cams[obs_of[image_id]], Ks[obs_of[image_id]] = result.cam_from_world, result.K
+            active[keep] = True
+            row.update(
+                registered=True, cam_from_world=_flat(result.cam_from_world), K=_flat(result.K),
+                inliers=int(result.inliers.sum()), round=round_, reason=None,
+            )  # fmt: skip
+            done.append(image_id)
+        if not done:
+            break
+        pending = [i for i in pending if i not in done]
+    return out, cams, Ks, active
+
+
+def _flat(values: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -49,9 +149,15 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.matching.verify import sample_grid
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.results import read_aligned
-    from merg3r_flow.schemas.matching import MatchRow, ObservationRow, TrackRow
+    from merg3r_flow.schemas.artifacts import AlignedCameraRow
+    from merg3r_flow.schemas.matching import (
+        LocalisedCameraRow,
+        MatchRow,
+        ObservationRow,
+        TrackRow,
+    )
     from merg3r_flow.stages.match import DepthSource, FeatureStore, image_paths
-    from merg3r_flow.store import read_table, write_table
+    from merg3r_flow.store import read_table, write_rows, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks, sample_colours
     from merg3r_flow.tracks.positions import FROM_DEPTH
 
@@ -63,7 +169,12 @@ def run(ctx: StageContext) -> StageResult:
         matches.column("score").to_numpy().astype(np.float64),
     )  # fmt: skip
     images = read_aligned(ctx.inputs["align"])
-    index = images.index()
+    aligned_rows = read_table(ctx.inputs["align"] / "cameras.parquet", AlignedCameraRow)
+    lost = {
+        int(r["image_id"]): (int(r["width"]), int(r["height"]))
+        for r in aligned_rows.to_pylist()
+        if not r["registered"]
+    }
     feats = FeatureStore(ctx.inputs["match"] / "features.zarr", params.cache_images)
     depth = DepthSource(
         ctx.inputs["infer-subset"], ctx.inputs["align"], images, params.cache_images
@@ -97,15 +208,18 @@ def run(ctx: StageContext) -> StageResult:
                 rgb[lo:hi] = sample_colours(load_rgb(paths[image_id]), pts)
             update(done + 1, len(starts))
 
-    rows = np.array([index[int(i)] for i in graph.image.tolist()], np.int64)
+    localised, cams, Ks, active = _localise(params, graph, xy, z, conf, images, lost)
+    write_rows(
+        ctx.out_dir / "cameras.parquet", LocalisedCameraRow,
+        [localised[i] for i in sorted(localised)],
+    )  # fmt: skip
     points = locate_tracks(
-        graph.track, graph.num_tracks, xy,
-        images.cam_from_world[rows], images.K[rows], z, conf,
-        rgb if params.colours else None, params.triangulation,
+        graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
+        z[active], conf[active], rgb[active] if params.colours else None, params.triangulation,
     )  # fmt: skip
     keep = points.valid & (points.length >= params.min_length)
     new_id = np.cumsum(keep) - 1
-    obs = keep[graph.track] if n_obs else np.zeros(0, bool)
+    obs = (keep[graph.track] & active) if n_obs else np.zeros(0, bool)
     track_of_obs = new_id[graph.track[obs]]
     order = np.argsort(track_of_obs, kind="stable")
     sel = np.flatnonzero(obs)[order]
@@ -135,8 +249,9 @@ def run(ctx: StageContext) -> StageResult:
         },
     )  # fmt: skip
     lengths = points.length[kept]
+    tried = [r for r in localised.values() if r["correspondences"] > 0]
     return StageResult(
-        outputs=["observations.parquet", "tracks.parquet"],
+        outputs=["observations.parquet", "tracks.parquet", "cameras.parquet"],
         summary={
             "matches": matches.num_rows, "tracks": int(kept.size),
             "observations": int(lengths.sum()),
@@ -144,9 +259,11 @@ def run(ctx: StageContext) -> StageResult:
             "dropped_singletons": graph.dropped_singletons,
             "from_depth": int((method == "depth").sum()),
             "triangulated": int((method == "triangulation").sum()),
-            "failed": int((~points.valid).sum()),
+            "failed": int((~points.valid & (points.length > 0)).sum()),
             "short": int((points.valid & (points.length < params.min_length)).sum()),
             "mean_length": round(float(lengths.mean()), 3) if kept.size else 0.0,
+            "unregistered_images": len(localised), "localisation_tried": len(tried),
+            "localised_images": sum(bool(r["registered"]) for r in localised.values()),
         },
     )  # fmt: skip
 

@@ -44,6 +44,8 @@ class SubsetInput:
             ``align`` must register this subset to others through them (its reconstruction then
             needs depth on those frames); False for a subset that stands alone (a whole scene,
             or a group of its own).
+        descriptors: optional [T, D] float32 unit-L2 global descriptors of ``embed``, in subset
+            order (backends that choose image pairs by similarity read them).
     """
 
     subset_id: int
@@ -53,6 +55,7 @@ class SubsetInput:
     names: tuple[str, ...]
     dataset_root: Path
     shares_frames: bool = False
+    descriptors: np.ndarray | None = field(default=None, compare=False)
 
     def __len__(self) -> int:
         return len(self.paths)

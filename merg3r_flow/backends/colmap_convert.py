@@ -259,7 +259,10 @@ def sparse_depth_maps(
     model: SparseModel, K_pred: np.ndarray, h: int, w: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """[T, h, w] float32 z-depth and confidence of each registered frame from the points it
-    observes, projected with the pinhole ``K_pred`` [T, 3, 3] (prediction pixels)."""
+    observes, projected with the pinhole ``K_pred`` [T, 3, 3] (prediction pixels) after the
+    frame's radial distortion ``model.k1`` (``x_d = x (1 + k1 |x|^2)`` in normalised
+    coordinates, COLMAP's SIMPLE_RADIAL), so that each depth lands on the pixel where the image
+    shows the point."""
     t = len(model.registered)
     depth = np.zeros((t, h, w), np.float32)
     conf = np.zeros((t, h, w), np.float32)
@@ -270,8 +273,10 @@ def sparse_depth_maps(
         X = model.points[rows]
         x_cam = X @ model.cam_from_world[i, :, :3].T + model.cam_from_world[i, :, 3]
         z = x_cam[:, 2]
+        k1 = float(model.k1[i]) if np.isfinite(model.k1[i]) else 0.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            uvw = x_cam @ K_pred[i].T
-            uv = uvw[:, :2] / uvw[:, 2:3]
+            xn = x_cam[:, :2] / z[:, None]
+            xn = xn * (1.0 + k1 * np.sum(xn**2, axis=1, keepdims=True))
+            uv = xn @ K_pred[i][:2, :2].T + K_pred[i][:2, 2]
         depth[i], conf[i] = splat_sparse_depth(uv, z, model.point_conf[rows], h, w)
     return depth, conf

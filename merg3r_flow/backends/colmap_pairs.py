@@ -1,8 +1,11 @@
-"""Which image pairs the ``colmap`` backend matches: all of them, or likely ones along the order.
+"""Which image pairs the ``colmap`` backend matches inside one subset.
 
-Subsets come out of ``partition`` in an order where neighbours tend to overlap (the ordering
-stage chains similar images), so a window along that order plus a few exponentially spaced
-long-range pairs (for loop closure) covers the likely pairs at a cost linear in T.
+An interleaved subset holds every K-th image of the pseudo-video, so neighbours along the
+subset order are not visual neighbours (and for internet photos the descriptor order is weak
+anyway): the pairs either cover everything (``exhaustive``) or follow the global-descriptor
+similarity of the subset's own images (``retrieval``: each image with its ``k`` most similar
+images of the subset). ``window`` (a window along the subset order plus 2^k jumps) remains for
+subsets that really are video segments (``partition --strategy sliding``).
 """
 
 from __future__ import annotations
@@ -49,13 +52,63 @@ def window_pairs(t: int, window: int, long_range: bool = True) -> np.ndarray:
     return pairs.reshape(-1, 2)
 
 
-def select_pairs(t: int, pairing: str, exhaustive_max_images: int, window: int) -> np.ndarray:
-    """[P, 2] the pairs to match for ``pairing`` = ``exhaustive`` | ``window`` | ``auto``
-    (``auto``: exhaustive when ``t <= exhaustive_max_images``, else a window)."""
+def retrieval_pairs(descriptors: np.ndarray, k: int) -> np.ndarray:
+    """[P, 2] int64 pairs (i, j), i < j: every image with its ``k`` most similar other images.
+
+    Args:
+        descriptors: [T, D] global descriptors (cosine similarity; need not be normalised).
+        k: partners chosen per image (an image may get more, chosen by others); ``k >= T - 1``
+            gives every pair.
+
+    Returns:
+        Unique pairs sorted by (i, j); ties broken by the lower index.
+    """
+    d = np.asarray(descriptors, np.float64)
+    t = d.shape[0]
+    if t < 2:
+        return np.zeros((0, 2), np.int64)
+    if k >= t - 1:
+        return exhaustive_pairs(t)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    d = d / np.where(norm > 0, norm, 1.0)
+    sim = d @ d.T
+    np.fill_diagonal(sim, -np.inf)
+    # stable sort on the negated similarity: equal scores keep index order
+    nearest = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    i = np.repeat(np.arange(t, dtype=np.int64), k)
+    j = nearest.reshape(-1).astype(np.int64)
+    pairs = np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1)
+    return np.unique(pairs, axis=0).reshape(-1, 2)
+
+
+def select_pairs(
+    t: int,
+    pairing: str,
+    exhaustive_max_images: int,
+    window: int,
+    descriptors: np.ndarray | None = None,
+    retrieval_k: int = 20,
+) -> np.ndarray:
+    """[P, 2] the pairs to match for ``pairing``.
+
+    ``exhaustive``: all; ``window``: along the subset order; ``retrieval``: descriptor k-NN
+    (``descriptors`` [T, D] required); ``auto``: all when ``t <= exhaustive_max_images``, else
+    retrieval (all when the subset has no descriptors).
+    """
     if pairing == "exhaustive" or (pairing == "auto" and t <= exhaustive_max_images):
         return exhaustive_pairs(t)
-    if pairing in ("window", "auto"):
+    if pairing == "window":
         return window_pairs(t, window)
+    if pairing in ("retrieval", "auto"):
+        if descriptors is None:
+            if pairing == "auto":
+                return exhaustive_pairs(t)
+            raise ValueError("select_pairs: retrieval pairing needs the subset's descriptors")
+        if len(descriptors) != t:
+            raise ValueError(
+                f"select_pairs: {len(descriptors)} descriptors for a subset of {t} images"
+            )
+        return retrieval_pairs(descriptors, retrieval_k)
     raise ValueError(f"select_pairs: unknown pairing {pairing!r}")
 
 

@@ -51,6 +51,7 @@ from merg3r_flow.backends.colmap_convert import (
 )
 from merg3r_flow.backends.colmap_pairs import select_pairs, write_pairs_file
 from merg3r_flow.errors import UserError
+from merg3r_flow.imageio import ExifCamera, exif_camera
 
 if TYPE_CHECKING:
     import pycolmap
@@ -68,22 +69,34 @@ class Options(BaseModel):
     )
     max_num_features: int = Field(8192, ge=64, le=65536, description="most SIFT features per image")
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL"] = Field(
-        "SIMPLE_PINHOLE",
-        description="COLMAP camera model estimated (the contract is pinhole; with SIMPLE_RADIAL "
-        "K is its pinhole part and k1 goes to info)",
+        "SIMPLE_RADIAL",
+        description="COLMAP camera model estimated; the contract is pinhole: with SIMPLE_RADIAL "
+        "or RADIAL, K is its pinhole part and the distortion goes to info (SIMPLE_RADIAL, the "
+        "default, fits consumer and phone photos that SIMPLE_PINHOLE cannot)",
     )
     shared_camera: Literal["auto", "single", "per_image"] = Field(
         "auto",
-        description="one camera for the subset (auto: when all images have the same size) "
-        "or one per image",
+        description="one camera for the subset or one per image; auto: one when every image "
+        "has the same size and the same EXIF camera (make, model, focal length), else one per "
+        "image",
     )
-    pairing: Literal["auto", "exhaustive", "window"] = Field(
+    exif_focal_prior: bool = Field(
+        True,
+        description="start each camera at its EXIF 35 mm-equivalent focal length, as a prior "
+        "(where the images carry one)",
+    )
+    pairing: Literal["auto", "exhaustive", "retrieval", "window"] = Field(
         "auto",
-        description="pairs to match: all, a window along the subset order (plus 2^k "
-        "long-range pairs), or auto (all when T <= exhaustive_max_images)",
+        description="pairs to match inside the subset: all ('exhaustive'), each image with its "
+        "retrieval_k most similar images by global descriptor ('retrieval'), a window along "
+        "the subset order ('window': only for subsets that are video segments), or auto: "
+        "exhaustive up to exhaustive_max_images, retrieval above",
     )
     exhaustive_max_images: int = Field(
-        40, ge=2, description="auto pairing matches all pairs up to this many images"
+        100, ge=2, description="auto pairing matches all pairs up to this many images"
+    )
+    retrieval_k: int = Field(
+        30, ge=1, description="retrieval pairing: partners chosen per image by similarity"
     )
     window: int = Field(
         10, ge=1, description="window pairing: match each image with the next `window` ones"
@@ -223,7 +236,9 @@ class Backend:
         database = tmp / "database.db"
         use_gpu = bool(device and device.startswith("cuda") and pycolmap.has_cuda)
         same_size = bool(np.all(sfm_sizes == sfm_sizes[0]))
-        single = opt.shared_camera == "single" or (opt.shared_camera == "auto" and same_size)
+        exif = [exif_camera(p) for p in subset.paths]
+        one_camera = same_size and len({(e.make_model, e.focal_mm) for e in exif}) == 1
+        single = opt.shared_camera == "single" or (opt.shared_camera == "auto" and one_camera)
         if opt.shared_camera == "single" and not same_size:
             raise UserError(
                 f"colmap backend: shared_camera='single' but subset {subset.subset_id} has "
@@ -245,8 +260,16 @@ class Backend:
             extraction_options=extraction,
             device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
         )
+        num_priors = (
+            _set_focal_priors(pycolmap, database, names, exif, sfm_sizes, single)
+            if opt.exif_focal_prior
+            else 0
+        )
         extract_s = time.perf_counter() - start
-        pairs = select_pairs(t, opt.pairing, opt.exhaustive_max_images, opt.window)
+        pairs = select_pairs(
+            t, opt.pairing, opt.exhaustive_max_images, opt.window,
+            subset.descriptors, opt.retrieval_k,
+        )  # fmt: skip
         pairs_path = tmp / "pairs.txt"
         write_pairs_file(pairs_path, names, pairs)
         matching = pycolmap.FeatureMatchingOptions()
@@ -302,6 +325,8 @@ class Backend:
                 "num_models": len(models),
                 "mean_reprojection_error_px": float(sparse.mean_reprojection_error),
                 "camera_model": opt.camera_model,
+                "cameras": 1 if single else t,
+                "exif_focal_priors": int(num_priors),
                 "mapper": mapper,
                 "k1_max_abs": float(np.max(np.abs(k1))),
                 "k1_max_disp_px": float(np.max(disp_px)),
@@ -346,6 +371,39 @@ def _num_verified_pairs(pycolmap: ModuleType, database: Path) -> int:
     db = pycolmap.Database.open(str(database))
     try:
         return int(db.num_verified_image_pairs())
+    finally:
+        db.close()
+
+
+def _set_focal_priors(
+    pycolmap: ModuleType,
+    database: Path,
+    names: list[str],
+    exif: list[ExifCamera],
+    sfm_sizes: np.ndarray,
+    single: bool,
+) -> int:
+    """Set each camera's focal length to its images' EXIF 35 mm-equivalent focal length (at the
+    SfM resolution) and mark it as a prior; returns how many cameras got one. The PNGs given to
+    COLMAP carry no EXIF, so COLMAP itself would only guess (1.2 x the longest side)."""
+    focal = [e.focal_px(int(w), int(h)) for e, (w, h) in zip(exif, sfm_sizes.tolist(), strict=True)]
+    db = pycolmap.Database.open(str(database))
+    try:
+        by_camera: dict[int, list[float]] = {}
+        for name, f in zip(names, focal, strict=True):
+            if f is not None:
+                image = db.read_image_with_name(name)
+                by_camera.setdefault(int(image.camera_id), []).append(f)
+        if single and len(by_camera) == 1 and len(next(iter(by_camera.values()))) < len(names):
+            return 0  # a shared camera with EXIF on only some images: no trustworthy prior
+        for camera_id, values in by_camera.items():
+            camera = db.read_camera(camera_id)
+            params = np.asarray(camera.params, np.float64).copy()
+            params[list(camera.focal_length_idxs())] = float(np.median(values))
+            camera.params = params
+            camera.has_prior_focal_length = True
+            db.update_camera(camera)
+        return len(by_camera)
     finally:
         db.close()
 

@@ -90,6 +90,13 @@ class Options(BaseModel):
         le=1.0,
         description="probability that a frame is catastrophically wrong (random pose)",
     )
+    unregistered_rate: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="probability that an image is not registered, in every subset holding it "
+        "(as a classical backend loses views; drawn per image id)",
+    )
     depth_max_side: int = Field(
         518, ge=8, description="longest side of the prediction (depth) image, pixels"
     )
@@ -507,6 +514,9 @@ class Backend:
             pred_from_orig[i] = resize_crop_affine(1.0 / f, 1.0 / f)
             row = rows[i]
             if row is None:
+                continue
+            lost = np.random.default_rng(np.random.SeedSequence([opts.seed, 13, _seed_int(ids[i])]))
+            if opts.unregistered_rate > 0 and lost.random() < opts.unregistered_rate:
                 continue
             W0, H0 = int(gt.cameras.width[row]), int(gt.cameras.height[row])
             if (int(sizes[i, 0]), int(sizes[i, 1])) != (W0, H0):

@@ -8,9 +8,11 @@ stage that lost it is named, with a one-line reason taken from that stage's arti
 - ``order``: order's ``outlier_reason`` (the image was pushed out of the pseudo-video);
 - ``partition``: the image is in no subset;
 - ``infer-subset``: no subset holding it registered it (``not registered by subset(s) 3, 7``),
-  or a subset holding it has no prediction;
+  or a subset holding it has no prediction, and ``track`` could not register it against the
+  tracks either (its reason is appended: ``; track could not register it: ...``);
 - ``align``: only subsets outside the largest aligned component registered it (``subset 4
-  (component 1) is not in the largest aligned component``), or align gave it no camera;
+  (component 1) is not in the largest aligned component``), or align gave it no camera, and
+  ``track`` could not register it (reason appended as above);
 - ``bundle-adjust``: align's camera was not kept by the BA (with its kept / total track
   observations);
 - ``export``: the BA kept its camera but the model does not hold it.
@@ -49,6 +51,8 @@ class FateInputs:
         aligned_subsets: ``align/subsets.parquet`` (:class:`AlignedSubsetRow`).
         aligned_cameras: ``align/cameras.parquet`` (:class:`AlignedCameraRow`).
         ba_cameras: ``bundle-adjust/cameras.parquet`` (:class:`BACameraRow`).
+        localised: image id -> row of ``track/cameras.parquet`` (:class:`LocalisedCameraRow`):
+            the images align left without a camera, and whether ``track`` registered them.
         track_observations: image id -> (rows, kept rows) of
             ``bundle-adjust/observations.parquet``; images without a row may be left out.
         exported: image ids that have an image (a camera) in the exported COLMAP model.
@@ -61,6 +65,7 @@ class FateInputs:
     aligned_subsets: Rows = ()
     aligned_cameras: Rows = ()
     ba_cameras: Rows = ()
+    localised: Mapping[int, Mapping[str, Any]] = field(default_factory=dict)
     track_observations: Mapping[int, tuple[int, int]] = field(default_factory=dict)
     exported: frozenset[int] = frozenset()
 
@@ -139,6 +144,14 @@ def image_fates(inputs: FateInputs) -> list[dict[str, Any]]:
         ba_ok = bcam is not None and bool(bcam["registered"])
         obs_total, obs_kept = inputs.track_observations.get(image_id, (0, 0))
         registered = image_id in inputs.exported
+        lrow = inputs.localised.get(image_id)
+        localised = lrow is not None and bool(lrow["registered"])
+        # why track could not register it against the tracks, appended to the first loss
+        tried = (
+            ""
+            if lrow is None or localised or not lrow["reason"]
+            else (f"; track could not register it: {lrow['reason']}")
+        )
 
         stage: str | None = None
         reason: str | None = None
@@ -158,11 +171,12 @@ def image_fates(inputs: FateInputs) -> list[dict[str, Any]]:
             reason = str(order[image_id]["outlier_reason"] or "outlier (no reason recorded)")
         elif not subsets:
             stage, reason = "partition", "in no subset of partition/subsets.parquet"
-        elif not registered_in:
-            stage, reason = "infer-subset", _subset_loss(image_id, subsets, inputs.predictions)
-        elif not any(s in world for s in registered_in):
-            stage, reason = "align", _align_loss(registered_in, aligned)
-        elif not aligned_ok:
+        elif not registered_in and not localised:
+            stage = "infer-subset"
+            reason = _subset_loss(image_id, subsets, inputs.predictions) + tried
+        elif not localised and not any(s in world for s in registered_in):
+            stage, reason = "align", _align_loss(registered_in, aligned) + tried
+        elif not aligned_ok and not localised:
             stage = "align"
             reason = (
                 "no camera in align/cameras.parquet (registered by "
@@ -191,7 +205,7 @@ def image_fates(inputs: FateInputs) -> list[dict[str, Any]]:
             "subsets": subsets,
             "registered_in": registered_in,
             "primary_subset": acam["primary_subset"] if acam is not None and aligned_ok else None,
-            "track_observations": int(obs_total) if aligned_ok else None,
+            "track_observations": int(obs_total) if aligned_ok or localised else None,
             "observations": int(bcam["observations"]) if registered and bcam else None,
             "mean_error_px": mean_error,
         })  # fmt: skip
@@ -243,7 +257,7 @@ def read_fate_inputs(dirs: Mapping[str, Path], exported: Iterable[int]) -> FateI
 
     Args:
         dirs: stage name -> stage directory, for ``embed``, ``order``, ``partition``,
-            ``infer-subset``, ``align`` and ``bundle-adjust``.
+            ``infer-subset``, ``align``, ``track`` (optional) and ``bundle-adjust``.
         exported: image ids that have a camera in the exported model.
 
     Raises:
@@ -258,6 +272,7 @@ def read_fate_inputs(dirs: Mapping[str, Path], exported: Iterable[int]) -> FateI
         SubsetRow,
     )
     from merg3r_flow.schemas.bundle import BACameraRow
+    from merg3r_flow.schemas.matching import LocalisedCameraRow
     from merg3r_flow.store import open_zarr, read_table
 
     def rows(stage: str, name: str, schema: Any) -> list[dict[str, Any]]:
@@ -277,6 +292,14 @@ def read_fate_inputs(dirs: Mapping[str, Path], exported: Iterable[int]) -> FateI
         aligned_subsets=rows("align", "subsets.parquet", AlignedSubsetRow),
         aligned_cameras=rows("align", "cameras.parquet", AlignedCameraRow),
         ba_cameras=rows("bundle-adjust", "cameras.parquet", BACameraRow),
+        localised={
+            int(r["image_id"]): r
+            for r in (
+                rows("track", "cameras.parquet", LocalisedCameraRow)
+                if "track" in dirs and (Path(dirs["track"]) / "cameras.parquet").is_file()
+                else []
+            )
+        },
         track_observations=_observation_counts(
             Path(dirs["bundle-adjust"]) / "observations.parquet"
         ),

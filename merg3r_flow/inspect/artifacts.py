@@ -45,6 +45,7 @@ from merg3r_flow.schemas.bundle import (
 )
 from merg3r_flow.schemas.matching import (
     FeaturesGroup,
+    LocalisedCameraRow,
     MatchPairRow,
     MatchRow,
     ObservationRow,
@@ -90,6 +91,7 @@ STAGE_ARTIFACTS: dict[str, tuple[ArtifactSpec, ...]] = {
     "track": (
         ArtifactSpec("observations.parquet", "table", ObservationRow),
         ArtifactSpec("tracks.parquet", "table", TrackRow),
+        ArtifactSpec("cameras.parquet", "table", LocalisedCameraRow),
     ),
     "bundle-adjust": (
         ArtifactSpec("cameras.parquet", "table", BACameraRow),

@@ -156,3 +156,48 @@ def union_pairs(first: PairList, second: PairList) -> PairList:
         np.concatenate([first.pairs, second.pairs[new]]).astype(np.int64),
         np.concatenate([first.subset, second.subset[new]]).astype(np.int64),
     )
+
+
+def lost_image_pairs(
+    lost: np.ndarray, registered: np.ndarray, descriptors: np.ndarray, k: int
+) -> PairList:
+    """Pairs that let ``track`` register the images ``align`` left out: each lost image with
+    its ``k`` most similar registered images (cosine of the global descriptors; ties: lower
+    index), and with its ``k`` most similar other lost images (their tracks then connect
+    through one another).
+
+    Args:
+        lost: [A] indices (into ``descriptors``) of the images without an aligned camera.
+        registered: [B] indices of the registered images.
+        descriptors: [N, D] global descriptors.
+        k: partners per lost image and kind.
+
+    Returns:
+        sorted rows (a < b) in the index space of ``descriptors``, subset -1, no repeats.
+    """
+    lost = np.asarray(lost, np.int64)
+    registered = np.asarray(registered, np.int64)
+    if not len(lost) or k < 1:
+        return PairList(np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+    d = np.asarray(descriptors, np.float64)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    rows = []
+    for others, exclude_self in ((registered, False), (lost, True)):
+        if not len(others):
+            continue
+        sim = d[lost] @ d[others].T
+        if exclude_self:
+            np.fill_diagonal(sim, -np.inf)
+        kk = min(k, len(others) - (1 if exclude_self else 0))
+        if kk < 1:
+            continue
+        nearest = np.argsort(-sim, axis=1, kind="stable")[:, :kk]
+        a = np.repeat(lost, kk)
+        b = others[nearest.reshape(-1)]
+        rows.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
+    if not rows:
+        return PairList(np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+    allp = np.concatenate(rows)
+    _, first = np.unique(allp, axis=0, return_index=True)
+    keep = np.sort(first)
+    return PairList(allp[keep], np.full(keep.size, -1, np.int64))

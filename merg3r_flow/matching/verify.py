@@ -9,6 +9,11 @@ cameras; it is kept when the reprojection error is under ``threshold_px`` (paper
 - no depth: the epipolar (Sampson) distance of the aligned cameras' fundamental matrix, in
   pixels (``sqrt`` of the Sampson error), with the same threshold.
 
+A pair where one image has no aligned camera yet (``align`` left it out; ``track`` registers it
+against the tracks) is verified by :func:`verify_fundamental`: a fundamental matrix fitted to the
+matches by RANSAC, matches within ``threshold_px`` of their epipolar lines kept, none when fewer
+than ``min_inliers`` agree.
+
 Depth maps are at the prediction resolution of their subset, looked up through
 ``pred_from_orig``; they are in subset units and are multiplied by ``depth_scale`` (the subset's
 Sim(3) scale ``s``) to world units. A lifted point behind the other camera fails.
@@ -26,6 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field
 METHOD_EPIPOLAR = 0
 METHOD_ONE_WAY = 1
 METHOD_BIDIRECTIONAL = 2
+#: a pair with an image that has no aligned camera: a fundamental matrix fitted by RANSAC
+METHOD_FUNDAMENTAL = 3
 
 
 class VerifyOptions(BaseModel):
@@ -274,3 +281,45 @@ def verify_with_depth_views(
     z0 = None if view0 is None else sample_depth(view0, xy0, o.interpolation)
     z1 = None if view1 is None else sample_depth(view1, xy1, o.interpolation)
     return verify_matches(xy0, xy1, cam0, K0, cam1, K1, z0, z1, o)
+
+
+def verify_fundamental(
+    xy0: np.ndarray, xy1: np.ndarray, threshold_px: float, min_inliers: int = 15, seed: int = 0
+) -> Verification:
+    """Verify one pair's matches without cameras: RANSAC fundamental matrix (OpenCV MAGSAC++,
+    plain RANSAC where MAGSAC++ fails on a degenerate sample).
+
+    Args:
+        xy0, xy1: [M, 2] matched keypoints in original pixels of images 0 and 1.
+        threshold_px: RANSAC inlier threshold, the epipolar distance in pixels.
+        min_inliers: fewest inliers for the pair to count; below it nothing is kept.
+        seed: OpenCV's RNG seed (the fit is deterministic for a given seed).
+
+    Returns:
+        mask (RANSAC inliers), error (Sampson distance to the fitted F, inf where none), method
+        ``METHOD_FUNDAMENTAL``.
+    """
+    import cv2
+
+    xy0 = np.asarray(xy0, np.float64).reshape(-1, 2)
+    xy1 = np.asarray(xy1, np.float64).reshape(-1, 2)
+    m = len(xy0)
+    method = np.full(m, METHOD_FUNDAMENTAL, np.int8)
+    err = np.full(m, np.inf)
+    mask = np.zeros(m, bool)
+    if m >= max(8, min_inliers):
+        F, inl = None, None
+        # MAGSAC++ first; OpenCV's USAC can assert on degenerate samples, then plain RANSAC
+        for flag in (cv2.USAC_MAGSAC, cv2.FM_RANSAC):
+            cv2.setRNGSeed(int(seed))
+            try:
+                F, inl = cv2.findFundamentalMat(xy0, xy1, flag, float(threshold_px), 0.9999, 10000)
+                break
+            except cv2.error:
+                continue
+        if F is not None and F.shape == (3, 3) and inl is not None:
+            err = sampson_distance(xy0, xy1, F)
+            mask = inl.reshape(-1).astype(bool) & (err < threshold_px)
+            if mask.sum() < min_inliers:
+                mask[:] = False
+    return Verification(mask, err, method, m, int(mask.sum()))

@@ -27,6 +27,7 @@ from merg3r_flow.backends.colmap_convert import (  # noqa: E402
 )
 from merg3r_flow.backends.colmap_pairs import (  # noqa: E402
     exhaustive_pairs,
+    retrieval_pairs,
     select_pairs,
     window_pairs,
     write_pairs_file,
@@ -67,11 +68,33 @@ def test_window_pairs_cover_the_window_and_long_range_steps() -> None:
         window_pairs(5, window=0)
 
 
-def test_select_pairs_switches_to_a_window_above_the_exhaustive_limit(tmp_path: Path) -> None:
-    assert len(select_pairs(10, "auto", 10, 2)) == 45
-    assert len(select_pairs(11, "auto", 10, 2)) == len(window_pairs(11, 2))
+def test_retrieval_pairs_follow_descriptor_similarity_not_the_subset_order() -> None:
+    # images on a circle, listed in a scrambled (interleaved-like) order
+    rng = np.random.default_rng(0)
+    angle = rng.permutation(12) * (2 * np.pi / 12)
+    desc = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    pairs = retrieval_pairs(desc, k=2)
+    assert np.all(pairs[:, 0] < pairs[:, 1]) and len(np.unique(pairs, axis=0)) == len(pairs)
+    step = np.round(np.abs(np.angle(np.exp(1j * (angle[pairs[:, 0]] - angle[pairs[:, 1]]))))
+                    / (2 * np.pi / 12)).astype(int)  # fmt: skip
+    assert set(step.tolist()) == {1}  # only true neighbours on the circle
+    assert len(pairs) == 12  # every image with its neighbour on each side, each pair once
+    assert len(retrieval_pairs(desc, k=11)) == 66  # k >= T - 1: every pair
+    assert retrieval_pairs(desc[:1], k=3).shape == (0, 2)
+
+
+def test_select_pairs_switches_to_retrieval_above_the_exhaustive_limit(tmp_path: Path) -> None:
+    desc = np.random.default_rng(1).normal(size=(11, 8))
+    assert len(select_pairs(10, "auto", 10, 2, desc[:10])) == 45
+    auto = select_pairs(11, "auto", 10, 2, desc, retrieval_k=3)
+    assert np.array_equal(auto, retrieval_pairs(desc, 3))
+    assert len(select_pairs(11, "auto", 10, 2)) == 55  # no descriptors: every pair
     assert len(select_pairs(11, "exhaustive", 10, 2)) == 55
     assert len(select_pairs(5, "window", 10, 1)) == len(window_pairs(5, 1))
+    with pytest.raises(ValueError, match="descriptors"):
+        select_pairs(11, "retrieval", 10, 2)
+    with pytest.raises(ValueError, match="3 descriptors for a subset of 11"):
+        select_pairs(11, "retrieval", 10, 2, desc[:3])
     path = tmp_path / "pairs.txt"
     write_pairs_file(path, ["a.png", "b.png", "c.png"], np.array([[0, 2], [1, 2]]))
     assert path.read_text() == "a.png c.png\nb.png c.png\n"
@@ -214,13 +237,31 @@ def test_read_sparse_model_and_depth_maps_reproduce_a_known_model() -> None:
     np.testing.assert_array_equal(conf > 0, depth > 0)
 
 
+def test_sparse_depth_lands_where_the_distorted_camera_sees_the_point() -> None:
+    from merg3r_flow.backends.colmap_convert import SparseModel
+
+    K = np.array([[100.0, 0.0, 49.5], [0.0, 100.0, 39.5], [0.0, 0.0, 1.0]])
+    X = np.array([[0.3, -0.2, 2.0]])  # normalised (0.15, -0.1), r^2 = 0.0325
+    model = SparseModel(
+        registered=np.array([True]), cam_from_world=np.eye(3, 4)[None], K_sfm=K[None],
+        k1=np.array([0.4]), points=np.repeat(X, 1, axis=0), point_conf=np.array([0.5]),
+        obs_frame=np.array([0]), obs_point=np.array([0]), mean_reprojection_error=0.1,
+    )  # fmt: skip
+    depth, _conf = sparse_depth_maps(model, K[None], 80, 100)
+    d = 1 + 0.4 * 0.0325
+    (r, c), = np.argwhere(depth[0] > 0)
+    assert (c, r) == (round(49.5 + 100 * 0.15 * d), round(39.5 - 100 * 0.1 * d))
+    assert depth[0, r, c] == pytest.approx(2.0)
+
+
 # ------------------------------------------------------------------------------------------
 # options
 # ------------------------------------------------------------------------------------------
 
 
 def test_options_are_validated() -> None:
-    assert Options().camera_model == "SIMPLE_PINHOLE"
+    assert Options().camera_model == "SIMPLE_RADIAL"
+    assert Options().pairing == "auto" and Options().exhaustive_max_images == 100
     with pytest.raises(ValueError):
         Options(unknown=1)  # type: ignore[call-arg]
     with pytest.raises(ValueError):
@@ -273,6 +314,13 @@ def _aligned_errors(
     return rot_err, centre_err, s, spread
 
 
+#: the room is rendered by an ideal pinhole: SIMPLE_PINHOLE is its exact model (the default
+#: SIMPLE_RADIAL trades focal against k1 there, the depth/baseline ratio then drifts by ~2%)
+ROOM_OPTIONS = Options(
+    mapper="incremental", depth_max_side=128, num_threads=1, camera_model="SIMPLE_PINHOLE"
+)
+
+
 @pytest.fixture(scope="module")
 def room(tmp_path_factory: pytest.TempPathFactory) -> RoomCase:
     """A 24-frame room orbit at 200 x 150 and the backend's prediction of it (depth grid
@@ -288,7 +336,7 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> RoomCase:
     ref = load_reference(root)
     names = list(ref.video_order or ref.cameras.names)
     subset = _subset(root, names)
-    pred = Backend(Options(mapper="incremental", depth_max_side=128, num_threads=1)).predict(subset)
+    pred = Backend(ROOM_OPTIONS).predict(subset)
     return root, subset, ref.cameras.select(names), options, pred
 
 
@@ -341,7 +389,7 @@ def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
 
 def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
     _root, subset, _cameras, _options, pred = room
-    again = Backend(Options(mapper="incremental", depth_max_side=128, num_threads=1)).predict(
+    again = Backend(ROOM_OPTIONS).predict(
         subset
     )
     for key in ("cam_from_world", "K", "pred_from_orig", "depth", "confidence", "registered"):
@@ -435,3 +483,47 @@ def test_mixed_image_sizes_get_per_image_cameras(room: RoomCase, tmp_path: Path)
     reg = pred.registered
     np.testing.assert_allclose(K_orig[reg, 0, 0], f_true[reg], rtol=0.04)
     np.testing.assert_allclose(K_orig[reg, 0, 2], (mixed.sizes[reg, 0] - 1) / 2)
+
+
+def _with_exif(src: Path, dst: Path, models: list[str], f35: float | None) -> None:
+    """Copy ``src`` as JPEGs into ``dst`` with EXIF Make/Model ``models[i]`` and, unless None,
+    FocalLengthIn35mmFilm ``f35`` (mm)."""
+    from PIL import Image
+
+    dst.mkdir(parents=True)
+    for path, model in zip(sorted(src.iterdir()), models, strict=True):
+        with Image.open(path) as im:
+            exif = Image.Exif()
+            exif[0x010F], exif[0x0110] = "Acme", model
+            if f35 is not None:
+                exif.get_ifd(0x8769)[0xA405] = round(f35)
+            im.convert("RGB").save(dst / path.name, quality=95, exif=exif)
+
+
+def test_exif_focal_prior_and_camera_identity(room: RoomCase, tmp_path: Path) -> None:
+    """One EXIF camera: one shared camera that starts at the EXIF focal length; two EXIF
+    cameras of the same image size: one camera per image (each with its prior)."""
+    root, subset, _cameras, options, _pred = room
+    w, h = options.width, options.height
+    f_true = options.intrinsics()[0, 0]
+    f35 = f_true * np.hypot(36.0, 24.0) / np.hypot(w, h)
+    t = len(subset)
+    names = [p.name for p in sorted((root / "images").iterdir())]
+    _with_exif(root / "images", tmp_path / "one" / "images", ["A1"] * t, f35)
+    one = Backend(Options(depth_max_side=128, num_threads=1)).predict(
+        _subset(tmp_path / "one", names)
+    )
+    assert one.info["cameras"] == 1 and one.info["exif_focal_priors"] == 1
+    assert one.registered.mean() >= 0.8
+    K = intrinsics_to_original(one.K, one.pred_from_orig)[one.registered]
+    np.testing.assert_allclose(K[:, 0, 0], f_true, rtol=0.03)
+
+    _with_exif(root / "images", tmp_path / "two" / "images", ["A1", "B2"] * (t // 2), f35)
+    two = Backend(Options(depth_max_side=128, num_threads=1)).predict(
+        _subset(tmp_path / "two", names)
+    )
+    assert two.info["cameras"] == t and two.info["exif_focal_priors"] == t
+    assert two.registered.mean() >= 0.8
+    # without EXIF nothing is assumed: the room's PNGs share one camera, no prior
+    plain = Backend(Options(depth_max_side=128, num_threads=1, exif_focal_prior=False))
+    assert plain.options.exif_focal_prior is False

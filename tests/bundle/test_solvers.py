@@ -10,6 +10,7 @@ import pytest
 from merg3r_flow.bundle import BAOptions, BAProblem, KnownIntrinsics, bundle_adjust
 from merg3r_flow.bundle.synthetic import SyntheticBA, pose_errors, synthetic_problem
 from merg3r_flow.errors import ConfigError, InputError
+from merg3r_flow.geometry.rotations import rotation_angle
 from merg3r_flow.geometry.sim3 import umeyama
 
 TRUE_F = 500.0
@@ -67,7 +68,7 @@ def test_adam_reduces_reprojection_pose_and_focal_errors(syn: SyntheticBA, adam_
     # re-anchored: the refined centres sit on the initial ones (no gauge drift)
     initial = replace(r.state, cam_from_world=p.cam_from_world).centres()
     s, R, _ = umeyama(r.state.centres(), initial)
-    assert abs(s - 1) < 1e-3 and np.degrees(np.arccos((np.trace(R) - 1) / 2)) < 0.05
+    assert abs(s - 1) < 1e-3 and np.degrees(rotation_angle(R)) < 0.05
 
 
 def test_ceres_reaches_at_least_adams_error(syn: SyntheticBA, adam_default) -> None:

@@ -338,10 +338,9 @@ def test_pipeline_writes_the_fate_of_every_catalogued_image(
     row = by_name[distractor]
     assert row["stage"] == "infer-subset" and row["subsets"] and not row["registered_in"]
     subsets = ", ".join(str(s) for s in row["subsets"])
-    assert (
-        row["reason"]
-        == f"not registered by subset{'s' if len(row['subsets']) > 1 else ''} {subsets}"
-    )
+    first, _, track_note = row["reason"].partition("; ")
+    assert first == f"not registered by subset{'s' if len(row['subsets']) > 1 else ''} {subsets}"
+    assert track_note.startswith("track could not register it: "), row["reason"]
 
     manifest = json.loads((w / "export" / "manifest.json").read_text())
     assert "images.parquet" in manifest["outputs"]

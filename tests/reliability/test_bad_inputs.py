@@ -139,16 +139,18 @@ def test_subsets_that_register_no_frame(
 
 
 def _two_places(tmp_path: Path) -> Path:
-    """A folder with two unrelated places: a room orbit of 24 frames and a house orbit of 20
-    (160x120), named ``room ...`` and ``house ...``."""
+    """A folder with two unrelated places: a room orbit of 24 frames and a facade walk of 20
+    (160x120), named ``room ...`` and ``facade ...``. (A house orbit was the second place
+    until its ALIKED-VLAD descriptors linked to the room's on another CPU: cross-place cosine
+    up to 0.12, one descriptor group; the facade stays a group of its own.)"""
     from merg3r_flow.synth import SynthOptions, generate
 
     images = tmp_path / "two places"
     images.mkdir()
-    for scene, frames, seed in (("room", 24, 1), ("house", 20, 2)):
+    for scene, trajectory, frames, seed in (("room", "orbit", 24, 1), ("facade", "walk", 20, 2)):
         generate(
             SynthOptions(
-                scene=scene, trajectory="orbit", num_frames=frames, width=160, height=120,
+                scene=scene, trajectory=trajectory, num_frames=frames, width=160, height=120,
                 seed=seed,
             ),
             tmp_path / scene,
@@ -162,9 +164,9 @@ def _two_places(tmp_path: Path) -> Path:
 def test_disconnected_scene_reconstructs_the_largest_group(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Two unrelated places in one folder (a room orbit of 24 frames and a house orbit of 20),
+    """Two unrelated places in one folder (a room orbit of 24 frames and a facade walk of 20),
     one subset (the default for N <= 100; both descriptor groups are below min_group_images =
-    50, so they stay together): the subset's SfM builds its largest model, the room; no house
+    50, so they stay together): the subset's SfM builds its largest model, the room; no facade
     frame is in the exported model and each one's fate says why."""
     import pyarrow.parquet as pq
     import pycolmap
@@ -182,14 +184,16 @@ def test_disconnected_scene_reconstructs_the_largest_group(
     model = pycolmap.Reconstruction(w / "export" / "sparse" / "0")
     registered = {image.name for image in model.images.values()}
     assert len(registered) >= 8 and all(n.startswith("room") for n in registered)
-    # the report: every house frame's fate names the stage and the subset that left it out
+    # the report: every facade frame's fate names the stage and the subset that left it out
     fates = pq.read_table(w / "export" / "images.parquet").to_pylist()
     assert {f["relpath"] for f in fates if f["registered"]} == registered
-    house = [f for f in fates if f["relpath"].startswith("house")]
-    assert len(house) == 20
+    facade = [f for f in fates if f["relpath"].startswith("facade")]
+    assert len(facade) == 20
     assert all(
-        f["stage"] == "infer-subset" and f["reason"] == "not registered by subset 0" for f in house
-    )
+        f["stage"] == "infer-subset"
+        and f["reason"].startswith("not registered by subset 0; track could not register it: ")
+        for f in facade
+    ), facade
 
 
 @pytest.mark.slow
@@ -197,13 +201,13 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The same two places with subsets of at most 20 images and ``partition.split_groups``
-    (off by default). order labels the house frames as a detached descriptor group; both
+    (off by default). order labels the facade frames as a detached descriptor group; both
     groups (24 and 20 >= 20 // 2) are partitioned on their own, so no subset mixes the places,
     and align keeps the component with the most registered frames: one place is in the model,
     most of its frames registered, and every frame of the other place has its fate. Without
     the split every interleaved subset mixed both places: 6 of the 44 frames registered.
     (Measured: with global mapping in the subsets the room's 24/24; with the incremental
-    default the house's single subset can register more frames than the room's two.)"""
+    default the facade's single subset can register more frames than the room's two.)"""
     import pyarrow.parquet as pq
     import pycolmap
 
@@ -222,13 +226,13 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
     order = pq.read_table(w / "order" / "order.parquet").to_pylist()
     assert not any(r["is_outlier"] for r in order)
     place_group = {(catalog[r["image_id"]].split()[0], r["group"]) for r in order}
-    assert place_group == {("room", 0), ("house", 1)}
+    assert place_group == {("room", 0), ("facade", 1)}
     subsets: dict[int, set[str]] = {}
     for r in pq.read_table(w / "partition" / "subsets.parquet").to_pylist():
         subsets.setdefault(r["subset_id"], set()).add(catalog[r["image_id"]].split()[0])
         assert r["group"] == (0 if catalog[r["image_id"]].startswith("room") else 1)
     assert all(len(places) == 1 for places in subsets.values())  # no subset mixes the places
-    assert len(subsets) == 3  # the room's 24 frames in two subsets, the house's 20 in one
+    assert len(subsets) == 3  # the room's 24 frames in two subsets, the facade's 20 in one
 
     model = pycolmap.Reconstruction(w / "export" / "sparse" / "0")
     registered = {image.name for image in model.images.values()}
@@ -241,5 +245,5 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
     assert len(other) in (20, 24)
     for f in other:
         assert f["stage"] in ("align", "infer-subset") and f["reason"]
-        if f["stage"] == "align":  # the house's subset formed its own component
+        if f["stage"] == "align":  # the facade's subset formed its own component
             assert "not in the largest aligned component" in f["reason"]

@@ -75,6 +75,6 @@ $(eval $(call merg3r_stage,align,embed infer-subset,$(ALIGN_ARGS)))
 $(eval $(call merg3r_stage,match,embed order partition infer-subset align,$(MATCH_ARGS)))
 $(eval $(call merg3r_stage,track,embed infer-subset align match,$(TRACK_ARGS)))
 $(eval $(call merg3r_stage,bundle-adjust,embed align track,$(BA_ARGS)))
-$(eval $(call merg3r_stage,export,embed order partition infer-subset align match bundle-adjust,$(EXPORT_ARGS)))
+$(eval $(call merg3r_stage,export,embed order partition infer-subset align match track bundle-adjust,$(EXPORT_ARGS)))
 
 all: $(WORK)/export/manifest.json

@@ -16,7 +16,8 @@ For every scene, in this one script (so the numbers are ratios from one run on o
 - ``colmap-global-ourpairs``: COLMAP SIFT and global mapping, but matching only the candidate
   pairs of our ``match`` stage (``W/match/pairs.parquet`` of the ``ours`` run, so it needs it).
 - optional ``ours-split``: ours with ``subset_size = max(8, min(100, N // 3 + 4))`` (the
-  rule of ``merg3r demo``), so that small scenes are split too and align runs across subsets.
+  rule of ``merg3r demo``), so that small scenes are split too and align runs across subsets;
+  a scene spec ending in ``@T`` (``fox@25``) sets that subset size instead.
 
 Each COLMAP run is a fresh subprocess of this script (``--worker``), each stage measured with
 :class:`merg3r_flow.resources.ResourceMonitor` (wall time, peak RSS sampled every 50 ms); the
@@ -29,7 +30,10 @@ Scenes: ``--quick`` = temple_ring, fountain_p11 (from ../shared/data) and a synt
 orbit of 100 frames at 160x120; full = every scene of ../shared/data and synthetic rooms of
 100, 500 and 1000 frames at 320x240 (COLMAP exhaustive matching is quadratic in N: hours at
 1000 images on 2 cores). ``--scenes`` picks any list: a shared scene name or
-``synth:SCENE:N:WxH``.
+``synth:SCENE:N:WxH`` (``synth:SCENE/TRAJECTORY:N:WxH`` for another trajectory, e.g.
+``synth:turntable/internet:300:640x480``: the internet-like collection), each optionally with
+``@T`` (the subset size of ``ours-split``). With ``--resume`` the rows already in ``--out``
+(same scene and method) are kept and not rerun.
 
 Usage:
     .venv/bin/python benchmarks/bench_peers.py --quick
@@ -96,22 +100,35 @@ def run_measured(cmd: list[str], log: Path) -> tuple[float, int]:
 # scenes
 
 
+def split_spec(spec: str) -> tuple[str, int | None]:
+    """(scene spec, subset size of ``ours-split`` or None) of ``SPEC[@T]``."""
+    scene, sep, size = spec.rpartition("@")
+    if not sep:
+        return spec, None
+    if not size.isdigit() or int(size) < 2:
+        raise SystemExit(f"{spec}: the subset size after '@' must be a whole number >= 2")
+    return scene, int(size)
+
+
 def prepare_scene(spec: str, root: Path) -> tuple[str, Path, int]:
     """(label, dataset folder with images/ and gt/, number of images) of a scene spec.
 
-    ``spec`` is a folder name of ../shared/data or ``synth:SCENE:N:WxH`` (rendered into
-    ``root``, shuffled names, seed 0).
+    ``spec`` is a folder name of ../shared/data or ``synth:SCENE[/TRAJECTORY]:N:WxH``
+    (rendered into ``root``, shuffled names, seed 0).
     """
     if spec.startswith("synth:"):
-        _, scene, n, size = spec.split(":")
+        _, scene_traj, n, size = spec.split(":")
+        scene, _, trajectory = scene_traj.partition("/")
         width, height = (int(v) for v in size.lower().split("x"))
-        data = root / f"data_{scene}_{n}_{width}x{height}"
+        tag = f"{scene}_{trajectory}" if trajectory else scene
+        data = root / f"data_{tag}_{n}_{width}x{height}"
         if not (data / "gt" / "scene.json").is_file():
             from merg3r_flow.synth import SynthOptions, generate
 
             generate(
                 SynthOptions(
                     scene=scene,
+                    trajectory=trajectory or None,
                     num_frames=int(n),
                     width=width,
                     height=height,
@@ -121,7 +138,8 @@ def prepare_scene(spec: str, root: Path) -> tuple[str, Path, int]:
                 data,
                 overwrite=True,
             )
-        return f"synth {scene} {n} @{width}x{height}", data, int(n)
+        label = f"synth {scene}{'/' + trajectory if trajectory else ''} {n} @{width}x{height}"
+        return label, data, int(n)
     data = SHARED / spec
     if not (data / "images").is_dir():
         raise SystemExit(f"{data}: missing; shared scenes need ../shared/data/{spec}/images")
@@ -181,15 +199,17 @@ def evaluate(ws: Path, data: Path, model: Path | None, points: Path | None) -> d
     }
 
 
-def run_ours(data: Path, n: int, ws: Path, split: bool = False) -> dict[str, Any]:
+def run_ours(
+    data: Path, n: int, ws: Path, split: bool = False, size: int | None = None
+) -> dict[str, Any]:
     """The default offline pipeline with SIFT matching; see the module docstring.
 
-    ``split``: ``partition.subset_size`` by the demo's rule (:func:`subset_size`) instead of
-    the default 100, so that small scenes are split into about three subsets.
+    ``split``: ``partition.subset_size`` = ``size``, or by the demo's rule
+    (:func:`subset_size`) when None, instead of the default 100, so that small scenes are split.
     """
     settings: dict[str, Any] = {"match.features": "sift"}
     if split:
-        settings["partition.subset_size"] = subset_size(n)
+        settings["partition.subset_size"] = size or subset_size(n)
     cmd = [*merg3r(), "run", str(data / "images"), "-w", str(ws)]
     for key, value in settings.items():
         cmd += ["--set", f"{key}={value}"]
@@ -410,9 +430,16 @@ def _fmt(v: Any, digits: int = 4) -> str:
 
 
 def run_scene(
-    label: str, data: Path, n: int, root: Path, peers: list[str], threads: int
+    label: str,
+    data: Path,
+    n: int,
+    root: Path,
+    peers: list[str],
+    threads: int,
+    size: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Every requested peer on one scene; failures become rows with an ``error``."""
+    """Every requested peer on one scene; failures become rows with an ``error``.
+    ``size``: the subset size of ``ours-split`` (None: the demo's rule)."""
     base: dict[str, Any] = {"scene": label, "images": n}
     rows: list[dict[str, Any]] = []
     pairs = None
@@ -427,7 +454,7 @@ def run_scene(
     if "ours-split" in peers:
         ws = root / "ours-split"
         try:
-            res = run_ours(data, n, ws, split=True)
+            res = run_ours(data, n, ws, split=True, size=size)
             rows.append({**base, "method": "ours-split", **res})
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
@@ -494,6 +521,9 @@ def main() -> None:
     )
     parser.add_argument("--keep", type=Path, default=None, help="keep workspaces in DIR")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--resume", action="store_true", help="keep the rows already in --out, run the rest"
+    )
     parser.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
@@ -503,17 +533,35 @@ def main() -> None:
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_peers_"))
     root.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    if args.resume and args.out.is_file():
+        rows = [r for r in json.loads(args.out.read_text())["rows"] if "error" not in r]
+        print(f"resuming: {len(rows)} rows from {args.out}", flush=True)
     start = time.perf_counter()
     try:
-        for spec in scenes:
+        for full_spec in scenes:
+            spec, size = split_spec(full_spec)
             label, data, n = prepare_scene(spec, root)
-            key = spec.replace(":", "_")
-            rows.extend(run_scene(label, data, n, root / key, args.peers, args.colmap_threads))
-            for r in rows[-len(args.peers) :]:
+            if size is not None:
+                label = f"{label} (T={size})"
+            done = {r["method"] for r in rows if r["scene"] == label}
+            todo = [p for p in args.peers if p not in done]
+            if not todo:
+                continue
+            key = full_spec.replace(":", "_").replace("/", "_").replace("@", "_T")
+            load = [round(v, 2) for v in os.getloadavg()]
+            new = run_scene(label, data, n, root / key, todo, args.colmap_threads, size)
+            for r in new:
+                r["load_at_start"] = load  # 1, 5, 15 min load averages when the scene began
+                if size is not None and r["method"] == "ours-split":
+                    r["subset_size"] = size
+            rows.extend(new)
+            # after every scene: a crash or a stop keeps what finished (rerun with --resume)
+            write_results(args.out, args, skip=("worker",), rows=rows, table="")
+            for r in new:
                 print(
                     f"    {r['method']}: registered {r.get('registered', '-')}/{n} AUC@30 "
                     f"{r.get('auc30')} ATE {r.get('ate')} {r['total_s']:.1f} s "
-                    f"{r['peak_mib']:.0f} MiB",
+                    f"{r['peak_mib']:.0f} MiB (load {load[0]})",
                     flush=True,
                 )
             print(f"[{time.perf_counter() - start:6.0f} s] {label} done", flush=True)

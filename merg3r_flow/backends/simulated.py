@@ -586,5 +586,7 @@ class Backend:
         out: dict[str, np.ndarray] = {}
         for name, row in zip(gt_names, rows, strict=True):
             if row is not None and name not in out:
-                out[name] = np.asarray(array[gt.depth_rows[name]], np.float32)
+                # frames of an internet collection sit top-left in a grid of the largest size
+                h, w = int(gt.cameras.height[row]), int(gt.cameras.width[row])
+                out[name] = np.asarray(array[gt.depth_rows[name]], np.float32)[:h, :w]
         return out

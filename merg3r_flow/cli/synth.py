@@ -29,6 +29,13 @@ def synth_command(
     distractors: Annotated[int, typer.Option(help="frames of a different scene to insert")] = 0,
     seed: Annotated[int, typer.Option(help="random seed (same seed, same bytes)")] = 0,
     image_format: Annotated[str, typer.Option("--image-format", help="png or jpg")] = "png",
+    collection: Annotated[
+        str,
+        typer.Option(
+            help="video (one camera) or internet (photos of a landmark: random viewpoints, "
+            "per-photo sizes, focal lengths, EXIF camera models, exposure, occluders)"
+        ),
+    ] = "video",
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="replace a non-empty output folder")
     ] = False,
@@ -55,6 +62,7 @@ def synth_command(
         distractors=distractors,
         seed=seed,
         image_format=image_format,
+        collection=collection,
     )
     summary = generate(options, out, overwrite=overwrite)
     console = Console(highlight=False)

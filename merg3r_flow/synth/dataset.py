@@ -5,9 +5,12 @@ Layout of ``OUT`` (read by the reference loaders and the evaluation):
 - ``images/<name>``: 8-bit RGB PNG or JPEG, names ``img_<number>.<ext>``; with shuffle the
   number is a random permutation of the video index.
 - ``gt/cameras.txt, images.txt, points3D.txt``: COLMAP text model of the scene frames
-  (PINHOLE; points3D: a subsample of the reference cloud, empty tracks).
+  (PINHOLE, one camera per distinct size and focal length; points3D: a subsample of the
+  reference cloud, empty tracks).
 - ``gt/depth.zarr``: zarr v3 group, array ``depth`` [N, H, W] float32 z-depth (m, 0 = no hit),
-  chunks (1, H, W), rows in the order of the group attribute ``image_names``.
+  chunks (1, H, W), rows in the order of the group attribute ``image_names``; the attribute
+  ``image_sizes`` holds each row's (width, height): an ``internet`` collection's frames differ
+  in size, each stored at the top-left of a grid as large as the largest (zeros elsewhere).
 - ``gt/points.ply``: reference cloud (float32 xyz, normals; uint8 rgb) of the surfaces seen.
 - ``gt/scene.json``: generator, version, options, units and every frame's name, video index
   and role (scene / distractor).
@@ -27,6 +30,7 @@ import merg3r_flow
 from merg3r_flow.errors import UserError
 from merg3r_flow.geometry.cameras import CameraSet
 from merg3r_flow.store import atomic_path
+from merg3r_flow.synth.collection import FrameLook, apply_look, exif_bytes, frame_looks
 from merg3r_flow.synth.options import SynthOptions, SynthSummary
 from merg3r_flow.synth.pointcloud import mark_visible, sample_candidates
 from merg3r_flow.synth.render import render_view
@@ -80,9 +84,19 @@ def frame_plan(options: SynthOptions) -> list[dict[str, object]]:
     return plan
 
 
-def _write_image(path: Path, rgb: np.ndarray, image_format: str) -> None:
-    """Write uint8 RGB [H, W, 3] as PNG or JPEG (quality 95)."""
+def _write_image(
+    path: Path, rgb: np.ndarray, image_format: str, exif: bytes | None = None
+) -> None:
+    """Write uint8 RGB [H, W, 3] as PNG or JPEG (quality 95), with an EXIF block if given."""
     import cv2
+
+    if exif is not None:
+        from PIL import Image
+
+        kind = "JPEG" if image_format == "jpg" else "PNG"
+        extra = {"quality": 95} if kind == "JPEG" else {"compress_level": 3}
+        Image.fromarray(rgb).save(path, kind, exif=exif, **extra)
+        return
 
     bgr = np.ascontiguousarray(rgb[:, :, ::-1])
     params = (
@@ -112,8 +126,17 @@ def _write_dataset(
     from merg3r_flow.io.colmap import write_colmap_model
     from merg3r_flow.io.ply import write_ply
 
-    W, H, N = options.width, options.height, options.num_frames
-    K = options.intrinsics()
+    N = options.num_frames
+    looks = frame_looks(
+        options.collection, N, options.width, options.height, options.fov_deg,
+        _stream(options.seed, 5),
+    )  # fmt: skip
+    distractor_looks = frame_looks(
+        options.collection, options.distractors, options.width, options.height,
+        options.fov_deg, _stream(options.seed, 6),
+    )  # fmt: skip
+    H = max(look.height for look in looks)
+    W = max(look.width for look in looks)
     scene = cached_scene(options.scene, options.seed, options.texture_size)
     cams = make_trajectory(scene, options.resolved_trajectory(), N, _stream(options.seed, 1))
     plan = frame_plan(options)
@@ -133,6 +156,7 @@ def _write_dataset(
     scene_names = [str(f["name"]) for f in plan if f["role"] == "scene"]
     group = zarr.open_group(str(gt / "depth.zarr"), mode="w", zarr_format=3)
     group.attrs["image_names"] = scene_names
+    group.attrs["image_sizes"] = [[look.width, look.height] for look in looks]
     group.attrs["units"] = "scene units (metres); z-depth; 0 where the ray hits nothing"
     depth = group.create_array(
         "depth", shape=(N, H, W), chunks=(1, H, W), dtype="float32", fill_value=0.0
@@ -142,14 +166,26 @@ def _write_dataset(
 
     for k, frame in enumerate(plan):
         i = int(frame["trajectory_index"])  # type: ignore[call-overload]
+        look: FrameLook
         if frame["role"] == "scene":
-            img, dep = render_view(scene, cams[i], K, W, H, options.antialias)
-            depth[i] = dep
-            mark_visible(scene, xyz, normals, seen, cams[i], K, W, H)
+            look = looks[i]
+            w, h = look.width, look.height
+            img, dep = render_view(scene, cams[i], look.K, w, h, options.antialias)
+            full = np.zeros((H, W), np.float32)
+            full[:h, :w] = dep
+            depth[i] = full
+            mark_visible(scene, xyz, normals, seen, cams[i], look.K, w, h)
         else:
             assert distractor_scene is not None
-            img, _ = render_view(distractor_scene, distractor_cams[i], K, W, H, options.antialias)
-        _write_image(images / str(frame["name"]), img, options.image_format)
+            look = distractor_looks[i]
+            img, _ = render_view(
+                distractor_scene, distractor_cams[i], look.K, look.width, look.height,
+                options.antialias,
+            )  # fmt: skip
+        _write_image(
+            images / str(frame["name"]), apply_look(img, look), options.image_format,
+            exif_bytes(look),
+        )  # fmt: skip
         if progress is not None:
             progress(k + 1, len(plan))
 
@@ -161,9 +197,9 @@ def _write_dataset(
     cameras = CameraSet(
         names=tuple(scene_names),
         cam_from_world=cams,
-        K=np.repeat(K[None], N, axis=0),
-        width=np.full(N, W),
-        height=np.full(N, H),
+        K=np.stack([look.K for look in looks]),
+        width=np.array([look.width for look in looks]),
+        height=np.array([look.height for look in looks]),
     )
     write_colmap_model(gt, cameras, points=xyz[pick], colors=rgb[pick])
     meta = {

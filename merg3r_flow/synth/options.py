@@ -33,6 +33,11 @@ class SynthOptions(BaseModel):
         texture_size: side of the texture images in texels (power of two; smaller is faster).
         cloud_points: candidate surface samples for the reference cloud (only those seen by a
             scene camera are kept).
+        collection: ``video`` (one camera for all frames) or ``internet``: photos of a
+            landmark by many people, random viewpoints (the default trajectory becomes
+            ``random``) with per-frame image sizes, aspect ratios, focal lengths, EXIF camera
+            models, exposure and occluders (see :mod:`merg3r_flow.synth.collection`); ``width``
+            x ``height`` bounds the longest side and ``fov_deg`` is unused.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -50,6 +55,7 @@ class SynthOptions(BaseModel):
     antialias: bool = True
     texture_size: int = Field(512, ge=32, le=2048)
     cloud_points: int = Field(200_000, ge=1000, le=5_000_000)
+    collection: Literal["video", "internet"] = "video"
 
     @field_validator("texture_size")
     @classmethod
@@ -62,6 +68,8 @@ class SynthOptions(BaseModel):
         """The trajectory actually used (the scene's natural one when ``trajectory`` is None)."""
         if self.trajectory is not None:
             return self.trajectory
+        if self.collection == "internet":
+            return "random"
         return "walk" if self.scene in ("house", "facade") else "orbit"
 
     def intrinsics(self) -> np.ndarray:

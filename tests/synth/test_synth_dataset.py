@@ -103,11 +103,11 @@ def test_crash_leaves_no_dataset_and_overwrite_rules(tmp_path: Path, monkeypatch
     calls = {"n": 0}
     real = dataset_mod._write_image
 
-    def failing(path: Path, rgb: np.ndarray, fmt: str) -> None:
+    def failing(path: Path, rgb: np.ndarray, fmt: str, exif: bytes | None = None) -> None:
         calls["n"] += 1
         if calls["n"] == 3:
             raise RuntimeError("injected failure")
-        real(path, rgb, fmt)
+        real(path, rgb, fmt, exif)
 
     monkeypatch.setattr(dataset_mod, "_write_image", failing)
     opts = SynthOptions(scene="room", num_frames=10, **TINY)
@@ -160,3 +160,48 @@ def test_cli_command_writes_dataset_and_rejects_bad_input(tmp_path: Path) -> Non
     assert isinstance(bad.exception, ConfigError) and "num_frames" in str(bad.exception)
     again = CliRunner().invoke(app, args)
     assert isinstance(again.exception, UserError) and "--overwrite" in str(again.exception)
+
+
+def test_internet_collection_varies_cameras_and_keeps_exact_ground_truth(tmp_path: Path) -> None:
+    """Per-photo sizes, aspect ratios and focal lengths, EXIF on the cameras that write it, and
+    ground truth (cameras, padded depth) that matches each photo."""
+    import zarr
+
+    from merg3r_flow.imageio import exif_camera
+    from merg3r_flow.io.reference import load_reference
+    from merg3r_flow.synth.collection import CAMERAS
+
+    out = tmp_path / "internet"
+    opts = SynthOptions(
+        scene="turntable", num_frames=16, width=160, height=120, texture_size=64,
+        cloud_points=2000, collection="internet", image_format="jpg", distractors=2,
+    )  # fmt: skip
+    assert opts.resolved_trajectory() == "random"
+    generate(opts, out)
+    ref = load_reference(out).cameras
+    sizes = {(int(w), int(h)) for w, h in zip(ref.width, ref.height, strict=True)}
+    assert len(sizes) >= 4 and max(max(s) for s in sizes) <= 160
+    assert any(w < h for w, h in sizes)  # portrait photos too
+    focal = ref.K[:, 0, 0] / np.maximum(ref.width, ref.height)
+    assert focal.max() / focal.min() > 1.2
+    group = zarr.open_group(str(out / "gt" / "depth.zarr"), mode="r")
+    names = list(group.attrs["image_names"])
+    depth = np.asarray(group["depth"][:])
+    for i, name in enumerate(ref.names):
+        w, h = int(ref.width[i]), int(ref.height[i])
+        from PIL import Image
+
+        with Image.open(out / "images" / name) as im:
+            assert im.size == (w, h)
+        d = depth[names.index(name)]
+        assert group.attrs["image_sizes"][names.index(name)] == [w, h]
+        assert not d[h:].any() and not d[:, w:].any()  # padding beyond the photo
+        cam = exif_camera(out / "images" / name)
+        assert cam.make_model in {f"{a} {b}" for a, b, _ in CAMERAS}
+        if cam.focal_35mm is not None:  # the EXIF focal length is the truth, to the mm
+            f = cam.focal_px(w, h)
+            assert abs(f - ref.K[i, 0, 0]) <= 0.04 * ref.K[i, 0, 0]
+    again = tmp_path / "again"
+    generate(opts, again)
+    for p in (out / "images").iterdir():
+        assert (again / "images" / p.name).read_bytes() == p.read_bytes()

@@ -7,8 +7,11 @@ and a non-zero exit.
 
 from __future__ import annotations
 
+import importlib.abc
+import importlib.util
 import json
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Callable
@@ -152,14 +155,19 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
     """Run ``app`` with the project's error policy; returns the exit code."""
     _state["verbose"] = False
     try:
-        app(args=argv, prog_name="merg3r", standalone_mode=False)
+        # typer turns Ctrl-C inside a command into a returned 130 (not an exception)
+        returned = app(args=argv, prog_name="merg3r", standalone_mode=False)
+        if isinstance(returned, int) and not isinstance(returned, bool) and returned != 0:
+            if returned == 130:
+                err_console.print(INTERRUPTED)
+            return returned
     except typer.Exit as exc:
         return exc.exit_code
     except typer.TyperException as exc:  # usage errors: unknown option, missing argument, ...
         exc.show()  # type: ignore[attr-defined]
         return int(getattr(exc, "exit_code", 2))
     except typer.Abort:
-        err_console.print("aborted")
+        err_console.print(INTERRUPTED)
         return 130
     except UserError as exc:
         if _state["verbose"]:
@@ -168,9 +176,54 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
         err_console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
         return exc.exit_code
     except KeyboardInterrupt:
-        err_console.print("interrupted")
+        err_console.print(INTERRUPTED)
         return 130
     return 0
+
+
+#: the one line printed on Ctrl-C or SIGTERM (exit code 130)
+INTERRUPTED = (
+    "interrupted: nothing half-written was kept; rerun the same command to resume (finished "
+    "stages and subsets are kept)"
+)
+
+
+def _terminate(signum: int, _frame: object) -> None:
+    """SIGTERM (SLURM's time limit, ``kill``) ends the run like Ctrl-C: atomic writes roll
+    back, the exit code is 130."""
+    raise KeyboardInterrupt
+
+
+class _KeepTerminateHandler(importlib.abc.MetaPathFinder):
+    """pycolmap's glog installs its own SIGTERM handler when pycolmap is imported (it prints a
+    C stack and kills the process); this finder re-registers :func:`_terminate` right after that
+    import, without importing pycolmap up front (a quarter second for every command)."""
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
+        if name != "pycolmap":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+        run = loader.exec_module
+
+        def exec_module(module: Any) -> None:
+            run(module)
+            signal.signal(signal.SIGTERM, _terminate)
+
+        loader.exec_module = exec_module
+        return spec
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM behaves like Ctrl-C for the rest of the process, pycolmap or not."""
+    signal.signal(signal.SIGTERM, _terminate)
+    if "pycolmap" not in sys.modules and not any(
+        isinstance(f, _KeepTerminateHandler) for f in sys.meta_path
+    ):
+        sys.meta_path.insert(0, _KeepTerminateHandler())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -181,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     chose a pool). Set before pyarrow is first imported.
     """
     os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+    install_signal_handlers()  # SIGTERM behaves like Ctrl-C
     code = run_cli(build_app(), argv)
     if argv is None:
         sys.exit(code)

@@ -79,12 +79,35 @@ def test_killed_runs_resume_and_match_an_uninterrupted_run(
     assert code == 0, err
     assert bc.check_resumed(history, bc.snapshot(ws)) == []
     assert bc.leftovers(ws) == []
-    import subprocess
+    assert bc.compare_outputs(ws, reference) == []
 
-    subprocess.run(
-        ["python3", "/tmp/dbg.py", str(ws / "infer-subset"), str(reference / "infer-subset")]
-    )
-    print(bc.compare_outputs(ws, reference))
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_run_exits_130_says_so_and_resumes(
+    scene: tuple[Path, Path], tmp_path: Path, sig: signal.Signals
+) -> None:
+    """Ctrl-C (SIGINT) or SIGTERM (a SLURM time limit) while bundle-adjust runs: exit code 130
+    (never 0: Make, scripts and SLURM must see a failure), one line saying that a rerun resumes,
+    no traceback, a consistent workspace; the rerun finishes the remaining stages only."""
+    import os
+
+    images, reference = scene
+    ws = tmp_path / "w"
+    proc = bc.start(images, ws)
+    while proc.poll() is None and not (ws / "bundle-adjust").is_dir():
+        time.sleep(0.002)
+    time.sleep(0.3)
+    os.kill(proc.pid, sig)  # the run itself, as a terminal's Ctrl-C or SLURM would
+    code, err = bc.finish(proc)
+    assert code == 130, err
+    assert "interrupted: " in err and "rerun the same command to resume" in err
+    assert "Traceback" not in err
+    assert bc.check_consistent(ws) == []
+    done = bc.snapshot(ws)
+    assert "track" in done and "bundle-adjust" not in done
+    code, err, _wall = bc.run_to_end(images, ws)
+    assert code == 0, err
+    assert bc.check_resumed(done, bc.snapshot(ws)) == []
     assert bc.compare_outputs(ws, reference) == []
 
 

@@ -4,8 +4,10 @@
 Protocols (what the baselines' evaluation code computes, re-implemented here):
 
 Relative pose (DUSt3R / PoseDiffusion / VGGT CO3D protocol). For every unordered pair
-``i < j`` of reference images the relative pose is ``cam_i_from_cam_j = T_i T_j^-1`` with
-``T = cam_from_world``: rotation ``R_ij = R_i R_j^T`` and translation
+``i < j`` of reference images (:func:`merg3r_flow.eval.evaluate.evaluate` orders them by name,
+so no metric depends on the order of a model's files) the relative pose is
+``cam_i_from_cam_j = T_i T_j^-1`` with ``T = cam_from_world``: rotation ``R_ij = R_i R_j^T``
+and translation
 ``t_ij = t_i - R_ij t_j`` (camera j's centre seen from camera i), for the reference and the
 prediction alike. The rotation error is the geodesic angle between the two ``R_ij``; the
 translation error is the angle between the two ``t_ij`` directions, by default sign-free
@@ -22,7 +24,7 @@ the registered images are aligned to the reference centres with a Sim(3) Umeyama
 matrices. ``ATE`` = RMSE of the aligned centre distances (evo APE, translation part).
 ``RTE`` / ``RRE`` = RMSE of the translation norm / rotation angle (degrees) of
 ``(P_i^-1 P_{i+1})^-1 (Q_i^-1 Q_{i+1})`` over consecutive registered images in video order
-(reference order when unknown), with ``P`` reference and ``Q`` aligned prediction
+(name order when unknown), with ``P`` reference and ``Q`` aligned prediction
 camera-to-world (evo RPE, delta 1 frame). Units: ATE and RTE in reference world units.
 """
 

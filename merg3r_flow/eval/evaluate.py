@@ -156,7 +156,9 @@ def evaluate(
     """
     opts = options or EvalOptions()
     distractors = set(reference.distractors)
-    ref_names = [n for n in reference.cameras.names if n not in distractors]
+    # sorted by name: the pair directions (i < j) and the fallback trajectory order do not
+    # depend on the order of either model's files (the translation error is not symmetric)
+    ref_names = sorted(n for n in reference.cameras.names if n not in distractors)
     ref = reference.cameras.select(ref_names)
     pred_index = predicted.index()
     registered = np.array([n in pred_index for n in ref_names], bool)

@@ -249,3 +249,35 @@ def test_options_forbid_unknown_fields() -> None:
 
     with pytest.raises(ValidationError):
         EvalOptions(threshold=[5])  # type: ignore[call-arg]
+
+
+def test_no_metric_depends_on_the_order_of_either_models_images() -> None:
+    """A noisy prediction scored against the reference, then with the reference's and the
+    prediction's images listed in other orders: every camera metric is the same (the relative
+    translation error is not symmetric, so the pair direction must not follow file order)."""
+    rng = np.random.default_rng(3)
+    ref = ring_cameras(12, seed=1)
+    noisy = ref
+    for k in range(12):
+        noisy = rotate_camera(noisy, k, Rotation.from_rotvec(rng.normal(0, 0.05, 3)).as_matrix())
+    P = noisy.cam_from_world.copy()
+    P[:, :, 3] += rng.normal(0, 0.2, (12, 3))
+    pred = CameraSet(noisy.names, P, noisy.K, noisy.width, noisy.height)
+    pred = pred.select([n for n in pred.names if n != "005.png"])  # one unregistered
+
+    def score(r: CameraSet, p: CameraSet) -> dict:
+        flat: dict = {}
+        for key, value in evaluate(Reference(cameras=r), p).cameras.model_dump().items():
+            if isinstance(value, dict):
+                flat.update({f"{key}.{k}": v for k, v in value.items() if v is not None})
+            elif value is not None:
+                flat[key] = value
+        return flat
+
+    base = score(ref, pred)
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation
+        r = ref.select([ref.names[i] for i in perm(len(ref.names))])
+        p = pred.select([pred.names[i] for i in perm(len(pred.names))])
+        for a, b in ((r, pred), (ref, p), (r, p)):
+            assert score(a, b) == pytest.approx(base, rel=1e-9, abs=1e-12)

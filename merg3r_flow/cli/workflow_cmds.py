@@ -66,6 +66,36 @@ def _lost_images_line(reports: list, workspace: Path) -> str | None:
     )
 
 
+#: exit code of a run whose model holds too few of the usable images (see ``--min-registered``)
+PARTIAL_EXIT = 3
+
+
+def registered_share(reports: list) -> tuple[int, int] | None:
+    """(registered, usable) images of the exported model from the export report (usable: the
+    catalogued images that embed did not set aside as bad files or duplicates); None without an
+    export report."""
+    export = next((r for r in reports if r.stage == "export"), None)
+    if export is None or "catalogued" not in export.summary:
+        return None
+    by_stage = export.summary.get("unregistered_by_stage") or {}
+    usable = int(export.summary["catalogued"]) - int(by_stage.get("embed", 0))
+    lost = sum(int(v) for k, v in by_stage.items() if k != "embed")
+    return max(usable - lost, 0), usable
+
+
+def _partial_model_line(reports: list, minimum: float) -> str | None:
+    """The loud line of a model below ``minimum`` (a fraction) of the usable images."""
+    share = registered_share(reports)
+    if share is None or share[1] == 0 or share[0] >= minimum * share[1]:
+        return None
+    registered, usable = share
+    return (
+        f"PARTIAL MODEL: only {registered} of {usable} usable images are registered "
+        f"({100 * registered / usable:.0f}% < {100 * minimum:.0f}%); the exit code is "
+        f"{PARTIAL_EXIT}. Pass --accept-partial to accept it, or --min-registered 0 to never check"
+    )
+
+
 def _live(report) -> None:
     from rich.console import Console
 
@@ -104,6 +134,20 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
             typer.Option("--devices", help="devices for infer-subset workers, e.g. cuda:0,cuda:1"),
         ] = None,
         force: Annotated[bool, typer.Option("--force", help="rerun every stage")] = False,
+        min_registered: Annotated[
+            float,
+            typer.Option(
+                "--min-registered",
+                min=0.0,
+                max=1.0,
+                help="fewest usable images (a fraction) the model must register; below it the "
+                f"run says so and exits {PARTIAL_EXIT}",
+            ),
+        ] = 0.5,
+        accept_partial: Annotated[
+            bool,
+            typer.Option("--accept-partial", help="exit 0 for a model below --min-registered"),
+        ] = False,
     ) -> None:
         """Run every stale stage in order, in one process, and print a summary table.
 
@@ -141,6 +185,13 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         finally:
             if reports:
                 _reports_table(reports, f"merg3r run {ws.root}", ws.root)
+        partial = _partial_model_line(reports, min_registered)
+        if partial is not None:
+            from rich.console import Console
+
+            Console(highlight=False, stderr=True).print(partial, style="bold red", markup=False)
+            if not accept_partial:
+                raise typer.Exit(PARTIAL_EXIT)
 
     return run
 

@@ -216,6 +216,7 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
     argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
     argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
     argv += ["--set", "partition.subset_size=20", "--set", "partition.split_groups=true"]
+    argv += ["--accept-partial"]  # one of two places: possibly under half of the images
     capsys.readouterr()
     assert cli("run", images, "-w", w, *argv) == 0
     out = " ".join(capsys.readouterr().out.split())
@@ -247,3 +248,31 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
         assert f["stage"] in ("align", "infer-subset") and f["reason"]
         if f["stage"] == "align":  # the facade's subset formed its own component
             assert "not in the largest aligned component" in f["reason"]
+
+
+def test_a_partial_model_says_so_and_fails_unless_accepted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Subsets that lose most views (the simulated backend's ``unregistered_rate``) and no
+    registration against the tracks: the model holds under half of the images, so ``run``
+    prints one loud line and exits 3; ``--accept-partial`` (or a lower ``--min-registered``)
+    exits 0 on the same, fresh, workspace."""
+    import yaml
+
+    images = bc.make_dataset(tmp_path / "data", frames=20)
+    w = tmp_path / "w"
+    w.mkdir()
+    (w / "merg3r.yaml").write_text(yaml.safe_dump({
+        "infer-subset": {"backend_options": {"unregistered_rate": 0.55}},
+        "track": {"localise": {"enabled": False}},
+    }))  # fmt: skip
+    argv = ["run", images, "-w", w, *bc.FAST]
+    capsys.readouterr()
+    assert cli(*argv) == 3
+    err = " ".join(capsys.readouterr().err.split())
+    assert "PARTIAL MODEL: only " in err and "usable images are registered" in err
+    assert "--accept-partial" in err
+    assert cli(*argv, "--accept-partial") == 0
+    assert "PARTIAL MODEL" in capsys.readouterr().err  # still said, but accepted
+    assert cli(*argv, "--min-registered", "0.05") == 0
+    assert "PARTIAL MODEL" not in capsys.readouterr().err

@@ -76,7 +76,8 @@ class Scene:
 
     def run(self, ws: Path, settings: dict[str, Any], upto: str | None = None) -> float:
         """``merg3r run`` on ``ws`` with the shared settings plus ``settings``; wall s."""
-        cmd = [*merg3r(), "run", str(self.data / "images"), "-w", str(ws)]
+        # a partial model is a result to score, not a failure of the benchmark
+        cmd = [*merg3r(), "run", str(self.data / "images"), "-w", str(ws), "--accept-partial"]
         for key, value in {**self.base, **settings}.items():
             cmd += ["--set", f"{key}={value}"]
         if upto is not None:

@@ -210,7 +210,8 @@ def run_ours(
     settings: dict[str, Any] = {"match.features": "sift"}
     if split:
         settings["partition.subset_size"] = size or subset_size(n)
-    cmd = [*merg3r(), "run", str(data / "images"), "-w", str(ws)]
+    # a partial model is a result to score, not a failure of the benchmark
+    cmd = [*merg3r(), "run", str(data / "images"), "-w", str(ws), "--accept-partial"]
     for key, value in settings.items():
         cmd += ["--set", f"{key}={value}"]
     ws.mkdir(parents=True, exist_ok=True)

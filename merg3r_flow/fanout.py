@@ -260,14 +260,19 @@ def run_fanned(
             )
         outputs: dict[str, OutputRecord] = {}
         summary: dict[str, Any] = {spec.unit_label + "s": len(units)}
+        unit_summaries = []
         for u in units:
             m = read_manifest(ws, name, u.name)
             assert m is not None
             for rel, rec in m.outputs.items():
                 outputs[f"{u.name}/{rel}"] = rec
-            for key, value in m.summary.items():
-                if isinstance(value, int | float) and not isinstance(value, bool):
-                    summary[key] = summary.get(key, 0) + value
+            unit_summaries.append(m.summary)
+            if spec.combine_units is None:
+                for key, value in m.summary.items():
+                    if isinstance(value, int | float) and not isinstance(value, bool):
+                        summary[key] = summary.get(key, 0) + value
+        if spec.combine_units is not None:
+            summary.update(spec.combine_units(unit_summaries))
         inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
         inputs.update(external)
         from merg3r_flow.pipeline import StageResult

@@ -84,6 +84,8 @@ class StageSpec:
             then has its own manifest and staleness, and ``run_unit`` computes one of them.
         run_unit: computes one unit into the given directory (fanned-out stages only).
         unit_label: the name of the unit selector option (``--subset``).
+        combine_units: for a fanned-out stage, the stage summary from its units' summaries (in
+            unit order); None sums their numeric entries.
     """
 
     name: str
@@ -96,6 +98,7 @@ class StageSpec:
     units: Callable[[StageContext], list[Unit]] | None = None
     run_unit: Callable[[StageContext, Unit, Path], StageResult] | None = None
     unit_label: str = "unit"
+    combine_units: Callable[[list[Mapping[str, Any]]], dict[str, Any]] | None = None
 
     @property
     def fanned(self) -> bool:

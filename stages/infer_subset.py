@@ -157,9 +157,29 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
     write_zarr(out_dir / "prediction.zarr", SubsetPredictionGroup, attrs, arrays, chunks=chunks)
     return StageResult(
         outputs=["prediction.zarr"],
-        summary={"frames": t, "registered": int(pred.registered.sum())},
+        summary={
+            "frames": t, "registered": int(pred.registered.sum()),
+            "image_ids": [int(i) for i in subset.image_ids],
+            "registered_ids": [int(i) for i in subset.image_ids[pred.registered]],
+        },
         device=ctx.device or "cpu",
     )
+
+
+def combine_units(summaries: list[Any]) -> dict[str, Any]:
+    """The stage summary: distinct images and registered images (a frame shared by two subsets
+    counts once), then the per-subset totals (shared frames once per subset)."""
+    images: set[int] = set()
+    registered: set[int] = set()
+    for s in summaries:
+        images.update(s.get("image_ids", ()))
+        registered.update(s.get("registered_ids", ()))
+    return {
+        "images": len(images),
+        "registered_images": len(registered),
+        "subset_frames": sum(int(s.get("frames", 0)) for s in summaries),
+        "subset_registered": sum(int(s.get("registered", 0)) for s in summaries),
+    }
 
 
 SPEC = StageSpec(
@@ -172,4 +192,5 @@ SPEC = StageSpec(
     units=list_units,
     run_unit=run_unit,
     unit_label="subset",
+    combine_units=combine_units,
 )

@@ -12,6 +12,12 @@ to world units by that subset's Sim(3) scale); depth-less matches fall back to t
 distance. Features and depth maps are read through small LRU caches, so memory is bounded by
 ``cache_images`` images whatever N.
 
+Images that a subset was given but ``align`` left without a camera (their subset's mapping lost
+them, or the subset could not be aligned) get features too, and are paired with their
+``lost_k`` most similar registered images and ``lost_k`` most similar lost images (global
+descriptors); with no camera to verify by, those pairs are verified by a RANSAC fundamental
+matrix (``fundamental_px``), so that ``track`` can register the images against the tracks.
+
 Reads: ``embed/catalog.parquet``, ``embed/descriptors.zarr``, ``order/order.parquet``,
 ``order/similarity.zarr``, ``partition/subsets.parquet``,
 ``infer-subset/subset_KKKK/prediction.zarr``, ``align/cameras.parquet``,

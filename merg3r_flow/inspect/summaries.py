@@ -193,11 +193,16 @@ def infer_subset_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.store import open_zarr
 
     subsets: list[dict[str, Any]] = []
+    images: set[int] = set()
+    registered_images: set[int] = set()
     for folder in subset_dirs(ws):
         entry: dict[str, Any] = {"unit": folder.name, "subset_id": None, "error": None}
         try:
             group, attrs = open_zarr(folder / "prediction.zarr", SubsetPredictionGroup)
             registered = np.asarray(group["registered"][:], dtype=bool)
+            ids = np.asarray(group["image_ids"][:], np.int64)
+            images.update(ids.tolist())
+            registered_images.update(ids[registered].tolist())
             entry.update(
                 subset_id=attrs.subset_id,
                 frames=int(registered.size),
@@ -213,8 +218,11 @@ def infer_subset_summary(ws: Workspace) -> dict[str, Any]:
     return {
         "subsets": len(subsets),
         "damaged": len(subsets) - len(ok),
-        "frames": sum(s["frames"] for s in ok),
-        "registered": sum(s["registered"] for s in ok),
+        # distinct images (a frame in two subsets counts once), then per-subset totals
+        "images": len(images),
+        "registered_images": len(registered_images),
+        "subset_frames": sum(s["frames"] for s in ok),
+        "subset_registered": sum(s["registered"] for s in ok),
         "per_subset": subsets,
     }
 

@@ -112,6 +112,14 @@ def test_inspect_json_matches_the_artifacts(
         )
         assert entry["registered"] == int(np.sum(group["registered"][:]))
         assert entry["frames"] == group["registered"].shape[0]
+    # distinct images: a frame shared by two subsets counts once (the manifest says the same)
+    inspected = by["infer-subset"]["summary"]
+    stage = by["infer-subset"]["manifest"]["summary"]
+    ids = {i for m in members.values() for i in m}
+    assert inspected["images"] == stage["images"] == len(ids)
+    assert inspected["subset_frames"] == stage["subset_frames"] == sum(map(len, members.values()))
+    assert inspected["subset_frames"] > inspected["images"]  # the overlaps
+    assert inspected["registered_images"] == stage["registered_images"] <= len(ids)
 
     # align: fallbacks and residuals as in align/pairs.parquet
     pairs = pq.read_table(workspace / "align" / "pairs.parquet").to_pylist()

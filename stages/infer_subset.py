@@ -12,6 +12,9 @@ similarity). Writes: ``infer-subset/subset_KKKK/prediction.zarr``
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -122,10 +125,17 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
     from merg3r_flow.store import write_zarr
 
     params: InferSubsetParams = ctx.params
-    subset = unit.payload
     options = backend_options(params.backend, params.backend_options)
     backend = create_backend(params.backend, options)
-    pred = backend.predict(subset, device=ctx.device)
+    # scratch named like a temporary of the unit folder: removed below, or swept under the
+    # unit's lock by the next run when this one is killed
+    scratch = out_dir / f".tmp.scratch.{os.getpid()}.0"
+    scratch.mkdir(parents=True, exist_ok=True)
+    subset = dataclasses.replace(unit.payload, scratch_dir=scratch)
+    try:
+        pred = backend.predict(subset, device=ctx.device)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     dropped = sanitize(pred)
     pred.validate(len(subset))
     t, h, w = pred.depth.shape

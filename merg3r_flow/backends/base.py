@@ -46,6 +46,9 @@ class SubsetInput:
             or a group of its own).
         descriptors: optional [T, D] float32 unit-L2 global descriptors of ``embed``, in subset
             order (backends that choose image pairs by similarity read them).
+        scratch_dir: a folder for the backend's temporary files (image copies, databases),
+            inside the workspace; ``infer-subset`` removes it afterwards, and a rerun sweeps
+            what a killed run left (None: the system's temporary folder).
     """
 
     subset_id: int
@@ -56,6 +59,7 @@ class SubsetInput:
     dataset_root: Path
     shares_frames: bool = False
     descriptors: np.ndarray | None = field(default=None, compare=False)
+    scratch_dir: Path | None = None
 
     def __len__(self) -> int:
         return len(self.paths)

@@ -1,7 +1,8 @@
 """The ``colmap`` backend: classical local structure-from-motion of one subset with pycolmap.
 
 Runs offline on a CPU with no weights (the default backend and what the demo uses). Steps, in
-a temporary folder removed afterwards:
+a temporary folder removed afterwards (inside ``SubsetInput.scratch_dir``: the workspace, where
+a rerun sweeps what a killed run left):
 
 1. load each image EXIF-oriented, downscaled to ``sfm_max_side``, and write it as PNG;
 2. SIFT features (one shared camera when all images have the same size, else one per image);
@@ -194,7 +195,7 @@ class Backend:
         previous_level = pycolmap.logging.minloglevel
         if not self.options.colmap_log:
             pycolmap.logging.minloglevel = 2  # errors only
-        tmp = Path(tempfile.mkdtemp(prefix="merg3r-colmap-"))
+        tmp = Path(tempfile.mkdtemp(prefix="merg3r-colmap-", dir=subset.scratch_dir))
         try:
             return self._run(subset, device, tmp, h, w, pred_from_orig)
         finally:

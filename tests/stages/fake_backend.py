@@ -45,5 +45,11 @@ class Backend:
             registered=np.ones(t, bool),
             model="fake",
             version="1",
-            info={"shares_frames": int(subset.shares_frames)},
+            info={
+                "shares_frames": int(subset.shares_frames),
+                "scratch_dir": str(subset.scratch_dir),
+                "scratch_exists": int(
+                    subset.scratch_dir is not None and subset.scratch_dir.is_dir()
+                ),
+            },
         )

@@ -107,6 +107,28 @@ def test_units_know_whether_their_subset_shares_frames(
     assert attrs.info["shares_frames"] == 0
 
 
+def test_backend_scratch_lives_in_the_unit_folder_and_is_swept(
+    partitioned: Path, tmp_path: Path, fake_backend: None
+) -> None:
+    """A backend's temporary files go to a scratch folder inside the unit's folder (never the
+    system temp folder: gigabytes of image copies at scale), gone after the unit; a killed
+    run's scratch is swept by the next run."""
+    w = _copy(partitioned, tmp_path)
+    left = w / "infer-subset" / "subset_0001" / ".tmp.scratch.99999.0"
+    left.mkdir(parents=True)
+    (left / "000000.png").write_bytes(b"left by a killed run")
+    assert cli("infer-subset", w, "--backend", "fake") == 0
+    for k in range(3):
+        unit = w / "infer-subset" / f"subset_{k:04d}"
+        _group, attrs = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
+        scratch = Path(str(attrs.info["scratch_dir"]))
+        assert attrs.info["scratch_exists"] == 1 and scratch.parent == unit
+        assert scratch.name.startswith(".tmp.scratch.")
+        assert not scratch.exists()
+    assert not left.exists()
+    assert not list(w.rglob(".tmp.*"))
+
+
 def test_non_finite_outputs_unregister_frames(
     partitioned: Path, tmp_path: Path, fake_backend: None
 ) -> None:

@@ -30,8 +30,8 @@ Scenes: ``--quick`` = temple_ring, fountain_p11 (from ../shared/data) and a synt
 orbit of 100 frames at 160x120; full = every scene of ../shared/data and synthetic rooms of
 100, 500 and 1000 frames at 320x240 (COLMAP exhaustive matching is quadratic in N: hours at
 1000 images on 2 cores). ``--scenes`` picks any list: a shared scene name or
-``synth:SCENE:N:WxH`` (``synth:SCENE/TRAJECTORY:N:WxH`` for another trajectory, e.g.
-``synth:turntable/internet:300:640x480``: the internet-like collection), each optionally with
+``synth:SCENE:N:WxH`` (``synth:SCENE/TRAJECTORY:N:WxH`` for another trajectory, and
+``synth:turntable/internet:300:640x480`` for the internet-like collection), each optionally with
 ``@T`` (the subset size of ``ours-split``). With ``--resume`` the rows already in ``--out``
 (same scene and method) are kept and not rerun.
 
@@ -119,8 +119,11 @@ def prepare_scene(spec: str, root: Path) -> tuple[str, Path, int]:
     if spec.startswith("synth:"):
         _, scene_traj, n, size = spec.split(":")
         scene, _, trajectory = scene_traj.partition("/")
+        collection = "internet" if trajectory == "internet" else "video"
+        if collection == "internet":
+            trajectory = ""  # its own default: random viewpoints
         width, height = (int(v) for v in size.lower().split("x"))
-        tag = f"{scene}_{trajectory}" if trajectory else scene
+        tag = "_".join(v for v in (scene, trajectory, collection) if v and v != "video")
         data = root / f"data_{tag}_{n}_{width}x{height}"
         if not (data / "gt" / "scene.json").is_file():
             from merg3r_flow.synth import SynthOptions, generate
@@ -129,6 +132,7 @@ def prepare_scene(spec: str, root: Path) -> tuple[str, Path, int]:
                 SynthOptions(
                     scene=scene,
                     trajectory=trajectory or None,
+                    collection=collection,
                     num_frames=int(n),
                     width=width,
                     height=height,
@@ -138,7 +142,8 @@ def prepare_scene(spec: str, root: Path) -> tuple[str, Path, int]:
                 data,
                 overwrite=True,
             )
-        label = f"synth {scene}{'/' + trajectory if trajectory else ''} {n} @{width}x{height}"
+        kind = "/" + (trajectory or collection) if (trajectory or collection != "video") else ""
+        label = f"synth {scene}{kind} {n} @{width}x{height}"
         return label, data, int(n)
     data = SHARED / spec
     if not (data / "images").is_dir():

@@ -72,7 +72,9 @@ def run(ctx: StageContext) -> StageResult:
         summary={
             "subsets": len(sizes),
             "images": partition.n_images,
-            "groups": len(split),
+            # order's detached descriptor groups that were partitioned on their own (order's
+            # "groups" counts every detached group, split or not)
+            "partitioned_groups": len(split),
             "min_size": min(sizes),
             "max_size": max(sizes),
             "subsets_per_group": {str(g): partition.groups.count(g) for g in split},

@@ -142,18 +142,30 @@ def choose(
         if fit.inlier_fraction >= opts.min_inliers and frames_ok:
             return Decision(fit.sim3, "dense", "")
         if not frames_ok:
-            why = f"inliers in {n_frames} shared frame(s) < {need}"
+            why = (
+                f"the dense fit's inliers lie in {n_frames} shared frame(s), fewer than the "
+                f"{need} it needs"
+            )
         else:
-            why = f"inlier fraction {fit.inlier_fraction:.2f} < {opts.min_inliers:.2f}"
+            why = (
+                f"only {fit.inlier_fraction:.0%} of the depth correspondences agree on one "
+                f"transform (inlier fraction {fit.inlier_fraction:.2f} < {opts.min_inliers:.2f})"
+            )
     elif corr.n_points < opts.min_points:
-        why = f"{corr.n_points} correspondences < {opts.min_points}"
+        why = (
+            f"only {corr.n_points} depth correspondences between the shared frames, fewer than "
+            f"the {opts.min_points} a dense fit needs (sparse depth, or too little overlap: a "
+            "larger partition.overlap gives more shared frames)"
+        )
     else:
-        why = f"dense fit failed: {fit_error or 'no fit'}"
+        why = f"the dense fit failed: {fit_error or 'no fit'}"
     sim = sim3_from_cameras(
         corr.cam_from_world_a, corr.cam_from_world_b, depth_ratio=corr.depth_ratio
     )
     if sim is None:
         return Decision(
-            None, "failed", f"{why}; cameras cannot fix it ({corr.n_shared} shared frames)"
+            None,
+            "failed",
+            f"{why}; the shared cameras cannot replace it ({corr.n_shared} shared frames)",
         )
-    return Decision(sim, "cameras", why)
+    return Decision(sim, "cameras", f"{why}; aligned by the shared cameras instead")

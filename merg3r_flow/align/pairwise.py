@@ -157,7 +157,9 @@ def align_correspondences(
     rejected = corr.shared_image_ids[~consensus.inliers]
     notes = []
     if rejected.size:
-        notes.append(f"frames {rejected.tolist()} inconsistent, left out")
+        notes.append(
+            f"shared frames {rejected.tolist()} disagree between the two subsets and were left out"
+        )
     fit, error = _dense_fit(kept, opts)
     decision: Decision = choose(fit, kept, opts.decision, fit_error=error)
     n_kept = kept.n_shared
@@ -177,7 +179,7 @@ def align_correspondences(
         )
         if forced is not None:
             method, sim = opts.evidence, forced
-            notes.append(f"evidence={opts.evidence}")
+            notes.append(f"aligned by the shared {opts.evidence} (align.pair.evidence)")
     elif opts.evidence == "held_out" and n_kept >= 3:
         candidates = {
             "cameras": lambda c: sim3_from_cameras(
@@ -201,7 +203,14 @@ def align_correspondences(
             full = fit.sim3 if best == "dense" and fit is not None else candidates[best](kept)
             if full is not None:
                 method, sim, compared = best, full, True  # type: ignore[assignment]
-                notes.append("held-out " + ", ".join(f"{k} {v:.4f}" for k, v in scores.items()))
+                tried = ", ".join(
+                    f"{k} {v:.4f}" if np.isfinite(v) else f"{k} not possible"
+                    for k, v in scores.items()
+                )
+                notes.append(
+                    f"chose '{best}': it moves left-out shared cameras least (error, scene "
+                    f"scales: {tried})"
+                )
     if method == "dense" and fit is not None:
         weight = n_kept * fit.inlier_fraction
     elif method in ("cameras", "hybrid") and compared:

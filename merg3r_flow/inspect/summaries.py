@@ -170,7 +170,7 @@ def partition_summary(ws: Workspace) -> dict[str, Any]:
         "memberships": int(table.num_rows),
         "size": _stats(size_values),
         "sizes": {str(k): v for k, v in sizes.items()},
-        "groups": len(set(group_of.values())),
+        "partitioned_groups": len(set(group_of.values())),
         "subset_groups": {str(k): group_of[k] for k in sizes},
         "overlap_images": {str(k): v for k, v in overlap_images.items()},
         "images_in_several_subsets": sum(1 for v in by_image.values() if len(set(v)) > 1),

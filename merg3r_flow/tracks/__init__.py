@@ -1,7 +1,14 @@
-"""The engine of the ``track`` stage: union-find tracks, their 3D positions and confidences."""
+"""The engine of the ``track`` stage: union-find tracks, their 3D positions and confidences,
+and the registration of images align left out against them."""
 
 from __future__ import annotations
 
+from merg3r_flow.tracks.localise import (
+    Localisation,
+    LocaliseOptions,
+    intrinsics_guess,
+    localise_image,
+)
 from merg3r_flow.tracks.positions import (
     TrackPoints,
     lift_observations,
@@ -16,13 +23,17 @@ from merg3r_flow.tracks.triangulate import (
 from merg3r_flow.tracks.unionfind import TrackGraph, build_tracks, connected_components
 
 __all__ = [
+    "Localisation",
+    "LocaliseOptions",
     "TrackGraph",
     "TrackPoints",
     "Triangulation",
     "TriangulationOptions",
     "build_tracks",
     "connected_components",
+    "intrinsics_guess",
     "lift_observations",
+    "localise_image",
     "locate_tracks",
     "sample_colours",
     "triangulate_tracks",

@@ -86,4 +86,4 @@ def test_choose_dense_then_fallbacks_never_nan() -> None:
     # too few and one camera only: failed, no transform
     few = _corr(pa[:5], pb[:5], Pa[:1], Pb[:1])
     d = choose(None, few)
-    assert d.method == "failed" and d.sim3 is None and "5 correspondences" in d.reason
+    assert d.method == "failed" and d.sim3 is None and "only 5 depth correspondences" in d.reason

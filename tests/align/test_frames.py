@@ -128,7 +128,7 @@ def test_catastrophic_shared_frames_are_rejected_before_any_fit() -> None:
         pair = align_pair(a, b, PairOptions(evidence=evidence))
         assert pair.rejected_image_ids.tolist() == [3, 6], evidence
         assert pair.kept_image_ids.tolist() == [2, 4, 5, 7]
-        assert "inconsistent" in pair.reason
+        assert "disagree between the two subsets and were left out" in pair.reason
         assert np.degrees(relative_rotation_angle(pair.a_from_b[1], true[1])) < 2.0, evidence
         assert _transfer_error(pair.a_from_b, true, b) < 0.1, evidence
 
@@ -153,7 +153,7 @@ def test_held_out_choice_beats_the_dense_fit_under_independent_pose_noise() -> N
         chosen.append(_transfer_error(h.a_from_b, true, b))
         methods.append(h.method)
         assert h.method == min(h.scores, key=h.scores.get)
-        assert "held-out" in h.reason
+        assert "left-out shared cameras" in h.reason and f"chose '{h.method}'" in h.reason
     assert np.mean(chosen) < 0.7 * np.mean(dense), (chosen, dense, methods)
 
 

@@ -123,7 +123,8 @@ def test_mild_noise_aligns_close_to_the_injected_noise(
     # every pair compared the dense fit with the cameras on held-out shared cameras and
     # records which it used; the dense fits themselves are clean
     assert all(p["method"] in ("dense-irls", "cameras", "hybrid") for p in pairs)
-    assert all("held-out dense" in p["reason"] for p in pairs), [p["reason"] for p in pairs]
+    assert all("left-out shared cameras least (error, scene scales: dense " in p["reason"]
+               for p in pairs), [p["reason"] for p in pairs]  # fmt: skip
     assert all(p["fallback"] == (p["method"] != "dense-irls") for p in pairs)
     assert all(p["inlier_fraction"] > 0.9 for p in pairs)
     # distractors: in the catalogue, never registered by the simulated backend, and stay so
@@ -193,7 +194,7 @@ def test_catastrophic_frames_stay_bounded(
     pairs = read_table(bad / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
     rejected = set()
     for p in pairs:
-        match = re.search(r"frames \[([0-9, ]+)\] inconsistent", p["reason"] or "")
+        match = re.search(r"shared frames \[([0-9, ]+)\] disagree", p["reason"] or "")
         if match:
             rejected |= {int(i) for i in match.group(1).split(",")}
     shared = {i for u in _shared_images(bad) for i in u}

@@ -123,9 +123,9 @@ def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> No
     assert set().union(*(members[s] for s in ids if group[s] == 1)) == set(range(14, 24))
     assert set().union(*(members[s] for s in ids if group[s] == 0)) == set(range(14))
     assert set(group.values()) == {0, 1} and all(len(m) <= 10 for m in members.values())
-    assert summary["groups"] == 2 and summary["subsets"] == len(ids)
+    assert summary["partitioned_groups"] == 2 and summary["subsets"] == len(ids)
     members, group, summary = partition(split_groups=False)
-    assert set(group.values()) == {0} and summary["groups"] == 1
+    assert set(group.values()) == {0} and summary["partitioned_groups"] == 1
     assert any(min(m) < 14 <= max(m) for m in members.values())
 
 

@@ -208,8 +208,8 @@ def align_correspondences(
                     for k, v in scores.items()
                 )
                 notes.append(
-                    f"chose '{best}': it moves left-out shared cameras least (error, scene "
-                    f"scales: {tried})"
+                    f"chose '{best}': it moves left-out shared cameras least (error relative "
+                    f"to the subset's extent: {tried})"
                 )
     if method == "dense" and fit is not None:
         weight = n_kept * fit.inlier_fraction

@@ -123,8 +123,8 @@ def test_mild_noise_aligns_close_to_the_injected_noise(
     # every pair compared the dense fit with the cameras on held-out shared cameras and
     # records which it used; the dense fits themselves are clean
     assert all(p["method"] in ("dense-irls", "cameras", "hybrid") for p in pairs)
-    assert all("left-out shared cameras least (error, scene scales: dense " in p["reason"]
-               for p in pairs), [p["reason"] for p in pairs]  # fmt: skip
+    compared = "left-out shared cameras least (error relative to the subset's extent: dense "
+    assert all(compared in p["reason"] for p in pairs), [p["reason"] for p in pairs]
     assert all(p["fallback"] == (p["method"] != "dense-irls") for p in pairs)
     assert all(p["inlier_fraction"] > 0.9 for p in pairs)
     # distractors: in the catalogue, never registered by the simulated backend, and stay so

@@ -4,7 +4,10 @@ For every image registered in both subsets, a regular grid of ORIGINAL-image pix
 into each subset's prediction image (``pred_from_orig``; the two subsets may predict the image
 at different resolutions or crops), depth and confidence are sampled there and the pixel is
 lifted to 3D in each subset's own frame. The same pixel of the same image is the same surface
-point, so the two lifts correspond.
+point, so the two lifts correspond. Where either side's depth is sparse (under
+``sparse_below`` of the grid: a classical backend's triangulated points), the samples are the
+pixels where subset a has depth instead, looked up at the nearest pixel on both sides: two
+subsets that triangulated the same keypoint of a shared image then give one correspondence.
 
 Confidence normalisation (the two subsets' confidences are not comparable): each side's
 confidences of the candidate pairs (valid on both sides) are replaced by their *percentile rank*
@@ -48,6 +51,15 @@ class CorrespondenceOptions(BaseModel):
         "rank", description="make confidences comparable: percentile rank or divide by median"
     )
     interpolation: Literal["bilinear", "nearest"] = "bilinear"
+    sparse_below: float = Field(
+        0.2,
+        ge=0.0,
+        le=1.0,
+        description="a shared frame whose depth covers less than this fraction of its grid on "
+        "either side (a classical backend's triangulated points) is sampled at the pixels "
+        "where both subsets have depth, nearest pixel, instead of on the regular grid (a grid "
+        "sample then almost never lands on a depth pixel of both)",
+    )
     max_depth_ratio: float = Field(
         1.15,
         ge=1.0,
@@ -223,18 +235,30 @@ def shared_correspondences(
                 f"image {image_id}: original size {tuple(size_a)} in subset {a.subset_id} but "
                 f"{tuple(size_b)} in subset {b.subset_id}; rerun infer-subset"
             )
-        scale = float(min(affine_scale(a.pred_from_orig[ra]), affine_scale(b.pred_from_orig[rb])))
-        grid = original_grid(int(size_a[0]), int(size_a[1]), opts.stride / scale)
+        frames = {id(a): a.frame(ra), id(b): b.frame(rb)}
+        coverage = min(float(np.mean(np.asarray(d) > 0)) for d, _c in frames.values())
+        interpolation = opts.interpolation
+        if coverage < opts.sparse_below:
+            # sparse depth: sample where subset a has depth (original pixels), nearest pixel
+            ys, xs = np.nonzero(np.asarray(frames[id(a)][0]) > 0)
+            A = np.vstack([np.asarray(a.pred_from_orig[ra], np.float64), [0.0, 0.0, 1.0]])
+            grid = apply_affine(np.linalg.inv(A)[:2], np.stack([xs, ys], axis=1))
+            interpolation = "nearest"
+        else:
+            scale = float(
+                min(affine_scale(a.pred_from_orig[ra]), affine_scale(b.pred_from_orig[rb]))
+            )
+            grid = original_grid(int(size_a[0]), int(size_a[1]), opts.stride / scale)
         n_samples += grid.shape[0]
         lifted = []
         for view, row in ((a, ra), (b, rb)):
             px = apply_affine(view.pred_from_orig[row], grid)
-            depth, conf = view.frame(row)
+            depth, conf = frames[id(view)]
             d, c, ok = sample_frame(
                 depth,
                 conf,
                 px,
-                interpolation=opts.interpolation,
+                interpolation=interpolation,
                 max_depth_ratio=opts.max_depth_ratio,
             )
             lifted.append((px, d, c, ok, view, row))

@@ -108,11 +108,13 @@ def test_unregistered_frames_are_not_shared() -> None:
     assert set(np.unique(corr.frame).tolist()) <= {0, 1}
 
 
-def test_sparse_depth_falls_back_to_cameras() -> None:
+def test_too_sparse_depth_falls_back_to_cameras() -> None:
+    """A dozen depth pixels per frame: too few correspondences for a dense fit, even sampled
+    at the depth pixels (see the next test for sparse depth that suffices)."""
     rng = np.random.default_rng(4)
     a, b, a_from_b = _pair(rng, 0.5, 0.5)
     sparse = np.zeros_like(np.array(b.depth))
-    sparse[:, ::40, ::40] = np.array(b.depth)[:, ::40, ::40]
+    sparse[:, ::80, ::80] = np.array(b.depth)[:, ::80, ::80]
     b2 = SubsetView(**{**_fields(b), "depth": sparse, "confidence": (sparse > 0) * 1.0})
     fit = align_pair(a, b2, DENSE)
     assert fit.method == "cameras"
@@ -178,3 +180,34 @@ def test_rank_normalisation_ties_pass() -> None:
     assert np.all(r == 1.0)
     r, _ = normalise_confidence(np.arange(1.0, 11.0), "rank")
     assert np.count_nonzero(r > 0.7) == 3
+
+
+def test_sparse_depth_is_sampled_where_both_subsets_have_it() -> None:
+    """A classical backend's depth: a few hundred scattered pixels per frame (here the same
+    pixels in both subsets, as for a keypoint both triangulated, plus some each side alone).
+    The regular grid almost never lands on them; sampling at the depth pixels gives exact
+    correspondences, and the dense fit recovers the transform."""
+    import dataclasses
+
+    rng = np.random.default_rng(5)
+    a, b, a_from_b = _pair(rng, 0.5, 0.5)
+    keep = rng.random(a.depth.shape[1:]) < 0.01  # shared keypoints: 1% of the pixels
+    only_a = rng.random(a.depth.shape[1:]) < 0.005
+    only_b = rng.random(a.depth.shape[1:]) < 0.005
+
+    def sparse(view: SubsetView, mask: np.ndarray) -> SubsetView:
+        depth = np.where(mask[None], view.depth, 0.0).astype(np.float32)
+        conf = np.where(depth > 0, rng.uniform(0.2, 1.0, depth.shape), 0.0).astype(np.float32)
+        return dataclasses.replace(view, depth=depth, confidence=conf)
+
+    sa, sb = sparse(a, keep | only_a), sparse(b, keep | only_b)
+    grid_only = shared_correspondences(sa, sb, CorrespondenceOptions(sparse_below=0.0))
+    corr = shared_correspondences(sa, sb)
+    assert grid_only.n_candidates < 0.1 * corr.n_candidates
+    assert corr.n_points >= 30
+    gap = np.linalg.norm(apply_sim3(a_from_b, corr.points_b) - corr.points_a, axis=1)
+    assert np.max(gap) < 1e-4 * corr.depth_scale_a  # each one the same surface point
+    fit = align_pair(sa, sb, DENSE)
+    assert fit.method == "dense", fit.reason
+    rot, s_err, t_err = _err(fit.a_from_b, a_from_b)
+    assert rot < 0.05 and s_err < 1e-3 and t_err < 5e-3

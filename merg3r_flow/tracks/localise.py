@@ -6,6 +6,8 @@ tracks whose 3D points come from the registered images. Those 2D-3D corresponden
 pose by pycolmap's LO-RANSAC absolute pose (P3P, or P4Pf when its focal length is unknown),
 refined on the inliers. An image is accepted with at least ``min_inliers`` inliers making up at
 least ``min_inlier_ratio`` of its correspondences; its outlier observations leave their tracks.
+(At a ratio of 0.25, 4 of 51 lego views registered with 35-46% inliers came out rotated by
+about 180 degrees, onto the model's symmetric other side; every pose with >= 50% was right.)
 
 Conventions: pixels are original-image pixels with OpenCV centres (COLMAP's +0.5 is applied
 here, for pycolmap, and nowhere else); ``cam_from_world`` [3, 4] world-to-camera; ``K`` [3, 3].
@@ -29,7 +31,11 @@ class LocaliseOptions(BaseModel):
     )
     min_inliers: int = Field(24, ge=6, description="fewest RANSAC inliers for a pose")
     min_inlier_ratio: float = Field(
-        0.25, gt=0.0, le=1.0, description="fewest inliers as a fraction of correspondences"
+        0.5,
+        gt=0.0,
+        le=1.0,
+        description="fewest inliers as a fraction of correspondences (a low ratio admits poses "
+        "flipped onto a symmetric part of the scene)",
     )
     max_error_px: float = Field(
         8.0, gt=0.0, description="RANSAC inlier threshold (reprojection error, original px)"

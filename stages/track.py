@@ -89,9 +89,11 @@ def _localise(
     active = reg.copy()
     sizes = np.stack([images.width, images.height], axis=1)
     obs_of: dict[int, np.ndarray] = {}
-    if n_obs:
+    if n_obs:  # observations are sorted by (image, keypoint): one block per image
         for image_id in lost:
-            obs_of[image_id] = np.flatnonzero(graph.image == image_id)
+            lo = int(np.searchsorted(graph.image, image_id, side="left"))
+            hi = int(np.searchsorted(graph.image, image_id, side="right"))
+            obs_of[image_id] = np.arange(lo, hi, dtype=np.int64)
     out: dict[int, dict[str, Any]] = {}
     for image_id, (w, h) in lost.items():
         out[image_id] = {

@@ -63,8 +63,12 @@ def read_registered(align_dir: Path, track_dir: Path) -> AlignedImages:
     path = Path(track_dir) / "cameras.parquet"
     if not path.is_file():
         return aligned
-    extra = [r for r in read_table(path, LocalisedCameraRow).to_pylist() if r["registered"]]
-    extra = [r for r in extra if r["image_id"] not in set(aligned.image_ids.tolist())]
+    have = set(aligned.image_ids.tolist())
+    extra = [
+        r
+        for r in read_table(path, LocalisedCameraRow).to_pylist()
+        if r["registered"] and r["image_id"] not in have
+    ]
     if not extra:
         return aligned
     ids = np.concatenate([aligned.image_ids, [r["image_id"] for r in extra]]).astype(np.int64)

@@ -80,11 +80,12 @@ def _localise(
     from merg3r_flow.tracks.localise import intrinsics_guess, localise_image
 
     n_obs = graph.track.size
-    index = images.index()
     cams = np.full((n_obs, 3, 4), np.nan)
     Ks = np.full((n_obs, 3, 3), np.nan)
-    rows_of = np.array([index.get(int(i), -1) for i in graph.image.tolist()], np.int64)
-    reg = rows_of >= 0
+    # images.image_ids is ascending: each observation's camera row by binary search
+    n_cams = len(images.image_ids)
+    rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, max(n_cams - 1, 0))
+    reg = (images.image_ids[rows_of] == graph.image) if n_cams else np.zeros(n_obs, bool)
     cams[reg], Ks[reg] = images.cam_from_world[rows_of[reg]], images.K[rows_of[reg]]
     active = reg.copy()
     sizes = np.stack([images.width, images.height], axis=1)

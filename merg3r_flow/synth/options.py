@@ -74,10 +74,9 @@ class SynthOptions(BaseModel):
 
     def intrinsics(self) -> np.ndarray:
         """[3, 3] K in pixels of (width, height), OpenCV pixel centres."""
-        f = (self.width / 2.0) / np.tan(np.deg2rad(self.fov_deg) / 2.0)
-        return np.array(
-            [[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]]
-        )
+        from merg3r_flow.synth.collection import pinhole
+
+        return pinhole(self.width, self.height, self.fov_deg)
 
 
 def make_options(**values: object) -> SynthOptions:

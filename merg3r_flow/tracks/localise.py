@@ -10,7 +10,8 @@ least ``min_inlier_ratio`` of its correspondences; its outlier observations leav
 about 180 degrees, onto the model's symmetric other side; every pose with >= 50% was right.)
 
 Conventions: pixels are original-image pixels with OpenCV centres (COLMAP's +0.5 is applied
-here, for pycolmap, and nowhere else); ``cam_from_world`` [3, 4] world-to-camera; ``K`` [3, 3].
+here, for pycolmap, and undone by :func:`colmap_camera_intrinsics`); ``cam_from_world`` [3, 4]
+world-to-camera; ``K`` [3, 3].
 """
 
 from __future__ import annotations
@@ -95,6 +96,8 @@ def localise_image(
     """
     import pycolmap
 
+    from merg3r_flow.backends.colmap_convert import colmap_camera_intrinsics
+
     xy = np.asarray(xy, np.float64).reshape(-1, 2)
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     n = len(xy)
@@ -130,10 +133,10 @@ def localise_image(
             f"max({options.min_inliers}, {options.min_inlier_ratio:g} x {n}) "
             "(track.localise.min_inliers / min_inlier_ratio)",
         )  # fmt: skip
-    f, cx, cy = (float(v) for v in np.asarray(camera.params, np.float64)[:3])
+    f = float(np.asarray(camera.params, np.float64)[0])
     if not (np.isfinite(f) and f > 0):
         return _failed(n, f"the absolute pose came with an invalid focal length ({f})")
-    K = np.array([[f, 0.0, cx - 0.5], [0.0, f, cy - 0.5], [0.0, 0.0, 1.0]])
+    K, _k1 = colmap_camera_intrinsics("SIMPLE_PINHOLE", np.asarray(camera.params, np.float64))
     cam_from_world = np.asarray(result["cam_from_world"].matrix(), np.float64)
     return Localisation(True, cam_from_world, K, n, inliers)
 

@@ -231,3 +231,29 @@ def test_localisation_can_be_turned_off(lossy: tuple[Path, Path], tmp_path: Path
     lost = {r["image_id"] for r in rows}
     obs = pq.read_table(copy / "track" / "observations.parquet").column("image_id").to_pylist()
     assert not lost & set(obs)  # no observation of an unregistered image stays in a track
+
+
+def test_lost_k_zero_pairs_no_lost_image(lossy: tuple[Path, Path], tmp_path: Path) -> None:
+    """``match --lost-k 0``: the images align left out get no features and no pairs, so track
+    registers none of them and says why."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    _data, w = lossy
+    copy = tmp_path / "w"
+    shutil.copytree(w, copy)
+    assert cli("match", copy, "--lost-k", "0") == 0
+    lost = {
+        r["image_id"]
+        for r in pq.read_table(copy / "align" / "cameras.parquet").to_pylist()
+        if not r["registered"]
+    }
+    pairs = pq.read_table(copy / "match" / "pairs.parquet").to_pylist()
+    assert lost and not any(p["image_a"] in lost or p["image_b"] in lost for p in pairs)
+    summary = json.loads((copy / "match" / "manifest.json").read_text())["summary"]
+    assert summary["unregistered_images"] == 0 and summary["unregistered_pairs"] == 0
+    assert cli("track", copy) == 0
+    rows = pq.read_table(copy / "track" / "cameras.parquet").to_pylist()
+    assert {r["image_id"] for r in rows} == lost and not any(r["registered"] for r in rows)
+    assert all(r["reason"] == "no verified match with a registered image" for r in rows)

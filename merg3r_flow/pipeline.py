@@ -13,6 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from merg3r_flow.devices import DeviceDefault
 from merg3r_flow.workspace import Workspace
 
 
@@ -86,6 +87,8 @@ class StageSpec:
         unit_label: the name of the unit selector option (``--subset``).
         combine_units: for a fanned-out stage, the stage summary from its units' summaries (in
             unit order); None sums their numeric entries.
+        device_defaults: parameters whose ``auto`` default is resolved by the device (see
+            :mod:`merg3r_flow.devices`).
     """
 
     name: str
@@ -99,6 +102,7 @@ class StageSpec:
     run_unit: Callable[[StageContext, Unit, Path], StageResult] | None = None
     unit_label: str = "unit"
     combine_units: Callable[[list[Mapping[str, Any]]], dict[str, Any]] | None = None
+    device_defaults: tuple[DeviceDefault, ...] = ()
 
     @property
     def fanned(self) -> bool:
@@ -122,6 +126,10 @@ class Pipeline:
         for spec in self.stages:
             if spec.name in seen:
                 raise ValueError(f"stage {spec.name} is listed twice")
+            if spec.device_defaults and (spec.fanned or not spec.uses_device):
+                raise ValueError(
+                    f"stage {spec.name}: device defaults need a whole-stage run that takes --device"
+                )
             missing = [u for u in spec.upstream if u not in seen]
             if missing:
                 raise ValueError(f"stage {spec.name}: upstream {missing} must come before it")

@@ -25,6 +25,7 @@ from merg3r_flow.staleness import (
     pipeline_status,
     read_manifest,
     resolve_stage_params,
+    resolve_with_defaults,
     stage_state,
     tree_size,
 )
@@ -88,6 +89,7 @@ def build_manifest(
     started: datetime,
     monitor: ResourceMonitor,
     result: StageResult,
+    device_defaults: dict[str, Any] | None = None,
 ) -> Manifest:
     """The manifest of one finished run of a stage (or of one unit of it)."""
     current = params_dict(params)
@@ -107,6 +109,7 @@ def build_manifest(
         wall_time_s=monitor.wall_time_s,
         peak_rss_bytes=monitor.peak_rss_bytes,
         device=result.device,
+        device_defaults=dict(device_defaults or {}),
         peak_gpu_bytes=monitor.peak_gpu_bytes,
         summary=result.summary,
     )
@@ -123,18 +126,24 @@ def run_stage(
     log: Log = lambda _msg: None,
     select: list[int] | None = None,
     devices: list[str] | None = None,
+    announce: bool = True,
 ) -> RunOutcome:
     """Run stage ``name`` of ``pipeline`` in ``ws`` unless it is fresh (or ``force``).
 
     The old manifest is removed before the stage writes anything, so an interrupted run is never
-    mistaken for a finished one; the new manifest is written last.
+    mistaken for a finished one; the new manifest is written last. Device defaults are resolved
+    for ``device`` and, with ``announce``, said in one line through ``log``.
     """
     spec = pipeline.get(name)
     if ws.root.exists() and not ws.root.is_dir():
         raise StageError(f"workspace {ws.root} is a file, not a directory; choose another path")
     path = ws.config_path()
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
-    params = resolve_stage_params(ws, spec, overrides)
+    params, chosen = resolve_with_defaults(ws, spec, overrides, device=device)
+    if chosen and announce:
+        from merg3r_flow.devices import device_kind, device_line
+
+        log(device_line(device_kind(device), {name: chosen}, {name: spec.device_defaults}))
     external = external_inputs(spec, params)
     upstream = {s.stage: s for s in pipeline_status(ws, pipeline, upto=name)}
     for up in spec.upstream:
@@ -199,6 +208,7 @@ def run_stage(
             started,
             monitor,
             result,
+            chosen,
         )
         write_json(ws.manifest_path(name), manifest)
     return RunOutcome(name, True, reason, manifest)

@@ -122,12 +122,36 @@ def stage_state(
 
 
 def resolve_stage_params(
-    ws: Workspace, spec: StageSpec, overrides: dict[str, Any] | None = None
+    ws: Workspace,
+    spec: StageSpec,
+    overrides: dict[str, Any] | None = None,
+    *,
+    device: str | None = None,
+    recorded: dict[str, Any] | None = None,
 ) -> BaseModel:
-    """Resolved parameters of a stage: defaults < workspace configuration < overrides."""
+    """Resolved parameters of a stage: defaults < workspace configuration < overrides, then
+    each ``auto`` device default resolved for ``device`` (see :func:`resolve_with_defaults`)."""
+    return resolve_with_defaults(ws, spec, overrides, device=device, recorded=recorded)[0]
+
+
+def resolve_with_defaults(
+    ws: Workspace,
+    spec: StageSpec,
+    overrides: dict[str, Any] | None = None,
+    *,
+    device: str | None = None,
+    recorded: dict[str, Any] | None = None,
+) -> tuple[BaseModel, dict[str, Any]]:
+    """(resolved parameters, the device defaults chosen for them).
+
+    ``device`` is the ``--device`` given (None: CUDA is detected); ``recorded`` are the values a
+    previous run chose, re-applied instead of detecting (status, upstream checks).
+    """
+    from merg3r_flow.devices import resolve_device_defaults
+
     config = ws.read_config()
     path = ws.config_path()
-    return resolve_params(
+    params = resolve_params(
         spec.params,
         spec.section,
         config.get(spec.section),
@@ -135,6 +159,16 @@ def resolve_stage_params(
         file_name=str(path) if path else "defaults",
         base_dir=path.parent if path else None,
     )
+    return resolve_device_defaults(spec.device_defaults, params, device, recorded)
+
+
+def last_device_defaults(ws: Workspace, spec: StageSpec) -> dict[str, Any] | None:
+    """The device defaults the stage's last run chose (None: no readable manifest)."""
+    try:
+        manifest = read_manifest(ws, spec.name)
+    except ArtifactError:
+        return None
+    return dict(manifest.device_defaults) if manifest else None
 
 
 def last_overrides(ws: Workspace, spec: StageSpec) -> dict[str, Any]:
@@ -175,7 +209,9 @@ def pipeline_status(
             states[spec.name] = StageState(spec.name, "missing", "never run (no manifest)")
             continue
         try:
-            params = resolve_stage_params(ws, spec, last_overrides(ws, spec))
+            params = resolve_stage_params(
+                ws, spec, last_overrides(ws, spec), recorded=last_device_defaults(ws, spec)
+            )
             external = external_inputs(spec, params)
         except UserError as exc:  # reported in the table, not fatal for the other stages
             try:

@@ -115,10 +115,20 @@ def run_pipeline(
                 f"{', '.join(names)}"
             )
         names = names[: names.index(upto) + 1]
-    from merg3r_flow.staleness import resolve_stage_params
+    from merg3r_flow.devices import device_kind, device_line
+    from merg3r_flow.staleness import resolve_with_defaults
 
+    chosen: dict[str, dict[str, Any]] = {}
     for name in names:  # every stage's parameters are checked before anything runs
-        resolve_stage_params(ws, pipeline.get(name), dict(overrides.get(name, {})))
+        spec = pipeline.get(name)
+        _params, values = resolve_with_defaults(
+            ws, spec, dict(overrides.get(name, {})), device=device
+        )
+        if values:
+            chosen[name] = values
+    if chosen:  # the device defaults of the whole run, said once
+        defaults = {name: pipeline.get(name).device_defaults for name in chosen}
+        log(device_line(device_kind(device), chosen, defaults))
     reports = []
     for name in names:
         spec = pipeline.get(name)
@@ -131,6 +141,7 @@ def run_pipeline(
             device=device if spec.uses_device else None,
             log=log,
             devices=devices if spec.fanned else None,
+            announce=False,
         )
         m = outcome.manifest
         report = StageReport(

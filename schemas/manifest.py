@@ -45,5 +45,10 @@ class Manifest(JsonSchema):
     wall_time_s: float = Field(ge=0)
     peak_rss_bytes: int = Field(ge=0, description="peak resident memory of the run")
     device: str = Field(description="'cpu' or the torch device used, e.g. 'cuda:0'")
+    device_defaults: dict[str, Any] = Field(
+        default_factory=dict,
+        description="parameters whose 'auto' default was resolved by the device, and the value "
+        "chosen (also in params; status re-applies them)",
+    )
     peak_gpu_bytes: int | None = Field(None, description="peak GPU memory when a GPU was used")
     summary: dict[str, Any] = Field(default_factory=dict, description="key counts of the run")

@@ -168,7 +168,8 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
     return StageResult(
         outputs=["prediction.zarr"],
         summary={
-            "frames": t, "registered": int(pred.registered.sum()),
+            "frames": t,
+            "registered": int(pred.registered.sum()),
             "image_ids": [int(i) for i in subset.image_ids],
             "registered_ids": [int(i) for i in subset.image_ids[pred.registered]],
         },

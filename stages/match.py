@@ -37,6 +37,7 @@ from typing import Any, Generic, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from merg3r_flow.devices import DeviceDefault
 from merg3r_flow.matching.matchers import MatcherOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.results import AlignedImages, read_aligned
@@ -53,9 +54,11 @@ class MatchParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    features: Literal["aliked", "disk", "sift", "superpoint"] = Field(
-        "aliked",
-        description="local features: aliked/disk/superpoint + LightGlue, or sift + ratio test",
+    features: Literal["auto", "aliked", "disk", "sift", "superpoint"] = Field(
+        "auto",
+        description="local features: aliked/disk/superpoint + LightGlue, or sift + ratio test; "
+        "auto: aliked with a CUDA device, sift without (ALIKED+LightGlue at 4,096 keypoints "
+        "measured 20-60 s per pair on a 2-core CPU, SIFT about 0.05 s)",
     )
     max_keypoints: int = Field(4096, ge=8, description="keypoints kept per image")
     resize_max_side: int | None = Field(
@@ -529,4 +532,9 @@ SPEC = StageSpec(
     run=run,
     external_inputs=weights_fingerprint,
     uses_device=True,
+    device_defaults=(
+        DeviceDefault(
+            "features", cuda="aliked", cpu="sift", why="ALIKED+LightGlue: 20-60 s per pair on a CPU"
+        ),
+    ),
 )

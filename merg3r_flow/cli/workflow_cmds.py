@@ -106,7 +106,7 @@ def _live(report) -> None:
 def _log(message: str) -> None:
     from rich.console import Console
 
-    Console(highlight=False, stderr=True).print(message, markup=False)
+    Console(highlight=False, stderr=True, soft_wrap=True).print(message, markup=False)
 
 
 def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:

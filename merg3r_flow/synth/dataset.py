@@ -84,9 +84,7 @@ def frame_plan(options: SynthOptions) -> list[dict[str, object]]:
     return plan
 
 
-def _write_image(
-    path: Path, rgb: np.ndarray, image_format: str, exif: bytes | None = None
-) -> None:
+def _write_image(path: Path, rgb: np.ndarray, image_format: str, exif: bytes | None = None) -> None:
     """Write uint8 RGB [H, W, 3] as PNG or JPEG (quality 95), with an EXIF block if given."""
     import cv2
 

@@ -249,7 +249,7 @@ def test_sparse_depth_lands_where_the_distorted_camera_sees_the_point() -> None:
     )  # fmt: skip
     depth, _conf = sparse_depth_maps(model, K[None], 80, 100)
     d = 1 + 0.4 * 0.0325
-    (r, c), = np.argwhere(depth[0] > 0)
+    ((r, c),) = np.argwhere(depth[0] > 0)
     assert (c, r) == (round(49.5 + 100 * 0.15 * d), round(39.5 - 100 * 0.1 * d))
     assert depth[0, r, c] == pytest.approx(2.0)
 
@@ -389,9 +389,7 @@ def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
 
 def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
     _root, subset, _cameras, _options, pred = room
-    again = Backend(ROOM_OPTIONS).predict(
-        subset
-    )
+    again = Backend(ROOM_OPTIONS).predict(subset)
     for key in ("cam_from_world", "K", "pred_from_orig", "depth", "confidence", "registered"):
         np.testing.assert_array_equal(getattr(again, key), getattr(pred, key), err_msg=key)
 

@@ -186,7 +186,7 @@ def main() -> None:
             "partition.subset_size": subset,
             "partition.overlap": args.overlap,
             "infer-subset.backend": "simulated",
-            "match.features": "sift",
+            "embed.features": "sift",
             "export.dense": "false",
         }
         scene = Scene(data, base_settings, root / "runs.log")

@@ -53,7 +53,7 @@ FAST = [
     "--set", "embed.backend=histogram",
     "--set", "partition.subset_size=6",
     "--set", "partition.overlap=2",
-    "--set", "match.features=sift",
+    "--set", "embed.features=sift",
 ]  # fmt: skip
 #: outputs that are not bitwise deterministic, with the JSON keys ignored when comparing them
 TOLERANT = {"bundle-adjust/stats.json": ("wall_time_s",)}

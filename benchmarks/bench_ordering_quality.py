@@ -44,10 +44,12 @@ import numpy as np
 
 from merg3r_flow.catalog import CatalogOptions, catalog_input, resolve_record_path
 from merg3r_flow.descriptors.driver import compute_descriptors
-from merg3r_flow.descriptors.registry import backend_options, create_backend
+from merg3r_flow.descriptors.registry import BACKENDS, backend_options, create_backend
 from merg3r_flow.errors import UserError
+from merg3r_flow.features.store import FeatureStore, write_features
 from merg3r_flow.io.reference import load_reference
 from merg3r_flow.ordering.order import OrderOptions, order_images
+from merg3r_flow.stages.embed import EmbedParams, feature_options
 from merg3r_flow.synth import SynthOptions, generate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,7 +89,7 @@ SYNTH_QUICK: dict[str, dict[str, Any]] = {
     },
 }
 SHARED_QUICK = ("temple_ring", "fountain_p11", "rgbd_5")
-BACKENDS_FULL = ("aliked-vlad", "histogram", "tiny")
+BACKENDS_FULL = ("local-vlad", "aliked-vlad", "histogram", "tiny")
 BACKENDS_QUICK = ("histogram", "tiny")
 
 
@@ -220,8 +222,26 @@ def embed(images: Path, backend_spec: str, device: str | None, tmp: Path) -> tup
     backend_name, opts = parse_backend_spec(backend_spec)
     if device and backend_name == "aliked-vlad":
         opts["device"] = device
-    backend = create_backend(backend_name, backend_options(backend_name, opts))
     paths = [resolve_record_path(scan.root, r) for r in usable]
+    if BACKENDS[backend_name].from_local_features:
+        # embed's one extraction: its default local features (features=, max_keypoints= and
+        # resize_max_side= in the spec choose others), then the VLAD of the stored features
+        local = {
+            k: opts.pop(k) for k in ("features", "max_keypoints", "resize_max_side") if k in opts
+        }
+        params = EmbedParams(images=images, features=local.pop("features", "sift"), **local)
+        store_path = tmp / f"features-{backend_spec}.zarr"
+        write_features(
+            store_path,
+            [(r.image_id, p) for r, p in zip(usable, paths, strict=True)],
+            feature_options(params, device),
+        )
+        backend = create_backend(backend_name, backend_options(backend_name, opts))
+        store = FeatureStore(store_path)
+        desc = np.zeros((len(paths), backend.dimension(store.attrs.descriptor_dim)), np.float32)
+        backend.describe_store(store, desc)
+        return [r.relpath for r in usable], desc
+    backend = create_backend(backend_name, backend_options(backend_name, opts))
     desc = compute_descriptors(paths, backend, None)
     return [r.relpath for r in usable], desc
 

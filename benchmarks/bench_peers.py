@@ -2,11 +2,11 @@
 
 For every scene, in this one script (so the numbers are ratios from one run on one machine):
 
-- ``ours``: the default offline pipeline, ``merg3r run IMAGES -w W`` (embed ``aliked-vlad``,
-  order, partition ``interleave`` with the default ``subset_size = 100`` and overlap 5,
-  infer-subset with the ``colmap`` backend, align, match, track, bundle-adjust ``adam``,
-  export) with one change: ``match.features=sift`` (ALIKED + LightGlue takes minutes per scene
-  on a CPU). Scenes of at most 100 images are therefore one subset. Per-stage time and peak
+- ``ours``: the true defaults, ``merg3r run IMAGES -w W`` with no ``--set`` (on a CPU: SIFT
+  local features extracted once by embed, ``local-vlad`` global descriptors, partition
+  ``interleave`` with the default ``subset_size = 100`` and overlap 5, infer-subset with the
+  ``colmap`` backend, align, match, track, bundle-adjust, export). Scenes of at most 100 images
+  are therefore one subset. Per-stage time and peak
   memory come from the stages' manifests (``W/<stage>/manifest.json``); the total is the wall
   time and the process peak RSS of the ``merg3r run`` subprocess.
 - ``colmap-global``: COLMAP's own pipeline through pycolmap 4: SIFT extraction (defaults:
@@ -212,7 +212,7 @@ def run_ours(
     ``split``: ``partition.subset_size`` = ``size``, or by the demo's rule
     (:func:`subset_size`) when None, instead of the default 100, so that small scenes are split.
     """
-    settings: dict[str, Any] = {"match.features": "sift"}
+    settings: dict[str, Any] = {}  # the true defaults of `merg3r run`
     if split:
         settings["partition.subset_size"] = size or subset_size(n)
     # a partial model is a result to score, not a failure of the benchmark

@@ -56,13 +56,11 @@ def run_cli(args: list[str], log: Path) -> float:
 def stage_args(stage: str, data: Path, args: argparse.Namespace) -> list[str]:
     """The options of one stage command in this benchmark."""
     if stage == "embed":
-        return ["--images", str(data / "images"), "--backend", args.embed]
+        return ["--images", str(data / "images"), "--backend", args.embed, "--features", "sift"]
     if stage == "partition":
         return ["--subset-size", str(args.subset_size), "--overlap", str(args.overlap)]
     if stage == "infer-subset":
         return ["--backend", "simulated"]
-    if stage == "match":
-        return ["--features", "sift"]
     return []
 
 

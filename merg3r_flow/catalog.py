@@ -25,7 +25,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from merg3r_flow.errors import InputError
+from merg3r_flow.errors import InputError, option_hint
 from merg3r_flow.imageio import (
     DEFAULT_MAX_PIXELS,
     IMAGE_EXTENSIONS,
@@ -245,7 +245,7 @@ def bad_files_error(root: Path | str, records: Sequence[CatalogRecord]) -> Input
     more = f"; and {len(bad) - _ERROR_LISTED} more" if len(bad) > _ERROR_LISTED else ""
     return InputError(
         f"{len(bad)} bad image file(s) under {root}: {listed}{more}; fix or remove them, "
-        "or pass --skip-bad to leave them out"
+        f"or pass {option_hint('embed', 'skip_bad')} to leave them out"
     )
 
 

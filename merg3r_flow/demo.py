@@ -71,17 +71,13 @@ def demo_settings(data: Path, frames: int) -> dict[str, dict[str, Any]]:
     """The demo's stage settings on top of the defaults.
 
     Subsets of about a third of the frames, so that the divide-and-conquer path (several
-    subsets, their alignment) runs even on a small scene; on a machine without CUDA, SIFT
-    features instead of the default ALIKED+LightGlue, whose matcher takes minutes on a CPU.
+    subsets, their alignment) runs even on a small scene. Local features are the device
+    default (``embed.features`` auto: SIFT without CUDA).
     """
-    import torch
-
     settings: dict[str, dict[str, Any]] = {
         "embed": {"images": str(data / "images")},
         "partition": {"subset_size": max(8, min(100, frames // 3 + 4))},
     }
-    if not torch.cuda.is_available():
-        settings["match"] = {"features": "sift"}
     return settings
 
 

@@ -13,6 +13,8 @@ torch and reports what was run.
 from __future__ import annotations
 
 import functools
+import glob
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -47,7 +49,11 @@ class DeviceDefault:
 
 @functools.cache
 def cuda_available() -> bool:
-    """Whether torch sees a CUDA device (torch is imported on the first call only)."""
+    """Whether torch sees a CUDA device. On Linux without an NVIDIA device node
+    (``/dev/nvidia0``, ...) the answer is no without importing torch (about 3 s on a small
+    CPU); otherwise torch is imported on the first call only."""
+    if sys.platform.startswith("linux") and not glob.glob("/dev/nvidia[0-9]*"):
+        return False
     try:
         import torch
     except ImportError:  # pragma: no cover - torch is a core dependency
@@ -62,9 +68,19 @@ def device_kind(device: str | None) -> Kind:
     text = device.strip().lower()
     if text.startswith("cuda"):
         return "cuda"
-    if text in ("cpu", "mps"):
+    if text.split(":")[0] in ("cpu", "mps"):
         return "cpu"
     raise ConfigError(f"--device {device!r}: expected cpu, cuda, cuda:N or auto")
+
+
+def require_device(device: str) -> None:
+    """ConfigError unless ``device`` is a known kind that this machine has (``cuda*`` needs
+    torch to see a CUDA device)."""
+    if device_kind(device) == "cuda" and device.strip().lower() != AUTO and not cuda_available():
+        raise ConfigError(
+            f"--device {device}: no CUDA device is available on this machine (torch sees "
+            "none); use --device cpu, or leave --device out"
+        )
 
 
 def resolve_device_defaults(

@@ -15,9 +15,11 @@ is reported; the others still finish.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import shutil
+import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -161,7 +163,8 @@ def run_fanned(
     state = stage_state(ws, spec, params, upstream, external)
     if state.state == "fresh" and not force and select is None:
         assert state.manifest is not None
-        os.utime(ws.manifest_path(name))
+        with contextlib.suppress(OSError):  # a read-only workspace: nothing to settle
+            os.utime(ws.manifest_path(name))
         return RunOutcome(name, False, "fresh", state.manifest)
 
     verify_upstream(ws, spec, upstream)
@@ -170,6 +173,25 @@ def run_fanned(
     ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing
     failures: dict[str, str] = {}
     started = _now()
+    clock = {"start": time.monotonic(), "finished": 0}
+    if todo:
+        fresh = len(chosen) - len(todo)
+        log(
+            f"{name}: {len(todo)} {spec.unit_label}{'s' if len(todo) != 1 else ''} to run"
+            + (f" ({fresh} fresh)" if fresh else "")
+        )
+
+    def tally() -> str:
+        """``4/11 subsets, 2 m 10 s, ETA 3 m 40 s`` after one more unit finished."""
+        from merg3r_flow.progress import format_duration
+
+        clock["finished"] += 1
+        done, elapsed = clock["finished"], time.monotonic() - clock["start"]
+        text = f"{done}/{len(todo)} {spec.unit_label}s, {format_duration(elapsed)}"
+        if done < len(todo):
+            text += f", ETA {format_duration(elapsed / done * (len(todo) - done))}"
+        return text
+
     with ResourceMonitor() as monitor:
         if devices and len(devices) > 1 and len(todo) > 1:
             ctx_mp = multiprocessing.get_context("spawn")
@@ -196,10 +218,10 @@ def run_fanned(
                     u = futures[fut]
                     try:
                         fut.result()
-                        log(f"{name} {u.name}: done")
+                        log(f"{name} {u.name}: done ({tally()})")
                     except Exception as exc:  # reported per unit; the others still finish
                         failures[u.name] = _one_line(exc)
-                        log(f"{name} {u.name}: failed: {failures[u.name]}")
+                        log(f"{name} {u.name}: failed ({tally()}): {failures[u.name]}")
         else:
             device = devices[0] if devices else None
             for u in todo:
@@ -214,10 +236,10 @@ def run_fanned(
                         u,
                         device,
                     )
-                    log(f"{name} {u.name}: done")
+                    log(f"{name} {u.name}: done ({tally()})")
                 except Exception as exc:  # reported per unit; the others still finish
                     failures[u.name] = _one_line(exc)
-                    log(f"{name} {u.name}: failed: {failures[u.name]}")
+                    log(f"{name} {u.name}: failed ({tally()}): {failures[u.name]}")
 
     # every job-array task ends here, often at the same moment: wait for the others
     with stage_lock(out_dir / ".lock", f"stage '{name}'", wait_s=FINISH_LOCK_WAIT_S):

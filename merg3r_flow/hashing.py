@@ -73,10 +73,18 @@ def fingerprint_files(root: Path, relpaths: list[str]) -> str:
     """Cheap fingerprint of input files: relative path, size and mtime of each (no reads).
 
     Used as the input hash of the first stage, whose input is a user folder rather than an
-    artifact: a changed, added or removed file changes the fingerprint.
+    artifact: a changed, added or removed file changes the fingerprint. A symlink counts as its
+    target; a broken one (or a file removed meanwhile) as the missing target's path, so that the
+    catalogue, not this fingerprint, reports it.
     """
     h = _new()
     for rel in sorted(relpaths):
-        st = (Path(root) / rel).stat()
+        path = Path(root) / rel
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            target = os.readlink(path) if path.is_symlink() else ""
+            h.update(f"{rel}\0missing:{target}\n".encode())
+            continue
         h.update(f"{rel}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return PREFIX + h.hexdigest()

@@ -9,6 +9,7 @@ the owner's host, pid and start time, only to name the owner in the error messag
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import os
@@ -18,6 +19,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from merg3r_flow.errors import StageError
+
+#: errno values of a file that cannot be written (read-only file system, no permission)
+READ_ONLY_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 
 def _owner_text(fd: int) -> str:
@@ -41,8 +45,17 @@ def stage_lock(path: Path, what: str, wait_s: float = 0.0) -> Iterator[None]:
             at once. Short critical sections that many processes enter together (the last
             step of a fanned-out stage, run by every job-array task) wait instead of failing.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    writable = True
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        if exc.errno not in READ_ONLY_ERRNOS or not path.is_file():
+            raise
+        # a read-only workspace: a shared lock-free look is still possible (a fresh stage
+        # needs no write); anything that writes fails later with the path named
+        fd = os.open(path, os.O_RDONLY)
+        writable = False
     try:
         deadline = time.monotonic() + wait_s
         while True:
@@ -56,9 +69,10 @@ def stage_lock(path: Path, what: str, wait_s: float = 0.0) -> Iterator[None]:
                         "wait for it to finish"
                     ) from None
                 time.sleep(0.05)
-        os.ftruncate(fd, 0)
-        info = {"host": socket.gethostname(), "pid": os.getpid(), "since": time.time()}
-        os.pwrite(fd, json.dumps(info).encode(), 0)
+        if writable:
+            os.ftruncate(fd, 0)
+            info = {"host": socket.gethostname(), "pid": os.getpid(), "since": time.time()}
+            os.pwrite(fd, json.dumps(info).encode(), 0)
         try:
             yield
         finally:

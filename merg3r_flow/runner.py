@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -135,6 +136,10 @@ def run_stage(
     for ``device`` and, with ``announce``, said in one line through ``log``.
     """
     spec = pipeline.get(name)
+    if device is not None:
+        from merg3r_flow.devices import require_device
+
+        require_device(device)
     if ws.root.exists() and not ws.root.is_dir():
         raise StageError(f"workspace {ws.root} is a file, not a directory; choose another path")
     path = ws.config_path()
@@ -179,7 +184,8 @@ def run_stage(
         state = stage_state(ws, spec, params, upstream, external)
         if state.state == "fresh" and not force:
             assert state.manifest is not None
-            os.utime(ws.manifest_path(name))  # settles Make, whose targets are the manifests
+            with contextlib.suppress(OSError):  # a read-only workspace: nothing to settle
+                os.utime(ws.manifest_path(name))  # settles Make, whose targets are manifests
             return RunOutcome(name, False, "fresh", state.manifest)
         reason = "forced" if force else state.reason
         verify_upstream(ws, spec, upstream)

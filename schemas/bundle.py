@@ -74,7 +74,7 @@ class BAObservationRow(TableSchema):
 
     track_id: int
     image_id: int
-    keypoint_id: int = Field(description="keypoint id in match/features.zarr")
+    keypoint_id: int = Field(description="keypoint id in embed/features.zarr")
     x: float = Field(description="original pixels, OpenCV centres")
     y: float
     error_before: float = Field(description="reprojection error at the start, pixels")

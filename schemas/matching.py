@@ -1,7 +1,7 @@
 """Artifact contracts of the ``match`` and ``track`` stages.
 
 Images are named by catalogue ``image_id`` (see :mod:`merg3r_flow.schemas.artifacts`); keypoint
-ids index the image's keypoints in ``match/features.zarr`` (0 .. its count - 1). Pixels are in
+ids index the image's keypoints in ``embed/features.zarr`` (0 .. its count - 1). Pixels are in
 the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (0, 0)).
 """
 
@@ -15,14 +15,14 @@ from merg3r_flow.schemas.base import ArraySpec, TableSchema, ZarrSchema
 
 
 class FeaturesGroup(ZarrSchema):
-    """``match/features.zarr``: the local features of every matched image, ragged.
+    """``embed/features.zarr``: the local features of every usable image, ragged.
 
     Image ``i`` (``image_ids[i]``) owns rows ``offsets[i]:offsets[i + 1]`` of ``keypoints``,
     ``descriptors`` and ``scores``; its keypoint id ``k`` is row ``offsets[i] + k``.
     """
 
     SCHEMA_NAME: ClassVar[str] = "match_features"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     ARRAYS: ClassVar[dict[str, ArraySpec]] = {
         "image_ids": ArraySpec(dtype="int64", dims=("N",), description="catalogue image ids"),
         "offsets": ArraySpec(
@@ -34,7 +34,12 @@ class FeaturesGroup(ZarrSchema):
         "keypoints": ArraySpec(
             dtype="float32", dims=("P", 2), description="(x, y), original pixels, OpenCV centres"
         ),
-        "descriptors": ArraySpec(dtype="float32", dims=("P", "D")),
+        "descriptors": ArraySpec(
+            dtype="float16",
+            dims=("P", "D"),
+            description="half precision (readers compute in float32): 8,192 SIFT features of "
+            "an image take 2 MiB",
+        ),
         "scores": ArraySpec(dtype="float32", dims=("P",), description="detection scores"),
     }
 
@@ -91,7 +96,7 @@ class MatchRow(TableSchema):
     }
 
     image_a: int
-    kp_a: int = Field(description="keypoint id in image_a (match/features.zarr)")
+    kp_a: int = Field(description="keypoint id in image_a (embed/features.zarr)")
     image_b: int
     kp_b: int = Field(description="keypoint id in image_b")
     score: float = Field(description="matcher confidence in [0, 1]")
@@ -99,6 +104,35 @@ class MatchRow(TableSchema):
     method: int = Field(
         description="verification: 0 epipolar, 1 one-way, 2 bidirectional, 3 fundamental"
     )
+
+
+class SubsetPairRow(TableSchema):
+    """``infer-subset/subset_KKKK/pairs.parquet``: every image pair the subset's backend matched
+    and verified itself (the colmap backend on embed's features), ``image_a < image_b``.
+
+    ``match`` reuses these results instead of matching the pair again (a pair with 0 inliers
+    failed verification there)."""
+
+    SCHEMA_NAME: ClassVar[str] = "subset_pairs"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    image_a: int
+    image_b: int
+    inliers: int = Field(description="verified inlier matches (0: the pair failed)")
+
+
+class SubsetMatchRow(TableSchema):
+    """``infer-subset/subset_KKKK/matches.parquet``: the verified inlier matches of the pairs of
+    :class:`SubsetPairRow`, grouped by pair; keypoint ids index ``embed/features.zarr``."""
+
+    SCHEMA_NAME: ClassVar[str] = "subset_matches"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    ARROW_TYPES: ClassVar[dict[str, str]] = {"kp_a": "int32", "kp_b": "int32"}
+
+    image_a: int
+    kp_a: int = Field(description="keypoint id in image_a (embed/features.zarr)")
+    image_b: int
+    kp_b: int = Field(description="keypoint id in image_b")
 
 
 class ObservationRow(TableSchema):
@@ -114,7 +148,7 @@ class ObservationRow(TableSchema):
 
     track_id: int
     image_id: int
-    keypoint_id: int = Field(description="keypoint id in match/features.zarr")
+    keypoint_id: int = Field(description="keypoint id in embed/features.zarr")
     x: float = Field(description="original pixels, OpenCV centres")
     y: float
 
@@ -167,4 +201,13 @@ class LocalisedCameraRow(TableSchema):
     reason: str | None = Field(description="why it was not registered (null when it was)")
 
 
-ALL = [FeaturesGroup, MatchPairRow, MatchRow, ObservationRow, TrackRow, LocalisedCameraRow]
+ALL = [
+    FeaturesGroup,
+    MatchPairRow,
+    MatchRow,
+    SubsetPairRow,
+    SubsetMatchRow,
+    ObservationRow,
+    TrackRow,
+    LocalisedCameraRow,
+]

@@ -35,7 +35,7 @@ Automatic voxel edge: ``max(D / sqrt(budget), spacing)``, D the diagonal of the 
 samples (``--dense-stride`` included), so that voxels merge overlapping views.
 
 Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.parquet``
-(names, image files, bad and duplicate files), ``match/features.zarr`` (``--keypoints all``),
+(names, image files, bad and duplicate files), ``embed/features.zarr`` (``--keypoints all``),
 ``align/cameras.parquet`` and ``align/subsets.parquet`` (primary subset and scale, components),
 ``infer-subset/*/prediction.zarr`` (depth, registered frames), ``order/order.parquet``
 (outliers), ``partition/subsets.parquet`` (subset membership) and ``track/cameras.parquet``
@@ -74,7 +74,7 @@ class ExportParams(BaseModel):
     keypoints: Literal["observed", "all"] = Field(
         "observed",
         description="2D points per image: the BA's kept observations, or all keypoints of "
-        "match/features.zarr (unobserved ones unlinked)",
+        "embed/features.zarr (unobserved ones unlinked)",
     )
     sparse_ply: bool = Field(True, description="also write the BA points as sparse.ply")
     dense: bool = Field(True, description="write the dense cloud dense.ply")
@@ -95,13 +95,13 @@ class ExportParams(BaseModel):
     cache_images: int = Field(2, ge=1, description="depth maps kept in memory")
 
 
-def _keypoint_reader(match_dir: Path) -> Any:
+def _keypoint_reader(embed_dir: Path) -> Any:
     from merg3r_flow.errors import InputError
-    from merg3r_flow.stages.match import FeatureStore
+    from merg3r_flow.features.store import FeatureStore, features_path
 
-    path = match_dir / "features.zarr"
+    path = features_path(embed_dir)
     if not path.exists():
-        raise InputError(f"{path}: missing; --keypoints all needs it, run `merg3r match` first")
+        raise InputError(f"{path}: missing; --keypoints all needs it, rerun `merg3r embed`")
     return FeatureStore(path, cache=2).keypoints
 
 
@@ -143,7 +143,7 @@ def _origin(bundle: Any) -> np.ndarray:
 
 def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
     """(DenseResult, voxel edge used at the start) of the registered frames."""
-    from merg3r_flow.errors import InputError
+    from merg3r_flow.errors import InputError, option_hint
     from merg3r_flow.export.dense import DenseOptions, build_dense, iter_frames, sample_spacing
     from merg3r_flow.export.voxel import VoxelAccumulator, auto_voxel_size
     from merg3r_flow.imageio import load_rgb
@@ -181,7 +181,8 @@ def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
     if voxel is None:
         raise InputError(
             f"{ctx.inputs['bundle-adjust']}: no points and no depth to size the voxels from; "
-            "pass --voxel-size or --no-dense"
+            f"pass {option_hint('export', 'voxel_size', 'SIZE')} or "
+            f"{option_hint('export', 'dense', False)}"
         )
     accumulator = VoxelAccumulator(voxel, options.max_points, origin=_origin(bundle))
     n = len(cameras)
@@ -219,7 +220,7 @@ def run(ctx: StageContext) -> StageResult:
     catalogue = read_catalogue(ctx.inputs["embed"])
     check_sizes(bundle.cameras, catalogue)
     names = {i: name for i, (name, _w, _h) in catalogue.items()}
-    keypoints_of = _keypoint_reader(ctx.inputs["match"]) if params.keypoints == "all" else None
+    keypoints_of = _keypoint_reader(ctx.inputs["embed"]) if params.keypoints == "all" else None
     rec, counts = build_model(
         bundle,
         names,

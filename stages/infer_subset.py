@@ -6,8 +6,11 @@ loads only its subset's images: memory depends on the subset size and resolution
 
 Reads: ``partition/subsets.parquet``, ``embed/catalog.parquet``, ``embed/descriptors.zarr``
 (the image root, and the subset's global descriptors for backends that pair images by
-similarity). Writes: ``infer-subset/subset_KKKK/prediction.zarr``
-(:class:`SubsetPredictionGroup`).
+similarity), ``embed/features.zarr`` (the local features, for the colmap backend).
+Writes: ``infer-subset/subset_KKKK/prediction.zarr`` (:class:`SubsetPredictionGroup`), and
+for a backend that matched embed's features itself, ``subset_KKKK/pairs.parquet``
+(:class:`SubsetPairRow`) and ``subset_KKKK/matches.parquet`` (:class:`SubsetMatchRow`),
+which ``match`` reuses.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -47,12 +51,26 @@ class InferSubsetParams(BaseModel):
 def list_units(ctx: StageContext) -> list[Unit]:
     """One unit per subset, fingerprinted by its images' ids and content hashes."""
     from merg3r_flow.backends.base import SubsetInput
+    from merg3r_flow.backends.registry import backend_options
     from merg3r_flow.catalog import check_relpath
+    from merg3r_flow.features.store import features_path
     from merg3r_flow.hashing import hash_bytes, hash_json
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup, SubsetRow
+    from merg3r_flow.schemas.matching import FeaturesGroup
     from merg3r_flow.store import open_zarr, read_table
 
     embed = ctx.inputs["embed"]
+    params: InferSubsetParams = ctx.params
+    options = backend_options(params.backend, params.backend_options)
+    # a backend that reconstructs from embed's local features depends on how they were
+    # extracted: the extractor and its options join every unit's fingerprint (the features of
+    # an image are a function of its content, already fingerprinted, and of these)
+    local = bool(getattr(options, "reads_local_features", False))
+    feature_store = features_path(embed)
+    extraction = None
+    if local:
+        _fg, fattrs = open_zarr(feature_store, FeaturesGroup)
+        extraction = {"extractor": fattrs.extractor, "options": fattrs.extractor_options}
     desc_group, attrs = open_zarr(embed / "descriptors.zarr", DescriptorsGroup)
     desc_ids = np.asarray(desc_group["image_ids"][:], np.int64)
     desc_all = np.asarray(desc_group["descriptors"][:], np.float32)
@@ -86,6 +104,7 @@ def list_units(ctx: StageContext) -> list[Unit]:
             dataset_root=root,
             shares_frames=any(len(subsets_of[i]) > 1 for i in ids),
             descriptors=descriptors,
+            features_path=feature_store if local else None,
         )
         fingerprint = hash_json(
             {
@@ -93,6 +112,7 @@ def list_units(ctx: StageContext) -> list[Unit]:
                 "shares_frames": subset.shares_frames,
                 # the backend may pair images by descriptor similarity: a new embedding reruns
                 "descriptors": None if descriptors is None else hash_bytes(descriptors.tobytes()),
+                "local_features": extraction,
             }
         )
         units.append(Unit(sid, f"subset_{sid:04d}", fingerprint, payload=subset))
@@ -131,7 +151,11 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
     # unit's lock by the next run when this one is killed
     scratch = out_dir / f".tmp.scratch.{os.getpid()}.0"
     scratch.mkdir(parents=True, exist_ok=True)
-    subset = dataclasses.replace(unit.payload, scratch_dir=scratch)
+    subset = dataclasses.replace(
+        unit.payload,
+        scratch_dir=scratch,
+        report=lambda message: print(f"  {unit.name}: {message}", file=sys.stderr, flush=True),
+    )
     try:
         pred = backend.predict(subset, device=ctx.device)
     finally:
@@ -165,8 +189,12 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
     }
     chunks = {"depth": (1, h, w), "confidence": (1, h, w)} if t and h and w else {}
     write_zarr(out_dir / "prediction.zarr", SubsetPredictionGroup, attrs, arrays, chunks=chunks)
+    outputs = ["prediction.zarr"]
+    if pred.matches is not None:
+        write_subset_matches(out_dir, subset.image_ids, pred.matches)
+        outputs += ["pairs.parquet", "matches.parquet"]
     return StageResult(
-        outputs=["prediction.zarr"],
+        outputs=outputs,
         summary={
             "frames": t,
             "registered": int(pred.registered.sum()),
@@ -174,6 +202,34 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
             "registered_ids": [int(i) for i in subset.image_ids[pred.registered]],
         },
         device=ctx.device or "cpu",
+    )
+
+
+def write_subset_matches(out_dir: Path, image_ids: np.ndarray, matches: Any) -> None:
+    """Write a backend's own verified matches (:class:`SubsetMatches`) by catalogue image id,
+    each pair as ``image_a < image_b``."""
+    from merg3r_flow.schemas.matching import SubsetMatchRow, SubsetPairRow
+    from merg3r_flow.store import write_table
+
+    pair_cols: dict[str, list[int]] = {"image_a": [], "image_b": [], "inliers": []}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("image_a", "kp_a", "image_b", "kp_b")}
+    for (i, j), m in zip(np.asarray(matches.pairs).tolist(), matches.matches, strict=True):
+        a, b, m = int(image_ids[i]), int(image_ids[j]), np.asarray(m, np.int32).reshape(-1, 2)
+        if a > b:
+            a, b, m = b, a, m[:, ::-1]
+        pair_cols["image_a"].append(a)
+        pair_cols["image_b"].append(b)
+        pair_cols["inliers"].append(len(m))
+        cols["image_a"].append(np.full(len(m), a, np.int64))
+        cols["kp_a"].append(m[:, 0])
+        cols["image_b"].append(np.full(len(m), b, np.int64))
+        cols["kp_b"].append(m[:, 1])
+    write_table(out_dir / "pairs.parquet", SubsetPairRow, pair_cols)
+    empty = {"image_a": np.int64, "kp_a": np.int32, "image_b": np.int64, "kp_b": np.int32}
+    write_table(
+        out_dir / "matches.parquet",
+        SubsetMatchRow,
+        {k: np.concatenate(v) if v else np.zeros(0, empty[k]) for k, v in cols.items()},
     )
 
 

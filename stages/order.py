@@ -43,7 +43,7 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
     from merg3r_flow.descriptors.base import PairRescorer
     from merg3r_flow.descriptors.registry import create_backend
     from merg3r_flow.descriptors.rescore import rescore_candidates
-    from merg3r_flow.errors import ConfigError
+    from merg3r_flow.errors import ConfigError, option_hint
     from merg3r_flow.ordering.similarity import topk_graph
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
@@ -55,7 +55,8 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
     if not isinstance(backend, PairRescorer):
         raise ConfigError(
             f"order.similarity=mnn needs patch tokens, which the '{attrs.backend}' descriptor "
-            "backend does not have; embed with --backend dinov2 or use similarity=descriptor"
+            f"backend does not have; embed with {option_hint('embed', 'backend', 'dinov2')} or "
+            f"pass {option_hint('order', 'similarity', 'descriptor')}"
         )
     catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow)
     relpath = dict(

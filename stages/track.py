@@ -19,7 +19,7 @@ registered image of its size gives intrinsics, then refined) is accepted with en
 leave them. Up to ``localise.rounds`` passes run, each on the tracks that the images registered
 in the earlier passes extend. Observations of images that stay unregistered are dropped.
 
-Reads: ``match/matches.parquet``, ``match/features.zarr``, ``align/cameras.parquet``,
+Reads: ``match/matches.parquet``, ``embed/features.zarr``, ``align/cameras.parquet``,
 ``align/subsets.parquet``, ``infer-subset/subset_KKKK/prediction.zarr``, ``embed`` (images).
 Writes: ``track/observations.parquet`` (:class:`ObservationRow`, sorted by track),
 ``track/tracks.parquet`` (:class:`TrackRow`) and ``track/cameras.parquet``
@@ -148,6 +148,7 @@ def _flat(values: np.ndarray) -> list[float]:
 
 
 def run(ctx: StageContext) -> StageResult:
+    from merg3r_flow.features.store import FeatureStore, features_path
     from merg3r_flow.imageio import load_rgb
     from merg3r_flow.matching.verify import sample_grid
     from merg3r_flow.progress import progress_bar
@@ -159,7 +160,7 @@ def run(ctx: StageContext) -> StageResult:
         ObservationRow,
         TrackRow,
     )
-    from merg3r_flow.stages.match import DepthSource, FeatureStore, image_paths
+    from merg3r_flow.stages.match import DepthSource, image_paths
     from merg3r_flow.store import read_table, write_rows, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks, sample_colours
     from merg3r_flow.tracks.positions import FROM_DEPTH
@@ -178,7 +179,7 @@ def run(ctx: StageContext) -> StageResult:
         for r in aligned_rows.to_pylist()
         if not r["registered"]
     }
-    feats = FeatureStore(ctx.inputs["match"] / "features.zarr", params.cache_images)
+    feats = FeatureStore(features_path(ctx.inputs["embed"]), params.cache_images)
     depth = DepthSource(
         ctx.inputs["infer-subset"], ctx.inputs["align"], images, params.cache_images
     )

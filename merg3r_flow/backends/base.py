@@ -22,6 +22,7 @@ memory depends on the subset size and resolution only, never on the collection s
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -49,6 +50,9 @@ class SubsetInput:
         scratch_dir: a folder for the backend's temporary files (image copies, databases),
             inside the workspace; ``infer-subset`` removes it afterwards, and a rerun sweeps
             what a killed run left (None: the system's temporary folder).
+        features_path: ``embed/features.zarr``, the local features extracted once for every
+            stage (backends that reconstruct from local features import them from there).
+        report: receives one-line progress messages of long steps (None: silent).
     """
 
     subset_id: int
@@ -60,9 +64,31 @@ class SubsetInput:
     shares_frames: bool = False
     descriptors: np.ndarray | None = field(default=None, compare=False)
     scratch_dir: Path | None = None
+    features_path: Path | None = None
+    report: Callable[[str], None] | None = field(default=None, compare=False)
+
+    def say(self, message: str) -> None:
+        """Pass a progress message to ``report`` (if any)."""
+        if self.report is not None:
+            self.report(message)
 
     def __len__(self) -> int:
         return len(self.paths)
+
+
+@dataclass(frozen=True)
+class SubsetMatches:
+    """The image pairs a backend matched and verified itself on embed's local features, so that
+    ``match`` need not match them again.
+
+    Attributes:
+        pairs: [P, 2] int64 subset positions (i < j) of every pair it matched.
+        matches: per pair, [M, 2] int32 verified inlier keypoint ids (of image i, of image j)
+            into ``embed/features.zarr``; M = 0 when the pair failed verification.
+    """
+
+    pairs: np.ndarray
+    matches: list[np.ndarray]
 
 
 @dataclass
@@ -79,6 +105,7 @@ class SubsetPrediction:
     version: str
     weights_hash: str = ""
     info: dict[str, float | int | str] = field(default_factory=dict)
+    matches: SubsetMatches | None = None
 
     def validate(self, t: int) -> None:
         """Check shapes, dtypes and the no-estimate conventions for a subset of ``t`` frames."""

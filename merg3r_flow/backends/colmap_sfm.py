@@ -37,6 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.backends.base import (
     SubsetInput,
+    SubsetMatches,
     SubsetPrediction,
     empty_prediction,
     resize_crop_affine,
@@ -50,8 +51,15 @@ from merg3r_flow.backends.colmap_convert import (
     sparse_depth_maps,
     transfer_intrinsics,
 )
+from merg3r_flow.backends.colmap_db import (
+    DatabaseImages,
+    read_verified_matches,
+    write_feature_database,
+    write_pair_matches,
+)
 from merg3r_flow.backends.colmap_pairs import select_pairs, write_pairs_file
 from merg3r_flow.errors import UserError
+from merg3r_flow.features.base import Features
 from merg3r_flow.imageio import ExifCamera, exif_camera
 
 if TYPE_CHECKING:
@@ -65,10 +73,19 @@ class Options(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    sfm_max_side: int = Field(
-        1600, ge=64, le=8192, description="longest side (px) of the images given to COLMAP"
+    features: Literal["embed", "sift"] = Field(
+        "embed",
+        description="'embed' (default): import the local features embed extracted once for "
+        "every stage (SIFT descriptors are matched by COLMAP's matcher, other features by "
+        "LightGlue), and hand the verified matches on to match; 'sift': COLMAP's own SIFT "
+        "extraction at sfm_max_side (a second extraction)",
     )
-    max_num_features: int = Field(8192, ge=64, le=65536, description="most SIFT features per image")
+    sfm_max_side: int = Field(
+        1600, ge=64, le=8192, description="features 'sift': longest side (px) given to COLMAP"
+    )
+    max_num_features: int = Field(
+        8192, ge=64, le=65536, description="features 'sift': most SIFT features per image"
+    )
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL"] = Field(
         "SIMPLE_RADIAL",
         description="COLMAP camera model estimated; the contract is pinhole: with SIMPLE_RADIAL "
@@ -138,6 +155,11 @@ class Options(BaseModel):
     colmap_log: bool = Field(
         False, description="show COLMAP's own progress log (otherwise only its errors)"
     )
+
+    @property
+    def reads_local_features(self) -> bool:
+        """Whether the subset's result depends on embed's local features (see SubsetInput)."""
+        return self.features == "embed"
 
 
 def _threads(requested: int) -> int:
@@ -226,7 +248,11 @@ class Backend:
         pycolmap.set_random_seed(opt.seed)
         image_dir = tmp / "images"
         image_dir.mkdir()
-        names, sfm_sizes = _write_sfm_images(subset, image_dir, opt.sfm_max_side)
+        shared = _shared_features(subset) if opt.features == "embed" else None
+        if shared is not None:  # embed's features, at original resolution: no image written
+            sfm_sizes = np.asarray([f.image_size for f in shared], np.int64).reshape(t, 2)
+        else:
+            names, sfm_sizes = _write_sfm_images(subset, image_dir, opt.sfm_max_side)
         orig = np.asarray(subset.sizes, np.float64).reshape(t, 2)
         sfm_from_orig = np.stack(
             [
@@ -245,22 +271,29 @@ class Backend:
                 f"colmap backend: shared_camera='single' but subset {subset.subset_id} has "
                 "images of different sizes; use shared_camera='auto' or 'per_image'"
             )
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = opt.camera_model
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = _threads(opt.num_threads)
-        extraction.use_gpu = use_gpu
-        extraction.max_image_size = int(sfm_sizes.max())
-        extraction.sift.max_num_features = opt.max_num_features
-        pycolmap.extract_features(
-            database,
-            image_dir,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
-        )
+        extractor = subset_extractor(subset) if shared is not None else "colmap-sift"
+        if shared is not None:
+            db_images = write_feature_database(
+                pycolmap, database, shared, opt.camera_model, single, extractor == "sift"
+            )
+            names = db_images.names
+        else:
+            reader = pycolmap.ImageReaderOptions()
+            reader.camera_model = opt.camera_model
+            extraction = pycolmap.FeatureExtractionOptions()
+            extraction.num_threads = _threads(opt.num_threads)
+            extraction.use_gpu = use_gpu
+            extraction.max_image_size = int(sfm_sizes.max())
+            extraction.sift.max_num_features = opt.max_num_features
+            pycolmap.extract_features(
+                database,
+                image_dir,
+                image_names=names,
+                camera_mode=pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE,
+                reader_options=reader,
+                extraction_options=extraction,
+                device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
+            )
         num_priors = (
             _set_focal_priors(pycolmap, database, names, exif, sfm_sizes, single)
             if opt.exif_focal_prior
@@ -273,6 +306,9 @@ class Backend:
         )  # fmt: skip
         pairs_path = tmp / "pairs.txt"
         write_pairs_file(pairs_path, names, pairs)
+        subset.say(
+            f"matching {len(pairs):,} pairs of {t} images ({extractor}, {opt.pairing} pairing)"
+        )
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = _threads(opt.num_threads)
         matching.use_gpu = use_gpu
@@ -281,24 +317,48 @@ class Backend:
         verification = pycolmap.TwoViewGeometryOptions()
         verification.min_num_inliers = opt.min_num_inliers
         verification.ransac.random_seed = opt.seed
-        pycolmap.match_image_pairs(
-            database,
-            matching_options=matching,
-            pairing_options=pairing,
-            verification_options=verification,
-            device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
+        if shared is not None and extractor != "sift":  # learned features: our LightGlue
+            _match_learned(pycolmap, database, db_images, shared, pairs, extractor, device)
+            pycolmap.verify_matches(database, pairs_path, options=verification)
+        else:
+            pycolmap.match_image_pairs(
+                database,
+                matching_options=matching,
+                pairing_options=pairing,
+                verification_options=verification,
+                device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
+            )
+        verified = (
+            read_verified_matches(pycolmap, database, db_images, opt.min_num_inliers)
+            if shared is not None
+            else None
+        )
+        handed_on = (
+            SubsetMatches(
+                pairs,
+                [verified.get((i, j), np.zeros((0, 2), np.int32)) for i, j in pairs.tolist()],
+            )
+            if verified is not None
+            else None
         )
         num_verified = _num_verified_pairs(pycolmap, database)
         features_s = time.perf_counter() - start
         if num_verified == 0:
-            return self._empty(t, h, w, pred_from_orig, "no image pair passed verification")
+            empty = self._empty(t, h, w, pred_from_orig, "no image pair passed verification")
+            empty.matches = handed_on
+            return empty
         out_dir = tmp / "sparse"
         out_dir.mkdir()
         mapper = chosen_mapper(opt.mapper, subset)
+        subset.say(
+            f"{num_verified:,} pairs verified in {features_s - extract_s:.1f} s; {mapper} mapping"
+        )
         models = self._map(pycolmap, database, image_dir, out_dir, mapper)
         models = {k: r for k, r in models.items() if r.num_reg_images() >= opt.min_model_size}
         if not models:
-            return self._empty(t, h, w, pred_from_orig, "mapping built no model")
+            empty = self._empty(t, h, w, pred_from_orig, "mapping built no model")
+            empty.matches = handed_on
+            return empty
         rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
         index_of_name = {name: i for i, name in enumerate(names)}
         sparse = read_sparse_model(rec, index_of_name, t, opt.confidence_sigma_px)
@@ -318,6 +378,7 @@ class Backend:
             registered=reg,
             model=NAME,
             version=_version(),
+            matches=handed_on,
             info={
                 "num_registered": int(reg.sum()),
                 "num_points": len(sparse.points),
@@ -329,6 +390,7 @@ class Backend:
                 "cameras": 1 if single else t,
                 "exif_focal_priors": int(num_priors),
                 "mapper": mapper,
+                "features": extractor,
                 "k1_max_abs": float(np.max(np.abs(k1))),
                 "k1_max_disp_px": float(np.max(disp_px)),
                 "extract_seconds": float(extract_s),
@@ -366,6 +428,54 @@ class Backend:
         if opt.max_runtime_seconds is not None:
             options.max_runtime_seconds = opt.max_runtime_seconds
         return pycolmap.incremental_mapping(database, image_dir, out_dir, options=options)
+
+
+def _shared_features(subset: SubsetInput) -> list[Features]:
+    """The subset's images' features from embed's store, in subset order."""
+    from merg3r_flow.features.store import FeatureStore
+
+    if subset.features_path is None or not Path(subset.features_path).exists():
+        raise UserError(
+            f"colmap backend: subset {subset.subset_id} has no local features from embed "
+            f"({subset.features_path}); rerun `merg3r embed`, or set "
+            "infer-subset.backend_options.features=sift"
+        )
+    store = FeatureStore(subset.features_path, cache=1)
+    missing = [int(i) for i in subset.image_ids if int(i) not in store]
+    if missing:
+        raise UserError(
+            f"colmap backend: images {missing[:5]} of subset {subset.subset_id} have no "
+            f"features in {subset.features_path}; rerun `merg3r embed`"
+        )
+    return [store.features(int(i)) for i in subset.image_ids]
+
+
+def subset_extractor(subset: SubsetInput) -> str:
+    """The extractor that wrote embed's features (sift, aliked, disk, superpoint)."""
+    from merg3r_flow.features.store import FeatureStore
+
+    assert subset.features_path is not None
+    return str(FeatureStore(subset.features_path, cache=1).attrs.extractor)
+
+
+def _match_learned(
+    pycolmap: ModuleType,
+    database: Path,
+    images: DatabaseImages,
+    features: list[Features],
+    pairs: np.ndarray,
+    extractor: str,
+    device: str | None,
+) -> None:
+    """Match learned features of ``pairs`` with our matcher (LightGlue for aliked/disk) and
+    write the putative matches for COLMAP's verification."""
+    from merg3r_flow.features.base import resolve_torch_device
+    from merg3r_flow.matching import make_matcher
+    from merg3r_flow.matching.matchers import MatcherOptions
+
+    matcher = make_matcher(extractor, MatcherOptions(device=resolve_torch_device(device or "auto")))
+    matches = [matcher.match(features[i], features[j]).indices for i, j in pairs.tolist()]
+    write_pair_matches(pycolmap, database, images, pairs, matches)
 
 
 def _num_verified_pairs(pycolmap: ModuleType, database: Path) -> int:

@@ -23,7 +23,7 @@ from merg3r_flow.bundle.losses import rho, weighted_mean
 from merg3r_flow.bundle.options import BAOptions
 from merg3r_flow.bundle.params import BAParameters, Observations
 from merg3r_flow.bundle.problem import CameraState
-from merg3r_flow.errors import InputError
+from merg3r_flow.errors import InputError, option_hint
 
 if TYPE_CHECKING:
     import torch
@@ -85,6 +85,51 @@ def prior_penalty(
     return ((lf - known_log_focal) ** 2).double().mean()
 
 
+class Adam:
+    """Adam (Kingma and Ba) on a list of leaf tensors, the update of ``torch.optim.Adam``
+    without weight decay or amsgrad, written out: importing ``torch.optim`` pulls in
+    ``torch._dynamo``, about 2.5 s of a 2-core CPU run.
+
+    Args:
+        params: tensors with ``requires_grad``.
+        betas: decay of the first and second moment estimates.
+        eps: added to the square root of the second moment.
+    """
+
+    def __init__(
+        self, params: list[Any], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+    ) -> None:
+        import torch
+
+        self.params = params
+        self.betas, self.eps = betas, eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.t = 0
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def step(self, lr: float) -> None:
+        """One update with learning rate ``lr`` (parameters without a gradient are skipped)."""
+        import torch
+
+        b1, b2 = self.betas
+        self.t += 1
+        correction1 = 1.0 - b1**self.t
+        correction2_sqrt = math.sqrt(1.0 - b2**self.t)
+        with torch.no_grad():
+            for p, m, v in zip(self.params, self.m, self.v, strict=True):
+                if p.grad is None:
+                    continue
+                g = p.grad
+                m.mul_(b1).add_(g, alpha=1.0 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+                denom = (v.sqrt() / correction2_sqrt).add_(self.eps)
+                p.addcdiv_(m, denom, value=-lr / correction1)
+
+
 def solve_adam(
     state: CameraState,
     obs: Observations,
@@ -122,7 +167,7 @@ def solve_adam(
             torch.as_tensor(np.log(known_focal), dtype=params.dtype, device=params.device),
             torch.as_tensor(state.group, dtype=torch.int64, device=params.device),
         )
-    opt = torch.optim.Adam(params.parameters(), lr=options.lr) if params.trainable else None
+    opt = Adam(list(params.parameters())) if params.trainable else None
     history: list[dict[str, Any]] = []
 
     def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
@@ -144,21 +189,25 @@ def solve_adam(
     def check(step: int, loss: torch.Tensor) -> None:
         if not torch.isfinite(loss):
             raise InputError(
-                f"bundle adjustment diverged (non-finite objective at step {step}); lower --lr, "
-                "set --prefilter-px, or check the input tracks"
+                f"bundle adjustment diverged (non-finite objective at step {step}); pass "
+                f"{option_hint('bundle-adjust', 'lr', options.lr / 10)} or "
+                f"{option_hint('bundle-adjust', 'prefilter_px', 20)}, or check the input tracks"
             )
 
-    for step in range(options.iterations if opt is not None else 0):
-        lr = learning_rate(options, step)
-        for group in opt.param_groups:  # type: ignore[union-attr]
-            group["lr"] = lr
-        loss, s = evaluate()
-        if step % options.log_every == 0:
-            check(step, loss)
-            log(step, loss, s, lr)
-        opt.zero_grad(set_to_none=True)  # type: ignore[union-attr]
-        (loss * m).backward()
-        opt.step()  # type: ignore[union-attr]
+    from merg3r_flow.progress import progress_bar
+
+    total = options.iterations if opt is not None else 0
+    with progress_bar("bundle adjustment", total, "steps") as update:
+        for step in range(total):
+            lr = learning_rate(options, step)
+            loss, s = evaluate()
+            if step % options.log_every == 0:
+                check(step, loss)
+                log(step, loss, s, lr)
+            opt.zero_grad()  # type: ignore[union-attr]
+            (loss * m).backward()
+            opt.step(lr)  # type: ignore[union-attr]
+            update(step + 1, total)
     steps = options.iterations if opt is not None else 0
     with torch.no_grad():
         loss, s = evaluate()

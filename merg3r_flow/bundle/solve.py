@@ -29,7 +29,7 @@ from merg3r_flow.bundle.options import BAOptions
 from merg3r_flow.bundle.params import Observations
 from merg3r_flow.bundle.problem import BAProblem, CameraState, KnownIntrinsics
 from merg3r_flow.bundle.projection import reprojection_errors
-from merg3r_flow.errors import ConfigError, InputError
+from merg3r_flow.errors import ConfigError, InputError, option_hint
 
 if TYPE_CHECKING:
     import torch
@@ -207,7 +207,10 @@ def bundle_adjust(
     if not options.confidence_weights:
         weights = np.ones_like(weights)
     if options.solver == "adam" and not weights.sum() > 0:
-        raise InputError("every kept track has confidence 0; use --no-confidence-weights")
+        raise InputError(
+            "every kept track has confidence 0; pass "
+            + option_hint("bundle-adjust", "confidence_weights", False)
+        )
     obs = Observations(
         camera=cam_row[problem.obs_camera[obs_kept]],
         point=pt_row[problem.obs_point[obs_kept]],

@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 from merg3r_flow import __version__
-from merg3r_flow.errors import UserError
+from merg3r_flow.errors import UserError, os_error_message, set_hint_style
 from merg3r_flow.pipeline import Pipeline, default_pipeline
 
 _state = {"verbose": False}
@@ -153,6 +153,14 @@ def _register_tools(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
 
 def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
     """Run ``app`` with the project's error policy; returns the exit code."""
+    set_hint_style("stage")  # `run` and `demo` switch it for their own fixes
+    try:
+        return _run_cli(app, argv)
+    finally:
+        set_hint_style("stage")
+
+
+def _run_cli(app: typer.Typer, argv: list[str] | None) -> int:
     _state["verbose"] = False
     try:
         # typer turns Ctrl-C inside a command into a returned 130 (not an exception)
@@ -175,6 +183,14 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
         message = " ".join(str(exc).split())
         err_console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
         return exc.exit_code
+    except OSError as exc:
+        message = os_error_message(exc)
+        if message is None:
+            raise
+        if _state["verbose"]:
+            traceback.print_exc()
+        err_console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+        return 2
     except KeyboardInterrupt:
         err_console.print(INTERRUPTED)
         return 130
@@ -210,8 +226,11 @@ class _KeepTerminateHandler(importlib.abc.MetaPathFinder):
         run = loader.exec_module
 
         def exec_module(module: Any) -> None:
+            import threading
+
             run(module)
-            signal.signal(signal.SIGTERM, _terminate)
+            if threading.current_thread() is threading.main_thread():  # the only one allowed
+                signal.signal(signal.SIGTERM, _terminate)
 
         loader.exec_module = exec_module
         return spec

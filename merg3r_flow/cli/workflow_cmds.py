@@ -156,9 +156,11 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         stages' command-line options.
         """
         from merg3r_flow.cli.stage_commands import parse_devices
+        from merg3r_flow.errors import set_hint_style
         from merg3r_flow.workflow import merge_overrides, parse_settings, run_pipeline
         from merg3r_flow.workspace import Workspace
 
+        set_hint_style("run")  # fixes in error messages spell stage options as --set
         pipe = pipeline()
         layers: dict[str, dict] = {}
         if images is not None:
@@ -216,8 +218,10 @@ def build_demo_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
 
         from merg3r_flow.cli.eval import print_result_table
         from merg3r_flow.demo import run_demo
+        from merg3r_flow.errors import set_hint_style
         from merg3r_flow.workflow import parse_settings
 
+        set_hint_style("run")
         pipe = pipeline()
         result = run_demo(
             folder,

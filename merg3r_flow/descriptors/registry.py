@@ -16,10 +16,10 @@ from pydantic import BaseModel
 from merg3r_flow.descriptors.base import DescriptorBackend
 from merg3r_flow.errors import ConfigError
 
-DEFAULT_BACKEND = "aliked-vlad"
-"""The offline default, chosen by measured ordering quality (benchmarks/bench_ordering_quality.py:
-path/random step ratio 0.17 against 0.27 for histogram and 0.37 for tiny, geometric mean over
-10 synthetic and real scenes; see BENCHMARKS.md)."""
+DEFAULT_BACKEND = "local-vlad"
+"""The offline default: VLAD of embed's own local features, so that no image has its features
+extracted twice (ordering quality measured by benchmarks/bench_ordering_quality.py; see
+BENCHMARKS.md)."""
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,7 @@ class BackendSpec:
     options: Callable[[], type[BaseModel]]
     factory: Callable[[Any], DescriptorBackend]
     summary: str
+    from_local_features: bool = False
 
 
 def _tiny_options() -> type[BaseModel]:
@@ -67,6 +68,18 @@ def _vlad(o: Any) -> DescriptorBackend:
     return AlikedVladBackend(o)
 
 
+def _local_options() -> type[BaseModel]:
+    from merg3r_flow.descriptors.local_vlad import LocalVladOptions
+
+    return LocalVladOptions
+
+
+def _local(o: Any) -> Any:
+    from merg3r_flow.descriptors.local_vlad import LocalVladBackend
+
+    return LocalVladBackend(o)
+
+
 def _dino_options() -> type[BaseModel]:
     from merg3r_flow.descriptors.dinov2 import Dinov2Options
 
@@ -80,6 +93,12 @@ def _dino(o: Any) -> DescriptorBackend:
 
 
 BACKENDS: dict[str, BackendSpec] = {
+    "local-vlad": BackendSpec(
+        _local_options,
+        _local,
+        "VLAD over embed's own local features (embed.features), per-collection codebook",
+        from_local_features=True,
+    ),
     "aliked-vlad": BackendSpec(
         _vlad_options, _vlad, "VLAD over ALIKED features, per-collection codebook (offline)"
     ),

@@ -138,13 +138,13 @@ def _points2d(
     if keypoint_id.size:
         if int(keypoint_id.max()) >= len(kps):
             raise InputError(
-                f"match/features.zarr: image {image_id} has {len(kps)} keypoints but the BA "
+                f"embed/features.zarr: image {image_id} has {len(kps)} keypoints but the BA "
                 f"observes keypoint {int(keypoint_id.max())}; rerun match and later stages"
             )
         gap = float(np.abs(kps[keypoint_id] - xy).max())
         if gap > KEYPOINT_TOLERANCE:
             raise InputError(
-                f"match/features.zarr: keypoints of image {image_id} differ from the BA "
+                f"embed/features.zarr: keypoints of image {image_id} differ from the BA "
                 f"observations by {gap:.3g} px; rerun match and later stages"
             )
     return kps, keypoint_id

@@ -71,7 +71,7 @@ class KeptObservations:
 
     Attributes:
         track_id, image_id: [O] int64.
-        keypoint_id: [O] int64 keypoint id in ``match/features.zarr``.
+        keypoint_id: [O] int64 keypoint id in ``embed/features.zarr``.
         xy: [O, 2] float64 original pixels, OpenCV centres.
         error_after: [O] float32 reprojection error after BA, pixels.
         total: number of rows in the table (kept or not).

@@ -18,6 +18,17 @@ EXTRACTORS: dict[str, type] = {
 
 DEFAULT_EXTRACTOR = "aliked"
 
+#: per extractor, (keypoints kept, extraction longest side in px) when not given: the paper's
+#: 4,096 ALIKED keypoints at 1,024 px; COLMAP's own 8,192 SIFT features at the 1,600 px that
+#: the colmap backend gave COLMAP before features were shared (COLMAP keeps the larger-scale
+#: SIFT features when it must drop some, so fewer would drop the most precise ones)
+EXTRACTOR_DEFAULTS: dict[str, tuple[int, int]] = {
+    "aliked": (4096, 1024),
+    "disk": (4096, 1024),
+    "sift": (8192, 1600),
+    "superpoint": (4096, 1024),
+}
+
 
 def make_extractor(options: FeatureOptions | None = None) -> FeatureExtractor:
     """Build (and load, once) the extractor named by ``options.name``."""

@@ -1,16 +1,33 @@
-"""OpenCV SIFT: the fast CPU fallback (RootSIFT descriptors, 128-d, unit L2 norm)."""
+"""SIFT: COLMAP's own extractor (through pycolmap), the CPU default.
+
+COLMAP's SIFT rather than OpenCV's: on a synthetic room the subsets it gives the colmap backend
+reconstruct as well as COLMAP's own pipeline (median rotation error 0.16 deg), where OpenCV's
+SIFT (contrast threshold 0.01, precise upscale) gave 0.43 deg; it is about 2.7x slower
+(0.38 s against 0.14 s per 640 x 480 image on one core), which threads over images recover.
+
+Descriptors are COLMAP's (L1-normalised, square-rooted: RootSIFT, unit L2 norm, 128-d float);
+keypoints are shifted from COLMAP's pixel convention (centre of the top-left pixel at
+(0.5, 0.5)) to ours (OpenCV: (0, 0)); the score is the keypoint scale (COLMAP keeps the
+larger-scale features when it has to drop some). The image is converted to grey with COLMAP's
+luminance weights.
+"""
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 
 from merg3r_flow.features.base import (
     FeatureOptions,
     Features,
-    keep_strongest,
-    prepare,
+    check_image,
+    downscale,
     to_original,
 )
+
+#: Rec. 601 luminance, what COLMAP's Bitmap uses to make a grey image
+LUMINANCE = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 def root_sift(descriptors: np.ndarray) -> np.ndarray:
@@ -20,14 +37,52 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     return np.sqrt(d).astype(np.float32)
 
 
+def grey(image: np.ndarray) -> np.ndarray:
+    """[H, W] uint8 luminance of an RGB uint8 [H, W, 3] image."""
+    return np.ascontiguousarray(
+        np.clip(np.round(image.astype(np.float32) @ LUMINANCE), 0, 255).astype(np.uint8)
+    )
+
+
 class SiftExtractor:
-    """OpenCV SIFT keypoints (response as score) with RootSIFT descriptors."""
+    """COLMAP SIFT keypoints (scale as score) with its RootSIFT descriptors.
+
+    One pycolmap extractor per thread is created on first use (the extractor keeps state), so
+    that images can be extracted in parallel threads (pycolmap releases the GIL).
+    """
 
     name = "sift"
     descriptor_dim = 128
+    device = "cpu"
 
     def __init__(self, options: FeatureOptions | None = None) -> None:
+        import threading
+
+        import pycolmap  # noqa: F401  # here, in the caller's thread: see cli.app's finder
+
         self.options = options or FeatureOptions(name="sift")
+        self._local = threading.local()
+
+    def _sift(self, max_keypoints: int) -> object:
+        cache = getattr(self._local, "sift", None)
+        if cache is not None and cache[0] == max_keypoints:
+            return cache[1]
+        import pycolmap
+
+        options = pycolmap.FeatureExtractionOptions()
+        options.num_threads = 1
+        options.max_image_size = 1 << 16  # the image is already at its extraction size
+        options.sift.max_num_features = int(max_keypoints)
+        level = pycolmap.logging.minloglevel
+        pycolmap.logging.minloglevel = 2  # not its "Creating SIFT CPU feature extractor"
+        try:
+            with warnings.catch_warnings():  # pycolmap.Sift: numpy in and out, kept for now
+                warnings.simplefilter("ignore", DeprecationWarning)
+                sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
+        finally:
+            pycolmap.logging.minloglevel = level
+        self._local.sift = (max_keypoints, sift)
+        return sift
 
     def extract(
         self,
@@ -36,21 +91,16 @@ class SiftExtractor:
         resize_max_side: int | None = None,
     ) -> Features:
         """Features of one RGB uint8 [H, W, 3] image (see :class:`Features`)."""
-        import cv2
-
-        small, sx, sy, (w, h), k = prepare(image, self.options, max_keypoints, resize_max_side)
-        gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
-        sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=0.01)
-        cv_kp, desc = sift.detectAndCompute(gray, None)
-        if desc is None or not cv_kp:
-            return Features(
-                np.zeros((0, 2), np.float32),
-                np.zeros((0, 128), np.float32),
-                np.zeros(0, np.float32),
-                (w, h),
-            )
-        # OpenCV keypoint coordinates already use pixel centres at integers.
-        kp = np.array([p.pt for p in cv_kp], np.float32)
-        sc = np.array([p.response for p in cv_kp], np.float32)
-        kp, desc, sc = keep_strongest(kp, root_sift(desc), sc, k)
-        return Features(to_original(kp, sx, sy), desc, sc, (w, h))
+        image = check_image(image)
+        h, w = image.shape[:2]
+        k = max_keypoints or self.options.max_keypoints
+        small, sx, sy = downscale(image, resize_max_side or self.options.resize_max_side)
+        keypoints, descriptors = self._sift(k).extract(grey(small))  # type: ignore[attr-defined]
+        keypoints = np.asarray(keypoints, np.float32).reshape(-1, 4)
+        kp = keypoints[:, :2] - 0.5  # COLMAP centres -> OpenCV centres
+        return Features(
+            to_original(kp, sx, sy),
+            np.asarray(descriptors, np.float32).reshape(-1, 128),
+            keypoints[:, 2].copy(),
+            (w, h),
+        )

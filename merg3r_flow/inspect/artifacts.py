@@ -49,6 +49,8 @@ from merg3r_flow.schemas.matching import (
     MatchPairRow,
     MatchRow,
     ObservationRow,
+    SubsetMatchRow,
+    SubsetPairRow,
     TrackRow,
 )
 
@@ -70,6 +72,7 @@ class ArtifactSpec:
 STAGE_ARTIFACTS: dict[str, tuple[ArtifactSpec, ...]] = {
     "embed": (
         ArtifactSpec("catalog.parquet", "table", CatalogRow),
+        ArtifactSpec("features.zarr", "zarr", FeaturesGroup),
         ArtifactSpec("descriptors.zarr", "zarr", DescriptorsGroup),
     ),
     "order": (
@@ -77,14 +80,17 @@ STAGE_ARTIFACTS: dict[str, tuple[ArtifactSpec, ...]] = {
         ArtifactSpec("similarity.zarr", "zarr", SimilarityGroup),
     ),
     "partition": (ArtifactSpec("subsets.parquet", "table", SubsetRow),),
-    "infer-subset": (ArtifactSpec("subset_*/prediction.zarr", "zarr", SubsetPredictionGroup),),
+    "infer-subset": (
+        ArtifactSpec("subset_*/prediction.zarr", "zarr", SubsetPredictionGroup),
+        ArtifactSpec("subset_*/pairs.parquet", "table", SubsetPairRow),
+        ArtifactSpec("subset_*/matches.parquet", "table", SubsetMatchRow),
+    ),
     "align": (
         ArtifactSpec("subsets.parquet", "table", AlignedSubsetRow),
         ArtifactSpec("pairs.parquet", "table", AlignedPairRow),
         ArtifactSpec("cameras.parquet", "table", AlignedCameraRow),
     ),
     "match": (
-        ArtifactSpec("features.zarr", "zarr", FeaturesGroup),
         ArtifactSpec("pairs.parquet", "table", MatchPairRow),
         ArtifactSpec("matches.parquet", "table", MatchRow),
     ),

@@ -288,7 +288,7 @@ def match_summary(ws: Workspace) -> dict[str, Any]:
 
     d = ws.stage_dir("match")
     pairs = read_table(d / "pairs.parquet", MatchPairRow)
-    group, attrs = open_zarr(d / "features.zarr", FeaturesGroup)
+    group, attrs = open_zarr(ws.stage_dir("embed") / "features.zarr", FeaturesGroup)
     offsets = np.asarray(group["offsets"][:], dtype=np.int64)
     raw = _column(pairs, "raw_matches").astype(np.int64)
     verified = _column(pairs, "verified_matches").astype(np.int64)

@@ -54,14 +54,17 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
         data,
     )
     w = root / "w"
-    assert cli("embed", w, "--images", data / "images", "--backend", "histogram") == 0
+    assert (
+        cli("embed", w, "--images", data / "images", "--backend", "histogram", "--features", "sift")
+        == 0
+    )
     assert cli("order", w) == 0
     assert cli("partition", w, "--subset-size", "10", "--overlap", "4") == 0
     noise = {"rotation_noise_deg": 0.5, "translation_noise": 0.005, "focal_error": 0.03}
     (w / "merg3r.yaml").write_text(json.dumps({"infer-subset": {"backend_options": noise}}))
     assert cli("infer-subset", w, "--backend", "simulated") == 0
     assert cli("align", w) == 0
-    assert cli("match", w, "--features", "sift") == 0
+    assert cli("match", w) == 0
     assert cli("track", w) == 0
     assert cli("bundle-adjust", w) == 0
     return w

@@ -280,3 +280,29 @@ def test_bad_inputs() -> None:
     with pytest.raises(InputError, match="2\\+ cameras"):
         bundle_adjust(one, BAOptions())
     assert isinstance(p, BAProblem)
+
+
+def test_adam_matches_torch_optim_adam_step_for_step() -> None:
+    """Our Adam (written out to avoid importing torch.optim) is torch's update exactly."""
+    import math
+
+    import torch
+
+    from merg3r_flow.bundle.adam import Adam
+
+    torch.manual_seed(0)
+    ours_p = [torch.randn(7, dtype=torch.float64, requires_grad=True) for _ in range(2)]
+    ref_p = [p.detach().clone().requires_grad_(True) for p in ours_p]
+    ours, ref = Adam(ours_p), torch.optim.Adam(ref_p, lr=0.01)
+    for step in range(40):
+        lr = 0.01 * (1 + math.cos(math.pi * step / 40)) / 2
+        for group in ref.param_groups:
+            group["lr"] = lr
+        ours.zero_grad()
+        (ours_p[0] ** 3 + ours_p[1].sin()).sum().backward()
+        ours.step(lr)
+        ref.zero_grad()
+        (ref_p[0] ** 3 + ref_p[1].sin()).sum().backward()
+        ref.step()
+    for a, b in zip(ours_p, ref_p, strict=True):  # torch's foreach kernels round differently
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

@@ -56,6 +56,7 @@ def cuda(monkeypatch: pytest.MonkeyPatch):
 def test_device_kind() -> None:
     assert device_kind("cpu") == "cpu"
     assert device_kind("cuda:1") == "cuda"
+    assert device_kind("cpu:0") == "cpu"
     with pytest.raises(ConfigError, match="--device 'tpu'"):
         device_kind("tpu")
 

@@ -29,10 +29,9 @@ def make(data: Path, work: Path, *flags: str, **variables: str) -> str:
         f"DATA={data}",
         f"WORK={work}",
         f"MERG3R={merg3r}",
-        "EMBED_ARGS=--backend histogram",
+        "EMBED_ARGS=--backend histogram --features sift",
         "PARTITION_ARGS=--subset-size 6 --overlap 2",
         "INFER_ARGS=--backend simulated",
-        "MATCH_ARGS=--features sift",
         "BA_ARGS=--iterations 30",
     ]
     args += [f"{k}={v}" for k, v in variables.items()]

@@ -16,7 +16,7 @@ FAST = [
     "--set", "embed.backend=histogram",
     "--set", "partition.subset_size=6",
     "--set", "partition.overlap=2",
-    "--set", "match.features=sift",
+    "--set", "embed.features=sift",
 ]  # fmt: skip
 
 
@@ -41,12 +41,11 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_parse_settings_types_and_errors() -> None:
     pipe = default_pipeline()
     got = parse_settings(
-        ["partition.subset_size=60", "match.features=sift", "embed.skip-bad=true"], pipe
+        ["partition.subset_size=60", "embed.features=sift", "embed.skip-bad=true"], pipe
     )
     assert got == {
         "partition": {"subset_size": 60},
-        "match": {"features": "sift"},
-        "embed": {"skip_bad": True},
+        "embed": {"features": "sift", "skip_bad": True},
     }
     assert parse_settings(["infer-subset.backend_options={noise: 1.5}"], pipe) == {
         "infer-subset": {"backend_options": {"noise": 1.5}}

@@ -9,9 +9,9 @@ import pytest
 from PIL import Image
 
 from merg3r_flow.descriptors import backend_names, compute_descriptors, create_backend
-from merg3r_flow.descriptors.aliked_vlad import kmeans, vlad
 from merg3r_flow.descriptors.driver import fit_sample_indices
 from merg3r_flow.descriptors.rescore import mnn_patch_score, rescore_candidates
+from merg3r_flow.descriptors.vlad import kmeans, vlad
 from merg3r_flow.errors import ConfigError, InputError
 
 
@@ -59,6 +59,37 @@ def test_aliked_vlad_backend() -> None:
     _check_similarity("aliked-vlad", clusters=8, max_keypoints=128, max_side=128)
 
 
+def test_local_vlad_aggregates_the_stored_local_features(tmp_path: Path) -> None:
+    """local-vlad describes images from embed's store (no second extraction): unit rows, each
+    place closest to its own moved view, deterministic; too few features is a clear error."""
+    from merg3r_flow.features import FeatureOptions
+    from merg3r_flow.features.store import FeatureStore, write_features
+
+    places = [_scene(s, 192, 256) for s in (1, 2, 3)]
+    images = places + [_shifted(p, 5) for p in places]
+    files = []
+    for i, im in enumerate(images):
+        Image.fromarray(im).save(tmp_path / f"{i}.png")
+        files.append((i, tmp_path / f"{i}.png"))
+    write_features(tmp_path / "f.zarr", files, FeatureOptions(name="sift", max_keypoints=256))
+    store = FeatureStore(tmp_path / "f.zarr")
+    backend = create_backend("local-vlad", {"clusters": 8})
+    dim = backend.dimension(store.attrs.descriptor_dim)
+    assert dim == 8 * 128
+    out = np.zeros((6, dim), np.float32)
+    backend.describe_store(store, out)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
+    sim = out[:3] @ out[3:].T
+    for i in range(3):
+        assert sim[i, i] > max(sim[i, j] for j in range(3) if j != i)
+    again = np.zeros_like(out)
+    create_backend("local-vlad", {"clusters": 8}).describe_store(store, again)
+    np.testing.assert_array_equal(out, again)
+    with pytest.raises(ConfigError, match="codewords of local-vlad"):
+        options = {"clusters": 64, "fit_descriptors_per_image": 8}  # 48 samples
+        create_backend("local-vlad", options).describe_store(store, np.zeros((6, 64 * 128)))
+
+
 def test_aliked_vlad_codebook_deterministic() -> None:
     imgs = [_scene(s) for s in (4, 5)]
     codebooks = []
@@ -87,7 +118,7 @@ def test_kmeans_and_vlad_known_answer() -> None:
 
 
 def test_registry_errors() -> None:
-    assert backend_names() == ["aliked-vlad", "dinov2", "histogram", "tiny"]
+    assert backend_names() == ["aliked-vlad", "dinov2", "histogram", "local-vlad", "tiny"]
     with pytest.raises(ConfigError, match=r"unknown descriptor backend 'nope'.*aliked-vlad"):
         create_backend("nope")
     with pytest.raises(ConfigError, match="'side'"):

@@ -173,7 +173,20 @@ def make_scene(root: Path, frames: int = 20, depth_max_side: int = 80) -> tuple[
     )
     w = root / "w"
     pipe = pipeline()
-    assert cli(pipe, "embed", w, "--images", data / "images", "--backend", "histogram") == 0
+    assert (
+        cli(
+            pipe,
+            "embed",
+            w,
+            "--images",
+            data / "images",
+            "--backend",
+            "histogram",
+            "--features",
+            "sift",
+        )
+        == 0
+    )
     assert cli(pipe, "order", w) == 0
     assert cli(pipe, "partition", w, "--subset-size", "10", "--overlap", "3") == 0
     noise = {
@@ -184,7 +197,7 @@ def make_scene(root: Path, frames: int = 20, depth_max_side: int = 80) -> tuple[
     (w / "merg3r.yaml").write_text(json.dumps({"infer-subset": {"backend_options": noise}}))
     assert cli(pipe, "infer-subset", w, "--backend", "simulated") == 0
     assert cli(pipe, "align", w) == 0
-    assert cli(pipe, "match", w, "--features", "sift") == 0
+    assert cli(pipe, "match", w) == 0
     assert cli(pipe, "track", w) == 0
     return data, w
 

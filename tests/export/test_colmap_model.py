@@ -109,11 +109,11 @@ def test_all_keypoints_link_the_observed_ones(
 ) -> None:
     import pycolmap
 
-    from merg3r_flow.stages.match import FeatureStore
+    from merg3r_flow.features.store import FeatureStore
 
     _, w = export_scene
     bundle, _ = _bundle(w, tmp_path)
-    store = FeatureStore(w / "match" / "features.zarr")
+    store = FeatureStore(w / "embed" / "features.zarr")
     rec, counts, _ = _export(w, tmp_path, bundle, keypoints="all", keypoints_of=store.keypoints)
     obs = bundle.observations
     total = 0

@@ -293,7 +293,7 @@ def _run_scene(root: Path) -> tuple[Path, Path]:
     sets = {
         "embed.backend": "histogram", "embed.skip_bad": "true", "order.outliers": "false",
         "partition.subset_size": "6", "partition.overlap": "2",
-        "infer-subset.backend": "simulated", "match.features": "sift",
+        "infer-subset.backend": "simulated", "embed.features": "sift",
         "bundle-adjust.iterations": "30",
     }  # fmt: skip
     argv = ["run", str(images), "-w", str(w)]

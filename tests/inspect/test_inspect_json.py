@@ -173,7 +173,7 @@ def test_inspect_one_stage_and_the_terminal_tables(
     assert doc["eval"] is None
     assert cli("inspect", workspace, "match") == 0
     out = capsys.readouterr().out
-    for text in ("match", "fresh", "features.zarr", "verified_ratio", "keypoints"):
+    for text in ("match", "fresh", "pairs.parquet", "verified_ratio", "keypoints"):
         assert text in out
     assert cli("inspect", workspace, "nosuchstage") == 2
     assert "unknown stage 'nosuchstage'" in capsys.readouterr().err
@@ -184,8 +184,7 @@ def test_damaged_and_missing_artifacts_are_reported(
 ) -> None:
     w = workspace_copy
     (w / "align" / "pairs.parquet").write_bytes(b"not a parquet file")
-    arr = w / "match" / "features.zarr" / "offsets" / "zarr.json"
-    arr.write_text("{ broken")
+    (w / "match" / "pairs.parquet").write_bytes(b"broken")
     import shutil
 
     shutil.rmtree(w / "export")
@@ -201,8 +200,8 @@ def test_damaged_and_missing_artifacts_are_reported(
     assert "pairs.parquet" in align["summary_error"]
 
     match = {a["path"]: a for a in by["match"]["artifacts"]}
-    assert not match["features.zarr"]["ok"]
-    assert "features.zarr" in match["features.zarr"]["error"]
+    assert not match["pairs.parquet"]["ok"]
+    assert "unreadable Parquet" in match["pairs.parquet"]["error"]
     assert by["match"]["summary_error"] is not None
 
     assert by["export"]["state"] == "missing"

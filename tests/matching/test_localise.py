@@ -143,7 +143,7 @@ def lossy(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     (w).mkdir()
     (w / "merg3r.yaml").write_text(json.dumps({
         "infer-subset": {"backend": "simulated", "backend_options": options},
-        "match": {"features": "sift"}, "export": {"dense": False},
+        "embed": {"features": "sift"}, "export": {"dense": False},
         "partition": {"subset_size": 20},
     }))  # fmt: skip
     assert cli("run", data / "images", "-w", w) == 0

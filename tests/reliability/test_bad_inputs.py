@@ -173,7 +173,7 @@ def test_disconnected_scene_reconstructs_the_largest_group(
 
     images = _two_places(tmp_path)
     w = tmp_path / "w"
-    argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
+    argv = ["--set", "embed.features=sift", "--set", "export.dense=false"]
     argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
     capsys.readouterr()
     assert cli("run", images, "-w", w, *argv) == 0
@@ -213,7 +213,10 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
 
     images = _two_places(tmp_path)
     w = tmp_path / "w"
-    argv = ["--set", "match.features=sift", "--set", "export.dense=false"]
+    argv = ["--set", "embed.features=sift", "--set", "export.dense=false"]
+    # the split is what is tested: aliked-vlad's descriptors separate the two places here
+    # (local-vlad's SIFT VLAD, the default, links them at 0.069, just over its group threshold)
+    argv += ["--set", "embed.backend=aliked-vlad"]
     argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
     argv += ["--set", "partition.subset_size=20", "--set", "partition.split_groups=true"]
     argv += ["--accept-partial"]  # one of two places: possibly under half of the images

@@ -47,7 +47,10 @@ def partitioned(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         data,
     )
     w = root / "w"
-    assert cli("embed", w, "--images", data / "images", "--backend", "histogram") == 0
+    assert (
+        cli("embed", w, "--images", data / "images", "--backend", "histogram", "--features", "sift")
+        == 0
+    )
     assert cli("order", w) == 0
     assert cli("partition", w, "--subset-size", "30", "--overlap", "5") == 0
     return data, w

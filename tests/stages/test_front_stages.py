@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from merg3r_flow.cli.app import build_app, run_cli
+from merg3r_flow.devices import cuda_available
 from merg3r_flow.schemas.artifacts import (
     CatalogRow,
     DescriptorsGroup,
@@ -47,7 +48,12 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_front_half_end_to_end(scene: Path, tmp_path: Path) -> None:
     w = tmp_path / "w"
-    assert cli("embed", w, "--images", scene / "images", "--backend", "histogram") == 0
+    assert (
+        cli(
+            "embed", w, "--images", scene / "images", "--backend", "histogram", "--features", "sift"
+        )
+        == 0
+    )
     assert cli("order", w) == 0
     assert cli("partition", w, "--subset-size", "10", "--overlap", "3") == 0
 
@@ -92,7 +98,12 @@ def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> No
     from merg3r_flow.workspace import Workspace
 
     w = tmp_path / "w"
-    assert cli("embed", w, "--images", scene / "images", "--backend", "histogram") == 0
+    assert (
+        cli(
+            "embed", w, "--images", scene / "images", "--backend", "histogram", "--features", "sift"
+        )
+        == 0
+    )
     assert cli("order", w) == 0
     order_dir = tmp_path / "order"
     shutil.copytree(w / "order", order_dir)
@@ -162,7 +173,7 @@ def test_bad_inputs_are_one_line_errors(
     assert "embed needs the input images: pass --images" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert cli("embed", w, "--images", empty, "--backend", "tiny") == 2
+    assert cli("embed", w, "--images", empty, "--backend", "tiny", "--features", "sift") == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and str(empty) in err and len(err.strip().splitlines()) == 1
     assert cli("embed", w, "--images", tmp_path / "absent") == 2
@@ -246,8 +257,13 @@ def test_default_backend_on_a_real_scene(shared_data: Path, tmp_path: Path) -> N
 def test_device_option(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     w = tmp_path / "w"
     images = scene / "images"
-    assert cli("embed", w, "--images", images, "--backend", "histogram", "--device", "cuda") == 2
-    assert "runs on the CPU only; drop --device cuda" in capsys.readouterr().err
+    argv = ("--backend", "histogram", "--features", "sift", "--device", "cuda")
+    assert cli("embed", w, "--images", images, *argv) == 2
+    err = capsys.readouterr().err
+    if cuda_available():  # the descriptor backend cannot use it
+        assert "runs on the CPU only; drop --device cuda" in err
+    else:  # an explicit CUDA device that is not there: said at once, in one line
+        assert "--device cuda: no CUDA device" in err and len(err.strip().splitlines()) == 1
     assert cli("embed", w, "--images", images, "--backend", "histogram", "--device", "cpu") == 0
     assert cli("order", w, "--help") == 0
     assert "--device" not in capsys.readouterr().out

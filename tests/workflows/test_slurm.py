@@ -24,13 +24,12 @@ MERG3R = Path(sys.executable).with_name("merg3r")
 CONFIG = """\
 embed:
   backend: histogram
+  features: sift
 partition:
   subset_size: 6
   overlap: 2
 infer-subset:
   backend: simulated
-match:
-  features: sift
 """
 
 

@@ -1,0 +1,159 @@
+"""A COLMAP database built from ``embed``'s local features (no second feature extraction).
+
+:func:`write_feature_database` adds, for each image of a subset, its camera (one shared or one
+per image), a trivial rig and a frame (COLMAP 4's data model), the image, its keypoints and,
+for SIFT, its descriptors, so that COLMAP's own matcher and verification can run on them. Other
+features (ALIKED, DISK, SuperPoint) have no COLMAP matcher that runs offline: their pairs are
+matched by our matcher and written with :func:`write_pair_matches`, then verified by
+``pycolmap.verify_matches``.
+
+Keypoint ``k`` of an image in the database is keypoint ``k`` of the image in
+``embed/features.zarr``, so verified matches read back by :func:`read_verified_matches` index
+the shared features directly. COLMAP's pixel convention puts the centre of the top-left pixel
+at (0.5, 0.5); ours (OpenCV) at (0, 0): keypoints are written shifted by +0.5.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from merg3r_flow.features.base import Features
+
+#: COLMAP's pixel centre minus ours (OpenCV)
+COLMAP_PIXEL_SHIFT = 0.5
+
+
+def sift_to_colmap(descriptors: np.ndarray) -> np.ndarray:
+    """[K, 128] unit-norm RootSIFT float descriptors -> COLMAP's uint8 SIFT descriptors.
+
+    COLMAP normalises its SIFT descriptors the same way (L1, square root: unit L2 norm) and
+    stores ``round(512 * d)`` clipped to [0, 255].
+    """
+    d = np.asarray(descriptors, np.float32)
+    return np.clip(np.round(d * 512.0), 0, 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class DatabaseImages:
+    """What :func:`write_feature_database` wrote.
+
+    Attributes:
+        names: T image names in the database (subset position order).
+        image_ids: [T] COLMAP image ids.
+        camera_ids: [T] COLMAP camera ids (all equal for a shared camera).
+    """
+
+    names: list[str]
+    image_ids: np.ndarray
+    camera_ids: np.ndarray
+
+
+def write_feature_database(
+    pycolmap: ModuleType,
+    database: Path,
+    features: Sequence[Features],
+    camera_model: str,
+    single_camera: bool,
+    with_descriptors: bool,
+) -> DatabaseImages:
+    """Create ``database`` with one image per entry of ``features`` (subset order).
+
+    Args:
+        pycolmap: the pycolmap module.
+        database: path of the new SQLite database.
+        features: per image, its features at original resolution (keypoints in OpenCV pixels).
+        camera_model: COLMAP model name, e.g. ``SIMPLE_RADIAL``; each camera starts at
+            COLMAP's default focal length guess (1.2 x the longest side) at original size.
+        single_camera: one camera for every image (they must all have the same size).
+        with_descriptors: also write the descriptors (SIFT only: COLMAP's uint8 form).
+
+    Returns:
+        the names and ids written (names are ``000000.png`` ... by subset position).
+    """
+    db = pycolmap.Database.open(str(database))
+    names, image_ids, camera_ids = [], [], []
+    shared: int | None = None
+    try:
+        for i, feats in enumerate(features):
+            w, h = (int(v) for v in feats.image_size)
+            if shared is None or not single_camera:
+                camera = pycolmap.Camera.create_from_model_name(
+                    0, camera_model, 1.2 * max(w, h), w, h
+                )
+                camera_id = int(db.write_camera(camera))
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id))
+                rig_id = int(db.write_rig(rig))
+                shared = camera_id
+            camera_id = shared
+            name = f"{i:06d}.png"
+            image_id = int(db.write_image(pycolmap.Image(name=name, camera_id=camera_id)))
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+            frame.add_data_id(pycolmap.data_t(sensor, image_id))
+            db.write_frame(frame)
+            db.write_keypoints(
+                image_id, np.asarray(feats.keypoints, np.float32) + COLMAP_PIXEL_SHIFT
+            )
+            if with_descriptors:
+                data = sift_to_colmap(feats.descriptors)
+                descriptors = pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, data)
+                db.write_descriptors(image_id, descriptors)
+            names.append(name)
+            image_ids.append(image_id)
+            camera_ids.append(camera_id)
+    finally:
+        db.close()
+    return DatabaseImages(names, np.asarray(image_ids, np.int64), np.asarray(camera_ids, np.int64))
+
+
+def write_pair_matches(
+    pycolmap: ModuleType,
+    database: Path,
+    images: DatabaseImages,
+    pairs: np.ndarray,
+    matches: Sequence[np.ndarray],
+) -> None:
+    """Write putative matches (not yet verified) of subset-position ``pairs`` [P, 2].
+
+    Args:
+        matches: per pair, [M, 2] keypoint indices (first image, second image).
+    """
+    db = pycolmap.Database.open(str(database))
+    try:
+        for (i, j), m in zip(np.asarray(pairs).tolist(), matches, strict=True):
+            db.write_matches(
+                int(images.image_ids[i]), int(images.image_ids[j]), np.asarray(m, np.uint32)
+            )
+    finally:
+        db.close()
+
+
+def read_verified_matches(
+    pycolmap: ModuleType, database: Path, images: DatabaseImages, min_inliers: int
+) -> dict[tuple[int, int], np.ndarray]:
+    """(i, j) subset positions, i < j -> [M, 2] int32 verified inlier keypoint ids (of i, of
+    j), for every pair with at least ``min_inliers`` of them."""
+    position = {int(v): p for p, v in enumerate(images.image_ids.tolist())}
+    db = pycolmap.Database.open(str(database))
+    try:
+        pair_ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for pair_id, geometry in zip(pair_ids, geometries, strict=True):
+        a, b = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pair_id)))
+        m = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
+        if len(m) < min_inliers or a not in position or b not in position:
+            continue
+        i, j = position[a], position[b]
+        if i > j:
+            i, j, m = j, i, m[:, ::-1]
+        out[(i, j)] = np.ascontiguousarray(m, np.int32)
+    return out

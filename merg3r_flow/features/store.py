@@ -1,0 +1,198 @@
+"""The one on-disk store of local features: ``embed/features.zarr`` (:class:`FeaturesGroup`).
+
+``embed`` extracts every usable image's features once (:func:`write_features`); the colmap
+backend of ``infer-subset`` imports them into its COLMAP database, ``match`` matches them,
+``track`` and ``export`` read keypoints by id (:class:`FeatureStore`). Keypoints are in pixels
+of the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (0, 0)).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+
+from merg3r_flow.features.base import FeatureOptions, Features
+
+V = TypeVar("V")
+
+#: name of the store inside the ``embed`` stage directory
+FEATURES_ZARR = "features.zarr"
+
+
+class LRU(Generic[V]):
+    """A tiny least-recently-used cache of ``load(key)`` results."""
+
+    def __init__(self, load: Callable[[int], V], size: int) -> None:
+        self._load, self._size = load, size
+        self._items: OrderedDict[int, V] = OrderedDict()
+
+    def __getitem__(self, key: int) -> V:
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        value = self._load(key)
+        self._items[key] = value
+        if len(self._items) > self._size:
+            self._items.popitem(last=False)
+        return value
+
+
+def features_path(embed_dir: Path) -> Path:
+    """Where ``embed`` wrote the local features."""
+    return Path(embed_dir) / FEATURES_ZARR
+
+
+def write_features(
+    path: Path,
+    items: Sequence[tuple[int, Path]],
+    options: FeatureOptions,
+    progress: Callable[[int, int], None] | None = None,
+    load: Callable[[Path], np.ndarray] | None = None,
+) -> tuple[int, str]:
+    """Extract each image's features and append them to one ragged Zarr group at ``path``.
+
+    Memory holds one image and at most about 65,536 buffered keypoints, whatever N.
+
+    Args:
+        path: the ``features.zarr`` to write (atomically: nothing is left on failure).
+        items: (image_id, file) per image, in the row order of the store.
+        options: extractor and its options (``device`` already resolved).
+        progress: called as ``progress(done, total)`` after each image.
+        load: image file -> RGB uint8 [H, W, 3] (default: EXIF-oriented, alpha composited).
+
+    Returns:
+        (total keypoints, device the extractor ran on).
+    """
+    from merg3r_flow.features.registry import make_extractor
+    from merg3r_flow.imageio import load_rgb
+    from merg3r_flow.schemas.matching import FeaturesGroup
+    from merg3r_flow.store import zarr_writer
+
+    load = load or load_rgb
+    extractor = make_extractor(options)
+    dim = int(extractor.descriptor_dim)
+    attrs = FeaturesGroup(
+        extractor=options.name,
+        extractor_options=options.model_dump(mode="json"),
+        descriptor_dim=dim,
+        max_keypoints=options.max_keypoints,
+        resize_max_side=options.resize_max_side,
+    )
+    n = len(items)
+    chunk = 65536
+    offsets = np.zeros(n + 1, np.int64)
+    sizes = np.zeros((n, 2), np.int64)
+    with zarr_writer(path, FeaturesGroup, attrs) as group:
+        kp = group.create_array("keypoints", shape=(0, 2), dtype="float32", chunks=(chunk, 2))
+        desc = group.create_array(
+            "descriptors", shape=(0, dim), dtype="float16", chunks=(max(1024, chunk // dim), dim)
+        )
+        sc = group.create_array("scores", shape=(0,), dtype="float32", chunks=(chunk,))
+        buffers: list[Features] = []
+
+        def flush() -> None:
+            if buffers:
+                kp.append(np.concatenate([f.keypoints for f in buffers]))
+                desc.append(np.concatenate([f.descriptors for f in buffers]).astype(np.float16))
+                sc.append(np.concatenate([f.scores for f in buffers]))
+                buffers.clear()
+
+        def extract(item: tuple[int, Path]) -> Features:
+            return extractor.extract(load(item[1]))
+
+        for i, feats in enumerate(_in_order(extract, items, _workers(options))):
+            offsets[i + 1] = offsets[i] + len(feats)
+            sizes[i] = feats.image_size
+            buffers.append(feats)
+            if sum(len(f) for f in buffers) >= chunk:
+                flush()
+            if progress is not None:
+                progress(i + 1, n)
+        flush()
+        group.create_array("image_ids", data=np.asarray([i for i, _ in items], np.int64))
+        group.create_array("offsets", data=offsets)
+        group.create_array("sizes", data=sizes)
+    return int(offsets[-1]), str(getattr(extractor, "device", "cpu"))
+
+
+def _workers(options: FeatureOptions) -> int:
+    """Threads for extraction: every CPU this process may use for SIFT (OpenCV and the image
+    decoders release the GIL), one for the torch extractors (torch threads itself)."""
+    if options.name != "sift":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks on this platform
+        return max(1, os.cpu_count() or 1)
+
+
+def _in_order(
+    fn: Callable[[tuple[int, Path]], Features], items: Sequence[tuple[int, Path]], workers: int
+) -> Iterator[Features]:
+    """``fn`` of each item, in order, computed by ``workers`` threads at most ``2 * workers``
+    items ahead (memory stays bounded whatever N)."""
+    if workers <= 1:
+        yield from (fn(item) for item in items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(workers) as pool:
+        pending: deque[Future[Features]] = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+class FeatureStore:
+    """Reads one image's :class:`~merg3r_flow.features.Features` from ``features.zarr``
+    through an LRU cache of ``cache`` images."""
+
+    def __init__(self, path: Path, cache: int = 64) -> None:
+        from merg3r_flow.schemas.matching import FeaturesGroup
+        from merg3r_flow.store import open_zarr
+
+        self.path = Path(path)
+        self.group, self.attrs = open_zarr(path, FeaturesGroup)
+        self.image_ids = np.asarray(self.group["image_ids"][:], np.int64)
+        self.offsets = np.asarray(self.group["offsets"][:], np.int64)
+        self.sizes = np.asarray(self.group["sizes"][:], np.int64)
+        self.row = {int(i): n for n, i in enumerate(self.image_ids)}
+        self._cache: LRU[Any] = LRU(self._load, cache)
+
+    def __contains__(self, image_id: int) -> bool:
+        return int(image_id) in self.row
+
+    def _load(self, image_id: int) -> Features:
+        n = self.row[image_id]
+        a, b = int(self.offsets[n]), int(self.offsets[n + 1])
+        w, h = (int(v) for v in self.sizes[n])
+        return Features(
+            np.asarray(self.group["keypoints"][a:b], np.float32),
+            np.asarray(self.group["descriptors"][a:b], np.float32),
+            np.asarray(self.group["scores"][a:b], np.float32),
+            (w, h),
+        )
+
+    def features(self, image_id: int) -> Features:
+        """All features of an image (cached)."""
+        return self._cache[int(image_id)]
+
+    def keypoints(self, image_id: int) -> np.ndarray:
+        """[K, 2] keypoints of an image (uncached read)."""
+        n = self.row[int(image_id)]
+        return np.asarray(self.group["keypoints"][self.offsets[n] : self.offsets[n + 1]])
+
+    def descriptors(self, image_id: int) -> np.ndarray:
+        """[K, D] descriptors of an image (uncached read)."""
+        n = self.row[int(image_id)]
+        rows = self.group["descriptors"][self.offsets[n] : self.offsets[n + 1]]
+        return np.asarray(rows, np.float32)

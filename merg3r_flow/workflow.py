@@ -30,6 +30,7 @@ class StageReport:
     wall_time_s: float
     peak_rss_bytes: int
     summary: dict[str, Any]
+    failed: bool = False
 
 
 def parse_settings(items: Iterable[str], pipeline: Pipeline) -> dict[str, dict[str, Any]]:
@@ -132,17 +133,23 @@ def run_pipeline(
     reports = []
     for name in names:
         spec = pipeline.get(name)
-        outcome = run_stage(
-            ws,
-            pipeline,
-            name,
-            dict(overrides.get(name, {})),
-            force=force,
-            device=device if spec.uses_device else None,
-            log=log,
-            devices=devices if spec.fanned else None,
-            announce=False,
-        )
+        try:
+            outcome = run_stage(
+                ws,
+                pipeline,
+                name,
+                dict(overrides.get(name, {})),
+                force=force,
+                device=device if spec.uses_device else None,
+                log=log,
+                devices=devices if spec.fanned else None,
+                announce=False,
+            )
+        except Exception as exc:  # the table shows where the run stopped; the error is raised
+            failed = StageReport(name, False, f"failed: {exc}", 0.0, 0, {}, failed=True)
+            reports.append(failed)
+            on_stage(failed)
+            raise
         m = outcome.manifest
         report = StageReport(
             stage=name,

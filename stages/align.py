@@ -19,7 +19,8 @@ Writes: ``align/subsets.parquet``, ``align/pairs.parquet``, ``align/cameras.parq
 
 from __future__ import annotations
 
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -49,6 +50,26 @@ def _flat(values: object) -> list[float]:
     import numpy as np
 
     return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
+
+
+def no_frame_message(infer_dir: Path, views: dict[int, Any], workspace: Path) -> str:
+    """Why there is nothing to align, per subset, and what to try."""
+    from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
+    from merg3r_flow.store import open_zarr
+
+    reasons = []
+    for unit_dir in sorted(infer_dir.glob("subset_*")):
+        _group, attrs = open_zarr(unit_dir / "prediction.zarr", SubsetPredictionGroup)
+        n = len(views[attrs.subset_id].image_ids)
+        why = attrs.info.get("failure", "no frame registered")
+        reasons.append(f"subset {attrs.subset_id} ({n} images): {why}")
+    shown = "; ".join(reasons[:3]) + (f"; and {len(reasons) - 3} more" if len(reasons) > 3 else "")
+    return (
+        f"infer-subset registered no frame in its {len(reasons)} subset(s) ({shown}), so there "
+        "is nothing to align; a reconstruction needs at least 2 images that overlap (3 or more "
+        f"with good parallax): add views of the scene, or look at `merg3r inspect {workspace} "
+        "infer-subset`"
+    )
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -84,7 +105,7 @@ def run(ctx: StageContext) -> StageResult:
         raise InputError(f"{ctx.inputs['infer-subset']}: no subset predictions")
     registered = {s: v.image_ids[v.registered] for s, v in views.items()}
     if not any(len(r) for r in registered.values()):
-        raise InputError("no subset registered any frame: nothing to align")
+        raise InputError(no_frame_message(ctx.inputs["infer-subset"], views, ctx.workspace.root))
 
     pairs = []
     for a, b, _n in overlap_pairs(registered):

@@ -99,8 +99,8 @@ def _mean_by(index: np.ndarray, values: np.ndarray, size: int) -> tuple[np.ndarr
 
 def _known_intrinsics(ctx: StageContext, params: BundleAdjustParams, images: Any) -> Any:
     from merg3r_flow.bundle import intrinsics_from_colmap, intrinsics_from_exif
+    from merg3r_flow.catalog import image_paths
     from merg3r_flow.schemas.artifacts import CatalogRow
-    from merg3r_flow.stages.match import image_paths
     from merg3r_flow.store import read_table
 
     if params.intrinsics_from is None:

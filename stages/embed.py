@@ -173,6 +173,11 @@ def run(ctx: StageContext) -> StageResult:
     usable = scan.usable()
     if not usable:
         raise InputError(f"{source}: no usable image (found {len(scan.records)} image files)")
+    if len(usable) < 2:
+        raise InputError(
+            f"{source}: only 1 usable image ({usable[0].relpath}); a reconstruction needs at "
+            "least 2 overlapping images of the scene (3 or more with good parallax)"
+        )
     usable_ids = {r.image_id for r in usable}
     records = scan.records
     write_table(

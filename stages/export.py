@@ -143,13 +143,14 @@ def _origin(bundle: Any) -> np.ndarray:
 
 def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
     """(DenseResult, voxel edge used at the start) of the registered frames."""
+    from merg3r_flow.catalog import image_paths
     from merg3r_flow.errors import InputError, option_hint
     from merg3r_flow.export.dense import DenseOptions, build_dense, iter_frames, sample_spacing
     from merg3r_flow.export.voxel import VoxelAccumulator, auto_voxel_size
     from merg3r_flow.imageio import load_rgb
+    from merg3r_flow.matching.depth_source import DepthSource
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.results import read_aligned
-    from merg3r_flow.stages.match import DepthSource, image_paths
 
     params: ExportParams = ctx.params
     options = DenseOptions(

@@ -35,7 +35,8 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from merg3r_flow.features.store import LRU, FeatureStore, features_path
+from merg3r_flow.features.store import FeatureStore, features_path
+from merg3r_flow.matching.depth_source import DepthSource
 from merg3r_flow.matching.matchers import MatcherOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.results import AlignedImages, read_aligned
@@ -116,70 +117,6 @@ def weights_fingerprint(params: MatchParams) -> Mapping[str, str]:
         if path is not None and Path(path).is_file():
             out[key] = fingerprint_files(Path(path).parent, [Path(path).name])
     return out
-
-
-class DepthSource:
-    """Per image, the depth (and confidence) of its primary subset's prediction, world-scaled.
-
-    Depth maps are read one frame at a time from the subsets' ``prediction.zarr`` (chunked per
-    frame) through an LRU cache.
-    """
-
-    def __init__(
-        self, infer_dir: Path, align_dir: Path, images: AlignedImages, cache: int = 64
-    ) -> None:
-        from merg3r_flow.schemas.artifacts import AlignedSubsetRow, SubsetPredictionGroup
-        from merg3r_flow.store import open_zarr, read_table
-
-        subsets = read_table(align_dir / "subsets.parquet", AlignedSubsetRow).to_pylist()
-        self.scale = {r["subset_id"]: r["scale"] for r in subsets if r["aligned"]}
-        self.groups: dict[int, Any] = {}
-        self.frame: dict[int, dict[int, int]] = {}
-        for unit_dir in sorted(infer_dir.glob("subset_*")):
-            group, attrs = open_zarr(unit_dir / "prediction.zarr", SubsetPredictionGroup)
-            self.groups[attrs.subset_id] = group
-            ids = np.asarray(group["image_ids"][:], np.int64)
-            self.frame[attrs.subset_id] = {int(i): t for t, i in enumerate(ids)}
-        self.primary = {
-            int(i): int(s) for i, s in zip(images.image_ids, images.primary_subset, strict=True)
-        }
-        self._cache: LRU[Any] = LRU(self._load, cache)
-
-    def _load(self, image_id: int) -> Any:
-        from merg3r_flow.matching.verify import DepthView
-
-        s = self.primary.get(image_id)
-        if s is None or s not in self.groups or s not in self.scale:
-            return None
-        t = self.frame[s].get(image_id)
-        if t is None:
-            return None
-        group = self.groups[s]
-        depth = np.asarray(group["depth"][t], np.float32)
-        if not (depth > 0).any():
-            return None  # a sparse-depth backend without depth here: epipolar verification
-        return DepthView(
-            depth=depth,
-            pred_from_orig=np.asarray(group["pred_from_orig"][t], np.float64),
-            depth_scale=float(self.scale[s]),
-            confidence=np.asarray(group["confidence"][t], np.float32),
-        )
-
-    def view(self, image_id: int) -> Any:
-        """The :class:`~merg3r_flow.matching.verify.DepthView` of an image, or None."""
-        return self._cache[int(image_id)]
-
-
-def image_paths(embed_dir: Path) -> dict[int, Path]:
-    """image_id -> file path of every usable catalogued image."""
-    from merg3r_flow.catalog import check_relpath
-    from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
-    from merg3r_flow.store import open_zarr, read_table
-
-    _group, attrs = open_zarr(embed_dir / "descriptors.zarr", DescriptorsGroup)
-    root = Path(attrs.image_root)
-    catalog = read_table(embed_dir / "catalog.parquet", CatalogRow).to_pylist()
-    return {r["image_id"]: root / check_relpath(r["relpath"]) for r in catalog if r["usable"]}
 
 
 def select_pairs(ctx: StageContext, images: AlignedImages) -> tuple[np.ndarray, np.ndarray]:

@@ -148,8 +148,10 @@ def _flat(values: np.ndarray) -> list[float]:
 
 
 def run(ctx: StageContext) -> StageResult:
+    from merg3r_flow.catalog import image_paths
     from merg3r_flow.features.store import FeatureStore, features_path
     from merg3r_flow.imageio import load_rgb
+    from merg3r_flow.matching.depth_source import DepthSource
     from merg3r_flow.matching.verify import sample_grid
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.results import read_aligned
@@ -160,7 +162,6 @@ def run(ctx: StageContext) -> StageResult:
         ObservationRow,
         TrackRow,
     )
-    from merg3r_flow.stages.match import DepthSource, image_paths
     from merg3r_flow.store import read_table, write_rows, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks, sample_colours
     from merg3r_flow.tracks.positions import FROM_DEPTH

@@ -157,3 +157,35 @@ def read_verified_matches(
             i, j, m = j, i, m[:, ::-1]
         out[(i, j)] = np.ascontiguousarray(m, np.int32)
     return out
+
+
+def split_shared_camera(pycolmap: ModuleType, database: Path) -> int:
+    """Give every image its own camera (a copy of the one it shares, in a rig of its own),
+    keeping features, matches and two-view geometries; returns the cameras added."""
+    db = pycolmap.Database.open(str(database))
+    added = 0
+    try:
+        seen: set[int] = set()
+        frames = {int(d.id): f for f in db.read_all_frames() for d in f.image_ids}
+        for image in sorted(db.read_all_images(), key=lambda im: int(im.image_id)):
+            if int(image.camera_id) not in seen:
+                seen.add(int(image.camera_id))
+                continue
+            camera = db.read_camera(image.camera_id)
+            camera.camera_id = pycolmap.INVALID_CAMERA_ID
+            camera_id = int(db.write_camera(camera))
+            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+            rig = pycolmap.Rig()
+            rig.add_ref_sensor(sensor)
+            rig_id = int(db.write_rig(rig))
+            frame = frames[int(image.image_id)]
+            frame.rig_id = rig_id
+            frame.clear_data_ids()
+            frame.add_data_id(pycolmap.data_t(sensor, int(image.image_id)))
+            db.update_frame(frame)
+            image.camera_id = camera_id
+            db.update_image(image)
+            added += 1
+    finally:
+        db.close()
+    return added

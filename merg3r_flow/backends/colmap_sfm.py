@@ -54,6 +54,7 @@ from merg3r_flow.backends.colmap_convert import (
 from merg3r_flow.backends.colmap_db import (
     DatabaseImages,
     read_verified_matches,
+    split_shared_camera,
     write_feature_database,
     write_pair_matches,
 )
@@ -96,7 +97,7 @@ class Options(BaseModel):
         "auto",
         description="one camera for the subset or one per image; auto: one when every image "
         "has the same size and the same EXIF camera (make, model, focal length), else one per "
-        "image",
+        "image; without EXIF, one per image after all if mapping with one builds no model",
     )
     exif_focal_prior: bool = Field(
         True,
@@ -265,6 +266,12 @@ class Backend:
         same_size = bool(np.all(sfm_sizes == sfm_sizes[0]))
         exif = [exif_camera(p) for p in subset.paths]
         one_camera = same_size and len({(e.make_model, e.focal_mm) for e in exif}) == 1
+        # one camera only because nothing says otherwise (no EXIF): if mapping then builds no
+        # model, each image gets its own camera and mapping runs again, as COLMAP's own
+        # CameraMode.AUTO would have started (6 consecutive views of a 12-frame orbit: 0
+        # registered with one shared camera, 6 with one per image; a 24-frame room orbit the
+        # other way round: median rotation error 0.2 against 27 degrees)
+        guessed = one_camera and all(e.focal_mm is None and e.focal_35mm is None for e in exif)
         single = opt.shared_camera == "single" or (opt.shared_camera == "auto" and one_camera)
         if opt.shared_camera == "single" and not same_size:
             raise UserError(
@@ -353,10 +360,32 @@ class Backend:
         subset.say(
             f"{num_verified:,} pairs verified in {features_s - extract_s:.1f} s; {mapper} mapping"
         )
-        models = self._map(pycolmap, database, image_dir, out_dir, mapper)
-        models = {k: r for k, r in models.items() if r.num_reg_images() >= opt.min_model_size}
+        min_size = min(opt.min_model_size, t)  # two images are a model of a 2-image scene
+        models = self._map(pycolmap, database, image_dir, out_dir, mapper, min_size)
+        models = {k: r for k, r in models.items() if r.num_reg_images() >= min_size}
+        if not models and mapper == "global":  # GLOMAP gives up on some small or weak scenes
+            subset.say("global mapping built no model; incremental mapping")
+            shutil.rmtree(out_dir)
+            out_dir.mkdir()
+            mapper = "global, then incremental"
+            models = self._map(pycolmap, database, image_dir, out_dir, "incremental", min_size)
+            models = {k: r for k, r in models.items() if r.num_reg_images() >= min_size}
+        if not models and single and guessed and opt.shared_camera == "auto" and t > 1:
+            subset.say("no model with one shared camera; one camera per image")
+            split_shared_camera(pycolmap, database)
+            single = False
+            attempts = ("incremental",) if mapper == "incremental" else ("global", "incremental")
+            for attempt in attempts:
+                shutil.rmtree(out_dir)
+                out_dir.mkdir()
+                mapper = f"{attempt}, per-image cameras"
+                models = self._map(pycolmap, database, image_dir, out_dir, attempt, min_size)
+                models = {k: r for k, r in models.items() if r.num_reg_images() >= min_size}
+                if models:
+                    break
         if not models:
-            empty = self._empty(t, h, w, pred_from_orig, "mapping built no model")
+            reason = f"{mapper} mapping built no model of {min_size} or more images"
+            empty = self._empty(t, h, w, pred_from_orig, reason)
             empty.matches = handed_on
             return empty
         rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
@@ -401,7 +430,13 @@ class Backend:
         return prediction
 
     def _map(
-        self, pycolmap: ModuleType, database: Path, image_dir: Path, out_dir: Path, mapper: str
+        self,
+        pycolmap: ModuleType,
+        database: Path,
+        image_dir: Path,
+        out_dir: Path,
+        mapper: str,
+        min_model_size: int,
     ) -> dict[int, pycolmap.Reconstruction]:
         """Run ``mapper``; returns COLMAP's reconstructions by index (maybe none)."""
         opt = self.options
@@ -409,7 +444,7 @@ class Backend:
             options = pycolmap.GlobalPipelineOptions()
             options.num_threads = _threads(opt.num_threads)
             options.random_seed = opt.seed
-            options.min_model_size = opt.min_model_size
+            options.min_model_size = min_model_size
             options.mapper.num_threads = _threads(opt.num_threads)
             options.mapper.random_seed = opt.seed
             options.mapper.rotation_averaging.random_seed = opt.seed
@@ -420,7 +455,7 @@ class Backend:
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = _threads(opt.num_threads)
         options.random_seed = opt.seed
-        options.min_model_size = opt.min_model_size
+        options.min_model_size = min_model_size
         options.extract_colors = False
         options.mapper.num_threads = _threads(opt.num_threads)
         options.mapper.random_seed = opt.seed

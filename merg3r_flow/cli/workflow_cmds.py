@@ -38,13 +38,16 @@ def _reports_table(reports: list, title: str, workspace: Path | None = None) -> 
     for r in reports:
         table.add_row(
             r.stage,
-            "ran" if r.ran else "fresh",
+            "FAILED" if r.failed else "ran" if r.ran else "fresh",
             f"{r.wall_time_s:.1f}" if r.ran else "-",
             f"{r.peak_rss_bytes / 2**20:.0f}" if r.ran else "-",
             key_counts(r.summary),
         )
     total = sum(r.wall_time_s for r in reports)
     table.caption = f"{sum(r.ran for r in reports)} of {len(reports)} stages ran in {total:.1f} s"
+    failed = next((r for r in reports if r.failed), None)
+    if failed is not None:
+        table.caption += f"; {failed.stage} failed (the error is below)"
     Console(highlight=False).print(table)
     lost = _lost_images_line(reports, workspace or Path("W"))
     if lost:
@@ -99,6 +102,8 @@ def _partial_model_line(reports: list, minimum: float) -> str | None:
 def _live(report) -> None:
     from rich.console import Console
 
+    if report.failed:  # the error itself is printed once, last
+        return
     what = f"done in {report.wall_time_s:.1f} s ({report.reason})" if report.ran else "fresh"
     Console(highlight=False, stderr=True).print(f"[bold]{report.stage}[/bold]: {what}")
 

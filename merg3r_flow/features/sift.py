@@ -1,9 +1,15 @@
 """SIFT: COLMAP's own extractor (through pycolmap), the CPU default.
 
+:meth:`SiftExtractor.extract` does one decoded image. COLMAP's ``Sift`` class holds the GIL,
+so images are extracted one after another (about 0.35 s per 640 x 480 image). Reading them back
+from COLMAP's own multi-threaded ``extract_features`` was tried: as fast as COLMAP, but on a
+30-frame room in three subsets those features registered 22 of 30 images (AUC@30 51.5) where
+the same extractor image by image registered 30 (98.3), for a reason not found yet.
+
 COLMAP's SIFT rather than OpenCV's: on a synthetic room the subsets it gives the colmap backend
 reconstruct as well as COLMAP's own pipeline (median rotation error 0.16 deg), where OpenCV's
 SIFT (contrast threshold 0.01, precise upscale) gave 0.43 deg; it is about 2.7x slower
-(0.38 s against 0.14 s per 640 x 480 image on one core), which threads over images recover.
+(0.38 s against 0.14 s per 640 x 480 image on one core).
 
 Descriptors are COLMAP's (L1-normalised, square-rooted: RootSIFT, unit L2 norm, 128-d float);
 keypoints are shifted from COLMAP's pixel convention (centre of the top-left pixel at
@@ -45,11 +51,8 @@ def grey(image: np.ndarray) -> np.ndarray:
 
 
 class SiftExtractor:
-    """COLMAP SIFT keypoints (scale as score) with its RootSIFT descriptors.
-
-    One pycolmap extractor per thread is created on first use (the extractor keeps state), so
-    that images can be extracted in parallel threads (pycolmap releases the GIL).
-    """
+    """COLMAP SIFT keypoints (scale as score) with its RootSIFT descriptors (one pycolmap
+    extractor per thread, created on first use: it keeps state)."""
 
     name = "sift"
     descriptor_dim = 128

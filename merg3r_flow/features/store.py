@@ -8,10 +8,8 @@ of the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (
 
 from __future__ import annotations
 
-import os
-from collections import OrderedDict, deque
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -106,7 +104,7 @@ def write_features(
         def extract(item: tuple[int, Path]) -> Features:
             return extractor.extract(load(item[1]))
 
-        for i, feats in enumerate(_in_order(extract, items, _workers(options))):
+        for i, feats in enumerate(extract(item) for item in items):
             offsets[i + 1] = offsets[i] + len(feats)
             sizes[i] = feats.image_size
             buffers.append(feats)
@@ -119,37 +117,6 @@ def write_features(
         group.create_array("offsets", data=offsets)
         group.create_array("sizes", data=sizes)
     return int(offsets[-1]), str(getattr(extractor, "device", "cpu"))
-
-
-def _workers(options: FeatureOptions) -> int:
-    """Threads for extraction: every CPU this process may use for SIFT (OpenCV and the image
-    decoders release the GIL), one for the torch extractors (torch threads itself)."""
-    if options.name != "sift":
-        return 1
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # no affinity masks on this platform
-        return max(1, os.cpu_count() or 1)
-
-
-def _in_order(
-    fn: Callable[[tuple[int, Path]], Features], items: Sequence[tuple[int, Path]], workers: int
-) -> Iterator[Features]:
-    """``fn`` of each item, in order, computed by ``workers`` threads at most ``2 * workers``
-    items ahead (memory stays bounded whatever N)."""
-    if workers <= 1:
-        yield from (fn(item) for item in items)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(workers) as pool:
-        pending: deque[Future[Features]] = deque()
-        for item in items:
-            pending.append(pool.submit(fn, item))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
 
 
 class FeatureStore:

@@ -146,7 +146,7 @@ def test_missing_inputs_are_clear_errors(
     assert cli(PIPE, "export", w) == 2
     assert "run `merg3r bundle-adjust" in capsys.readouterr().err
     assert cli(PIPE, "bundle-adjust", w) == 0
-    from merg3r_flow.stages.match import image_paths
+    from merg3r_flow.catalog import image_paths
 
     moved = next(iter(image_paths(w / "embed").values()))  # the session scene's image
     backup = moved.with_suffix(".bak")

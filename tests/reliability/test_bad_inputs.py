@@ -61,11 +61,9 @@ def test_one_image_fails_with_a_clear_reason(
     shutil.copy(first, data / "images" / first.name)
     w = tmp_path / "w"
     assert cli("run", data / "images", "-w", w, *bc.FAST) == 2
-    err = _error(capsys)
-    assert "no two images share a matched feature" in err
-    assert "a scene needs at least two overlapping images" in err
-    assert (w / "track" / "manifest.json").is_file()  # every stage before it ran
-    assert not (w / "bundle-adjust" / "manifest.json").exists()
+    err = _error(capsys)  # said up front, by the first stage
+    assert "only 1 usable image" in err and "needs at least 2 overlapping images" in err
+    assert not (w / "embed" / "manifest.json").exists()
 
 
 def _tamper_keeping_size(zarr_path: Path) -> None:
@@ -135,7 +133,9 @@ def test_subsets_that_register_no_frame(
     out = capsys.readouterr().out
     assert "registered=0" in out
     assert cli("align", w) == 2
-    assert _error(capsys) == "error: no subset registered any frame: nothing to align"
+    err = _error(capsys)
+    assert err.startswith("error: infer-subset registered no frame in its 3 subset(s)")
+    assert "subset 0 (6 images)" in err and "nothing to align" in err
 
 
 def _two_places(tmp_path: Path) -> Path:

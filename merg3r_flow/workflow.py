@@ -164,6 +164,93 @@ def run_pipeline(
     return reports
 
 
+@dataclass(frozen=True)
+class PlanRow:
+    """What a run will do with one stage, decided before anything runs.
+
+    Attributes:
+        stage: the stage.
+        runs: whether it will run (False: fresh, kept).
+        reason: why (``parameters changed: subset_size: 60 -> 100``, ``upstream 'order' will
+            rerun``, ``never run``, ``up to date``).
+        replaces: it has a finished output that the run will replace.
+    """
+
+    stage: str
+    runs: bool
+    reason: str
+    replaces: bool
+
+
+def plan_run(
+    ws: Workspace,
+    pipeline: Pipeline,
+    overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    *,
+    upto: str | None = None,
+    force: bool = False,
+    device: str | None = None,
+) -> list[PlanRow]:
+    """Which stages :func:`run_pipeline` with these arguments will run, and why.
+
+    A stage whose upstream will rerun is planned to run too (it reruns unless that upstream
+    reproduces its output exactly, which the plan cannot know).
+    """
+    from merg3r_flow.staleness import (
+        StageState,
+        external_inputs,
+        pipeline_status,
+        resolve_with_defaults,
+        stage_state,
+    )
+
+    overrides = overrides or {}
+    current = {s.stage: s for s in pipeline_status(ws, pipeline)}
+    names = list(pipeline.names)
+    if upto is not None and upto in names:
+        names = names[: names.index(upto) + 1]
+    rows: list[PlanRow] = []
+    reruns: set[str] = set()
+    states: dict[str, StageState] = {}
+    for name in names:
+        spec = pipeline.get(name)
+        has_output = ws.manifest_path(name).is_file()
+        params, _chosen = resolve_with_defaults(
+            ws, spec, dict(overrides.get(name, {})), device=device
+        )
+        external = external_inputs(spec, params)
+        state = stage_state(ws, spec, params, {**current, **states}, external)
+        states[name] = state
+        upstream = [u for u in spec.upstream if u in reruns]
+        if force:
+            row = PlanRow(name, True, "forced", has_output)
+        elif state.state == "missing":
+            row = PlanRow(name, True, "never run", False)
+        elif state.state == "stale":
+            row = PlanRow(name, True, state.reason, has_output)
+        elif upstream:
+            row = PlanRow(name, True, f"upstream '{upstream[0]}' will rerun", has_output)
+        else:
+            row = PlanRow(name, False, state.reason, False)
+        if row.runs:
+            reruns.add(name)
+        rows.append(row)
+    return rows
+
+
+def plan_lines(rows: list[PlanRow]) -> list[str]:
+    """The plan in a few lines: the fresh stages in one, then one per stage that will run."""
+    kept = [r.stage for r in rows if not r.runs]
+    lines = [f"plan: {', '.join(kept)} fresh"] if kept else []
+    for r in rows:
+        if r.runs:
+            replaced = " (replaces its finished output)" if r.replaces else ""
+            lines.append(f"plan: {r.stage} will run: {r.reason}{replaced}")
+    if not any(r.runs for r in rows):
+        lines.append("plan: nothing to run")
+    return lines
+
+
 def key_counts(summary: Mapping[str, Any], limit: int = 4) -> str:
     """The first ``limit`` scalar entries of a stage summary, ``k=v`` joined by commas."""
     items = [

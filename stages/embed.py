@@ -1,11 +1,12 @@
 """Stage ``embed``: catalogue the input images, extract their local features once, and
 compute one global descriptor per image.
 
-The local features (``features``: ALIKED with a CUDA device, SIFT without) are the only
-extraction of the run: the colmap backend of ``infer-subset`` imports them into its COLMAP
-database, ``match`` matches them, and the default global descriptor (``local-vlad``) is their
-VLAD aggregate. Other descriptor backends (``histogram``, ``aliked-vlad``, ``dinov2``, ``tiny``)
-read the images again.
+The local features (``features``: ALIKED with a CUDA device, SIFT without) are extracted once
+for every later use: ``match`` matches them, ``track`` and ``export`` read their keypoints, the
+default global descriptor (``local-vlad``) is their VLAD aggregate, and the colmap backend of
+``infer-subset`` imports them with ``features: embed`` (opt-in; by default it extracts COLMAP's
+own SIFT, see :mod:`merg3r_flow.backends.colmap_sfm`). Other descriptor backends
+(``histogram``, ``aliked-vlad``, ``dinov2``, ``tiny``) read the images again.
 
 Reads: the image folder (or a video file, whose frames are extracted into ``embed/frames``).
 Writes: ``embed/catalog.parquet`` (:class:`CatalogRow`), ``embed/features.zarr``

@@ -5,7 +5,10 @@ a temporary folder removed afterwards (inside ``SubsetInput.scratch_dir``: the w
 a rerun sweeps what a killed run left):
 
 1. load each image EXIF-oriented, downscaled to ``sfm_max_side``, and write it as PNG;
-2. SIFT features (one shared camera when all images have the same size, else one per image);
+2. SIFT features (one shared camera when all images have the same size, else one per image),
+   or with ``features: embed`` the features of ``embed/features.zarr`` imported into the
+   database (:mod:`merg3r_flow.backends.colmap_db`), whose verified matches are then handed on
+   to ``match`` (``SubsetPrediction.matches``);
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
    or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
 4. incremental or global (GLOMAP) mapping (``auto``, the default: global for a subset that
@@ -75,11 +78,12 @@ class Options(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     features: Literal["embed", "sift"] = Field(
-        "embed",
-        description="'embed' (default): import the local features embed extracted once for "
-        "every stage (SIFT descriptors are matched by COLMAP's matcher, other features by "
-        "LightGlue), and hand the verified matches on to match; 'sift': COLMAP's own SIFT "
-        "extraction at sfm_max_side (a second extraction)",
+        "sift",
+        description="'sift' (default): COLMAP's own SIFT extraction at sfm_max_side; 'embed': "
+        "import the local features embed extracted (no second extraction; SIFT matched by "
+        "COLMAP's matcher, other features by LightGlue) and hand the verified matches on to "
+        "match. 'embed' stays opt-in: on fox (67 photos, one subset) its global mapping "
+        "reached AUC@30 83 where COLMAP's own extraction reaches 99.8 (see BENCHMARKS.md)",
     )
     sfm_max_side: int = Field(
         1600, ge=64, le=8192, description="features 'sift': longest side (px) given to COLMAP"

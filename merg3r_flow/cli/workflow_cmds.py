@@ -153,6 +153,12 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
             bool,
             typer.Option("--accept-partial", help="exit 0 for a model below --min-registered"),
         ] = False,
+        dry_run: Annotated[
+            bool,
+            typer.Option(
+                "--dry-run", help="print which stages would run and why, then stop (runs nothing)"
+            ),
+        ] = False,
     ) -> None:
         """Run every stale stage in order, in one process, and print a summary table.
 
@@ -162,7 +168,13 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         """
         from merg3r_flow.cli.stage_commands import parse_devices
         from merg3r_flow.errors import set_hint_style
-        from merg3r_flow.workflow import merge_overrides, parse_settings, run_pipeline
+        from merg3r_flow.workflow import (
+            merge_overrides,
+            parse_settings,
+            plan_lines,
+            plan_run,
+            run_pipeline,
+        )
         from merg3r_flow.workspace import Workspace
 
         set_hint_style("run")  # fixes in error messages spell stage options as --set
@@ -176,6 +188,14 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
             layers["infer-subset"] = {"backend": model}
         overrides = merge_overrides(layers, parse_settings(settings or [], pipe))
         ws = Workspace(workspace)
+        # before anything runs: which stages will, and why (a parameter that differs from the
+        # last run, e.g. a --set left out this time, shows here, not after its stage reran)
+        for line in plan_lines(
+            plan_run(ws, pipe, overrides, upto=upto, force=force, device=device)
+        ):
+            _log(line)
+        if dry_run:
+            return
         reports: list = []
         try:
             reports = run_pipeline(

@@ -329,7 +329,11 @@ def _aligned_errors(
 #: the room is rendered by an ideal pinhole: SIMPLE_PINHOLE is its exact model (the default
 #: SIMPLE_RADIAL trades focal against k1 there, the depth/baseline ratio then drifts by ~2%)
 ROOM_OPTIONS = Options(
-    mapper="incremental", depth_max_side=128, num_threads=1, camera_model="SIMPLE_PINHOLE"
+    mapper="incremental",
+    depth_max_side=128,
+    num_threads=1,
+    camera_model="SIMPLE_PINHOLE",
+    features="embed",
 )
 
 

@@ -101,6 +101,34 @@ def test_run_every_stage_then_noop(
     assert f"1 of {names.index('track') + 1} stages ran" in out.out
 
 
+def test_run_shows_its_plan_first_and_dry_run_runs_nothing(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A later run without an earlier --set says, before anything runs, which finished stage
+    it would redo with which reverted parameter; --dry-run stops there."""
+    w = tmp_path / "w"
+    argv = ["run", dataset / "images", "-w", w, "--model", "simulated"]
+    assert cli(*argv, *FAST, "--upto", "partition") == 0
+    before = (w / "partition" / "manifest.json").stat().st_mtime_ns
+    capsys.readouterr()
+    assert cli(*argv, *FAST, "--upto", "partition", "--dry-run") == 0
+    err = capsys.readouterr().err
+    assert "plan: embed, order, partition fresh" in err and "plan: nothing to run" in err
+    reverted = ["--set", "embed.backend=histogram", "--set", "embed.features=sift"]  # no partition
+    assert cli(*argv, *reverted, "--upto", "partition", "--dry-run") == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert (
+        "plan: partition will run: parameters changed: overlap: 2 -> 5, subset_size: 6 -> 100"
+        in err
+    )
+    assert "(replaces its finished output)" in err
+    assert (w / "partition" / "manifest.json").stat().st_mtime_ns == before  # nothing ran
+    # without --dry-run the plan comes first, then the stages
+    assert cli(*argv, *reverted, "--upto", "partition") == 0
+    err = capsys.readouterr().err
+    assert err.index("plan: partition will run") < err.index("partition: done")
+
+
 def test_run_errors_are_one_line(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

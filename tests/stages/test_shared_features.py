@@ -17,7 +17,10 @@ from merg3r_flow.pipeline import default_pipeline
 
 pytest.importorskip("pycolmap")
 
-BASE = ["--set", "partition.subset_size=14", "--set", "export.dense=false"]
+BASE = [
+    "--set", "partition.subset_size=14", "--set", "export.dense=false",
+    "--set", "infer-subset.backend_options={features: embed}",
+]  # fmt: skip
 
 
 def cli(*argv: object) -> int:

@@ -275,6 +275,8 @@ def write_model(
     """
     from merg3r_flow.store import atomic_path
 
+    if not binary:
+        check_text_names([image.name for image in rec.images.values()])
     root = Path(root)
     with atomic_path(root) as tmp:
         model = tmp / subdir
@@ -284,3 +286,18 @@ def write_model(
         else:
             rec.write_text(str(model))
     return root / subdir
+
+
+def check_text_names(names: list[str]) -> None:
+    """InputError when an image name cannot be written to COLMAP's text format (its
+    ``images.txt`` separates fields by spaces, so a name with whitespace would not read back)."""
+    from merg3r_flow.errors import InputError, option_hint
+
+    bad = [n for n in names if any(c.isspace() for c in n)]
+    if bad:
+        more = f" and {len(bad) - 1} more" if len(bad) > 1 else ""
+        raise InputError(
+            f"COLMAP's text format cannot hold image names with spaces ({bad[0]!r}{more}); "
+            f"pass {option_hint('export', 'model_format', 'binary')} (the default) or rename "
+            "the images"
+        )

@@ -193,3 +193,12 @@ def test_model_write_is_atomic_and_replaces_the_other_format(
         write_model(Broken(), tmp_path / "sparse", binary=True)  # type: ignore[arg-type]
     assert {p.suffix for p in model.iterdir()} == {".txt"}  # the previous model is intact
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle-adjust", "sparse"]
+
+
+def test_text_format_refuses_names_with_spaces() -> None:
+    from merg3r_flow.errors import InputError
+    from merg3r_flow.export.colmap_model import check_text_names
+
+    check_text_names(["a.png", "dir/b.jpg"])
+    with pytest.raises(InputError, match=r"'room 01.png' and 1 more.*--model-format binary"):
+        check_text_names(["ok.png", "room 01.png", "tab\there.png"])

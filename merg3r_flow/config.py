@@ -19,6 +19,17 @@ from merg3r_flow.errors import ConfigError
 P = TypeVar("P", bound=BaseModel)
 
 
+def deep_merge(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``top``; where both hold a mapping under a key, key by key."""
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
 def did_you_mean(word: str, choices: Iterable[str]) -> str:
     """`` (did you mean X?)`` for the closest of ``choices``, or an empty string."""
     close = difflib.get_close_matches(word, list(choices), n=1)
@@ -115,19 +126,28 @@ def resolve_params(
                     str(Path(base_dir, value)) if not Path(value).is_absolute() else value
                 )
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
-    merged = {**values, **given}
+    merged = deep_merge(values, given)  # a mapping given key by key keeps the file's others
     try:
         return model.model_validate(merged)
     except ValidationError as exc:
         loc = exc.errors()[0]["loc"]
         key = str(loc[0]) if loc else ""
-        where = f"option --{key.replace('_', '-')}" if key in given else file_name
+        where = given_as(section, key) if key in given else file_name
         raise ConfigError(format_validation_error(exc, model, where, section)) from exc
     except ConfigError as exc:  # a cross-field check of the model
         sources = " and ".join(
             x for x in (file_name if values else "", "command-line options" if given else "") if x
         )
         raise ConfigError(f"{sources or 'defaults'}: {section}: {exc}") from exc
+
+
+def given_as(section: str, key: str) -> str:
+    """How the user gave ``section.key`` on this command line: ``--set section.key`` for
+    ``merg3r run`` and ``demo``, ``option --key`` for a stage command."""
+    from merg3r_flow.errors import option_hint
+
+    hint = option_hint(section, key, "X")
+    return hint[: -len("=X")] if hint.startswith("--set ") else f"option --{key.replace('_', '-')}"
 
 
 def validate_options(model: type[P], options: Mapping[str, Any] | BaseModel | None, what: str) -> P:

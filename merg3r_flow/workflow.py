@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from merg3r_flow.config import did_you_mean
+from merg3r_flow.config import deep_merge, did_you_mean
 from merg3r_flow.errors import ConfigError
 from merg3r_flow.pipeline import Pipeline
 from merg3r_flow.workspace import Workspace
@@ -60,7 +60,14 @@ def parse_settings(items: Iterable[str], pipeline: Pipeline) -> dict[str, dict[s
             value = yaml.safe_load(text) if text.strip() else None
         except yaml.YAMLError as exc:
             raise ConfigError(f"--set {item!r}: value is not valid YAML ({exc})") from None
-        out.setdefault(stage, {})[key.strip().replace("-", "_")] = value
+        # STAGE.KEY.SUBKEY=VALUE sets one key of a mapping parameter (backend_options, ...)
+        *parents, last = [part.strip().replace("-", "_") for part in key.split(".")]
+        target = out.setdefault(stage, {})
+        for part in parents:
+            target = target.setdefault(part, {})
+            if not isinstance(target, dict):
+                raise ConfigError(f"--set {item!r}: {part} is set to a value and to keys")
+        target[last] = value
     return out
 
 
@@ -69,7 +76,7 @@ def merge_overrides(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[
     out: dict[str, dict[str, Any]] = {}
     for layer in layers:
         for stage, values in layer.items():
-            out.setdefault(stage, {}).update(values)
+            out[stage] = deep_merge(out.get(stage, {}), values)
     return out
 
 

@@ -60,6 +60,31 @@ def test_parse_settings_types_and_errors() -> None:
     }
 
 
+def test_nested_settings_set_one_key_and_keep_the_others(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--set STAGE.MAPPING.KEY=V sets one key of a mapping parameter, keeping the other keys
+    of merg3r.yaml; an unknown key is named as it was typed (--set STAGE.KEY)."""
+    from merg3r_flow.staleness import resolve_stage_params
+    from merg3r_flow.workspace import Workspace
+
+    pipe = default_pipeline()
+    got = parse_settings(["infer-subset.backend_options.mapper=incremental"], pipe)
+    assert got == {"infer-subset": {"backend_options": {"mapper": "incremental"}}}
+    with pytest.raises(ConfigError, match="set to a value and to keys"):
+        parse_settings(["infer-subset.backend=colmap", "infer-subset.backend.x=1"], pipe)
+    w = tmp_path / "w"
+    w.mkdir()
+    (w / "merg3r.yaml").write_text("infer-subset:\n  backend_options:\n    window: 7\n")
+    spec = pipe.get("infer-subset")
+    params = resolve_stage_params(Workspace(w), spec, got["infer-subset"])
+    assert params.backend_options == {"window": 7, "mapper": "incremental"}
+    assert cli("run", tmp_path, "-w", w, "--set", "partition.nosuch=1") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --set partition.nosuch: unknown key 'partition.nosuch'")
+    assert "option --nosuch" not in err and len(err.strip().splitlines()) == 1
+
+
 def test_run_every_stage_then_noop(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

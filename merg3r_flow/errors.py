@@ -68,7 +68,7 @@ def option_hint(stage: str, key: str, value: Any = True) -> str:
 
 #: errno values that mean "the disk is full" and "this path cannot be written"
 _FULL = (errno.ENOSPC, errno.EDQUOT)
-_READ_ONLY = (errno.EROFS, errno.EACCES, errno.EPERM)
+READ_ONLY_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 
 def os_error_message(exc: OSError) -> str | None:
@@ -81,7 +81,7 @@ def os_error_message(exc: OSError) -> str | None:
             "on another disk) and rerun the same command: finished stages are kept, nothing "
             "half-written was"
         )
-    if exc.errno in _READ_ONLY:
+    if exc.errno in READ_ONLY_ERRNOS:
         return (
             f"{path}: cannot be written ({exc.strerror}); make the workspace writable, or "
             "point -w at a writable folder"

@@ -9,7 +9,6 @@ the owner's host, pid and start time, only to name the owner in the error messag
 from __future__ import annotations
 
 import contextlib
-import errno
 import fcntl
 import json
 import os
@@ -18,10 +17,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from merg3r_flow.errors import StageError
-
-#: errno values of a file that cannot be written (read-only file system, no permission)
-READ_ONLY_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
+from merg3r_flow.errors import READ_ONLY_ERRNOS, StageError
 
 
 def _owner_text(fd: int) -> str:

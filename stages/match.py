@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -40,9 +40,6 @@ from merg3r_flow.matching.depth_source import DepthSource
 from merg3r_flow.matching.matchers import MatcherOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.results import AlignedImages, read_aligned
-
-V = TypeVar("V")
-
 
 #: Verified matches buffered before they are written as one Parquet row group (about 20 MiB).
 MATCH_ROW_GROUP = 1_000_000

@@ -253,7 +253,9 @@ class Backend:
         pycolmap.set_random_seed(opt.seed)
         image_dir = tmp / "images"
         image_dir.mkdir()
-        shared = _shared_features(subset) if opt.features == "embed" else None
+        shared, extractor = (
+            _shared_features(subset) if opt.features == "embed" else (None, "colmap-sift")
+        )
         if shared is not None:  # embed's features, at original resolution: no image written
             sfm_sizes = np.asarray([f.image_size for f in shared], np.int64).reshape(t, 2)
         else:
@@ -282,7 +284,6 @@ class Backend:
                 f"colmap backend: shared_camera='single' but subset {subset.subset_id} has "
                 "images of different sizes; use shared_camera='auto' or 'per_image'"
             )
-        extractor = subset_extractor(subset) if shared is not None else "colmap-sift"
         if shared is not None:
             db_images = write_feature_database(
                 pycolmap, database, shared, opt.camera_model, single, extractor == "sift"
@@ -469,8 +470,9 @@ class Backend:
         return pycolmap.incremental_mapping(database, image_dir, out_dir, options=options)
 
 
-def _shared_features(subset: SubsetInput) -> list[Features]:
-    """The subset's images' features from embed's store, in subset order."""
+def _shared_features(subset: SubsetInput) -> tuple[list[Features], str]:
+    """The subset's images' features from embed's store, in subset order, and the extractor
+    that wrote them (sift, aliked, disk, superpoint)."""
     from merg3r_flow.features.store import FeatureStore
 
     if subset.features_path is None or not Path(subset.features_path).exists():
@@ -486,15 +488,8 @@ def _shared_features(subset: SubsetInput) -> list[Features]:
             f"colmap backend: images {missing[:5]} of subset {subset.subset_id} have no "
             f"features in {subset.features_path}; rerun `merg3r embed`"
         )
-    return [store.features(int(i)) for i in subset.image_ids]
-
-
-def subset_extractor(subset: SubsetInput) -> str:
-    """The extractor that wrote embed's features (sift, aliked, disk, superpoint)."""
-    from merg3r_flow.features.store import FeatureStore
-
-    assert subset.features_path is not None
-    return str(FeatureStore(subset.features_path, cache=1).attrs.extractor)
+    features = [store.features(int(i)) for i in subset.image_ids]
+    return features, str(store.attrs.extractor)
 
 
 def _match_learned(

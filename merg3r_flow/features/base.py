@@ -153,6 +153,6 @@ def resolve_torch_device(device: str) -> str:
     """'auto' -> 'cuda' when available else 'cpu'; other values unchanged."""
     if device != "auto":
         return device
-    import torch
+    from merg3r_flow.devices import cuda_available
 
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    return "cuda" if cuda_available() else "cpu"

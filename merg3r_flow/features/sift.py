@@ -51,25 +51,22 @@ def grey(image: np.ndarray) -> np.ndarray:
 
 
 class SiftExtractor:
-    """COLMAP SIFT keypoints (scale as score) with its RootSIFT descriptors (one pycolmap
-    extractor per thread, created on first use: it keeps state)."""
+    """COLMAP SIFT keypoints (scale as score) with its RootSIFT descriptors (the pycolmap
+    extractor is created on first use, and again only for another keypoint budget)."""
 
     name = "sift"
     descriptor_dim = 128
     device = "cpu"
 
     def __init__(self, options: FeatureOptions | None = None) -> None:
-        import threading
-
-        import pycolmap  # noqa: F401  # here, in the caller's thread: see cli.app's finder
+        import pycolmap  # noqa: F401  # here, in the main thread: see cli.app's finder
 
         self.options = options or FeatureOptions(name="sift")
-        self._local = threading.local()
+        self._cached: tuple[int, object] | None = None
 
     def _sift(self, max_keypoints: int) -> object:
-        cache = getattr(self._local, "sift", None)
-        if cache is not None and cache[0] == max_keypoints:
-            return cache[1]
+        if self._cached is not None and self._cached[0] == max_keypoints:
+            return self._cached[1]
         import pycolmap
 
         options = pycolmap.FeatureExtractionOptions()
@@ -84,7 +81,7 @@ class SiftExtractor:
                 sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
         finally:
             pycolmap.logging.minloglevel = level
-        self._local.sift = (max_keypoints, sift)
+        self._cached = (max_keypoints, sift)
         return sift
 
     def extract(

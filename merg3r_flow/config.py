@@ -165,6 +165,23 @@ def validate_options(model: type[P], options: Mapping[str, Any] | BaseModel | No
         raise ConfigError(f"invalid option {where!r} for {what}: {first['msg']}") from exc
 
 
+#: ``json_schema_extra`` of a parameter that changes how a stage runs but never what it writes
+#: (a worker count): it is left out of manifests and parameter hashes, so changing it makes
+#: nothing stale
+EXECUTION_ONLY: dict[str, Any] = {"affects_outputs": False}
+
+
+def execution_only(model: type[BaseModel]) -> frozenset[str]:
+    """The top-level fields of ``model`` marked :data:`EXECUTION_ONLY`."""
+    return frozenset(
+        name
+        for name, field in model.model_fields.items()
+        if isinstance(field.json_schema_extra, dict)
+        and field.json_schema_extra.get("affects_outputs") is False
+    )
+
+
 def params_dict(params: BaseModel) -> dict[str, Any]:
-    """The JSON form of resolved parameters, as recorded in manifests and stamps."""
-    return params.model_dump(mode="json")
+    """The JSON form of resolved parameters, as recorded in manifests and stamps (without the
+    :data:`EXECUTION_ONLY` ones)."""
+    return params.model_dump(mode="json", exclude=set(execution_only(type(params))) or None)

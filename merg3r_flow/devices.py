@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import glob
+import os
 import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -45,6 +46,15 @@ class DeviceDefault:
 
     def value(self, kind: Kind) -> Any:
         return self.cuda if kind == "cuda" else self.cpu
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on: its affinity mask (a SLURM allocation, ``taskset``), not
+    every core of the node."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks on this platform
+        return max(1, os.cpu_count() or 1)
 
 
 @functools.cache

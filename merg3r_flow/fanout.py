@@ -28,6 +28,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from merg3r_flow.config import params_dict
 from merg3r_flow.errors import StageError, UserError
 from merg3r_flow.hashing import hash_json
 from merg3r_flow.lock import stage_lock
@@ -168,7 +169,7 @@ def run_fanned(
         return RunOutcome(name, False, "fresh", state.manifest)
 
     verify_upstream(ws, spec, upstream)
-    params_hash = hash_json(params.model_dump(mode="json"))
+    params_hash = hash_json(params_dict(params))
     todo = [u for u in chosen if force or unit_state(ws, name, u, params_hash) is not None]
     ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing
     failures: dict[str, str] = {}
@@ -261,7 +262,7 @@ def run_fanned(
         if incomplete:
             manifest = Manifest(
                 stage=name,
-                params=params.model_dump(mode="json"),
+                params=params_dict(params),
                 params_hash=params_hash,
                 inputs={},
                 outputs={},

@@ -27,7 +27,6 @@ it causes at the image corner, in prediction pixels).
 
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 import time
@@ -170,12 +169,9 @@ class Options(BaseModel):
 def _threads(requested: int) -> int:
     """COLMAP's thread count: ``requested`` when >= 1, else the CPUs this process may run on
     (not COLMAP's -1, which takes every core of the node even under a SLURM allocation)."""
-    if requested >= 1:
-        return requested
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # no affinity masks on this platform
-        return max(1, os.cpu_count() or 1)
+    from merg3r_flow.devices import usable_cpus
+
+    return requested if requested >= 1 else usable_cpus()
 
 
 def chosen_mapper(option: str, subset: SubsetInput) -> Literal["incremental", "global"]:

@@ -1,7 +1,8 @@
 """SIFT: COLMAP's own extractor (through pycolmap), the CPU default.
 
 :meth:`SiftExtractor.extract` does one decoded image. COLMAP's ``Sift`` class holds the GIL,
-so images are extracted one after another (about 0.35 s per 640 x 480 image). Reading them back
+so one process extracts one image at a time (about 0.35 s per 640 x 480 image, 3 s per
+1600 x 900 one); ``embed`` spreads the images over one process per CPU. Reading them back
 from COLMAP's own multi-threaded ``extract_features`` was tried: as fast as COLMAP, but on a
 30-frame room in three subsets those features registered 22 of 30 images (AUC@30 51.5) where
 the same extractor image by image registered 30 (98.3), for a reason not found yet.
@@ -57,6 +58,8 @@ class SiftExtractor:
     name = "sift"
     descriptor_dim = 128
     device = "cpu"
+    #: one thread per image, holding the GIL: several images go faster in several processes
+    parallel_processes = True
 
     def __init__(self, options: FeatureOptions | None = None) -> None:
         import pycolmap  # noqa: F401  # here, in the main thread: see cli.app's finder

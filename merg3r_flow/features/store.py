@@ -8,8 +8,8 @@ of the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (
 
 from __future__ import annotations
 
-from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -46,23 +46,77 @@ def features_path(embed_dir: Path) -> Path:
     return Path(embed_dir) / FEATURES_ZARR
 
 
+#: in a worker process of :func:`extract_in_processes`: its extractor and image loader
+_worker: dict[str, Any] = {}
+
+
+def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray]) -> None:
+    import signal
+
+    from merg3r_flow.features.registry import make_extractor
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    _worker["extractor"], _worker["load"] = make_extractor(options), load
+
+
+def _extract_one(path: Path) -> Features:
+    return _worker["extractor"].extract(_worker["load"](path))
+
+
+def extract_in_processes(
+    paths: Sequence[Path],
+    options: FeatureOptions,
+    workers: int,
+    load: Callable[[Path], np.ndarray],
+) -> Iterator[Features]:
+    """Each image's features, in ``paths`` order, extracted by ``workers`` spawned processes
+    (each builds its extractor once); at most two images per worker are in flight, so memory
+    stays bounded whatever N. ``load`` must be picklable (a module-level function). An error in
+    a worker is raised here, for the image it happened on."""
+    import multiprocessing
+    from concurrent.futures import Future, ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(options, load),
+    )
+    pending: deque[Future[Features]] = deque()
+    todo = iter(paths)
+    try:
+        for path in todo:
+            pending.append(pool.submit(_extract_one, path))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        pool.shutdown(wait=not pending, cancel_futures=True)
+
+
 def write_features(
     path: Path,
     items: Sequence[tuple[int, Path]],
     options: FeatureOptions,
     progress: Callable[[int, int], None] | None = None,
     load: Callable[[Path], np.ndarray] | None = None,
+    workers: int = 1,
 ) -> tuple[int, str]:
     """Extract each image's features and append them to one ragged Zarr group at ``path``.
 
-    Memory holds one image and at most about 65,536 buffered keypoints, whatever N.
+    Memory holds one image per worker and at most about 65,536 buffered keypoints, whatever N.
 
     Args:
         path: the ``features.zarr`` to write (atomically: nothing is left on failure).
         items: (image_id, file) per image, in the row order of the store.
         options: extractor and its options (``device`` already resolved).
         progress: called as ``progress(done, total)`` after each image.
-        load: image file -> RGB uint8 [H, W, 3] (default: EXIF-oriented, alpha composited).
+        load: image file -> RGB uint8 [H, W, 3] (default: EXIF-oriented, alpha composited);
+            with ``workers`` > 1 it must be picklable.
+        workers: processes extracting at once, for an extractor that gains from them
+            (``parallel_processes``: SIFT, one thread per image); the features are the same
+            whatever the count.
 
     Returns:
         (total keypoints, device the extractor ran on).
@@ -101,10 +155,13 @@ def write_features(
                 sc.append(np.concatenate([f.scores for f in buffers]))
                 buffers.clear()
 
-        def extract(item: tuple[int, Path]) -> Features:
-            return extractor.extract(load(item[1]))
-
-        for i, feats in enumerate(extract(item) for item in items):
+        if workers > 1 and len(items) > 1 and getattr(extractor, "parallel_processes", False):
+            extracted: Iterator[Features] = extract_in_processes(
+                [p for _, p in items], options, min(workers, len(items)), load
+            )
+        else:
+            extracted = (extractor.extract(load(p)) for _, p in items)
+        for i, feats in enumerate(extracted):
             offsets[i + 1] = offsets[i] + len(feats)
             sizes[i] = feats.image_size
             buffers.append(feats)

@@ -4,8 +4,8 @@ compute one global descriptor per image.
 The local features (``features``: ALIKED with a CUDA device, SIFT without) are extracted once
 for every later use: ``match`` matches them, ``track`` and ``export`` read their keypoints, the
 default global descriptor (``local-vlad``) is their VLAD aggregate, and the colmap backend of
-``infer-subset`` imports them with ``features: embed`` (opt-in; by default it extracts COLMAP's
-own SIFT, see :mod:`merg3r_flow.backends.colmap_sfm`). Other descriptor backends
+``infer-subset`` imports them into its COLMAP database (``features: embed``, the default; see
+:mod:`merg3r_flow.backends.colmap_sfm`). Other descriptor backends
 (``histogram``, ``aliked-vlad``, ``dinov2``, ``tiny``) read the images again.
 
 Reads: the image folder (or a video file, whose frames are extracted into ``embed/frames``).

@@ -4,15 +4,16 @@ Runs offline on a CPU with no weights (the default backend and what the demo use
 a temporary folder removed afterwards (inside ``SubsetInput.scratch_dir``: the workspace, where
 a rerun sweeps what a killed run left):
 
-1. load each image EXIF-oriented, downscaled to ``sfm_max_side``, and write it as PNG;
-2. SIFT features (one shared camera when all images have the same size, else one per image),
-   or with ``features: embed`` the features of ``embed/features.zarr`` imported into the
-   database (:mod:`merg3r_flow.backends.colmap_db`), whose verified matches are then handed on
-   to ``match`` (``SubsetPrediction.matches``);
+1. with ``features: embed`` (the default) no image is read: the features of
+   ``embed/features.zarr`` are imported into the database (:mod:`merg3r_flow.backends.colmap_db`)
+   and its verified matches are handed on to ``match`` (``SubsetPrediction.matches``); with
+   ``features: sift`` each image is loaded EXIF-oriented, downscaled to ``sfm_max_side``,
+   written as PNG and COLMAP extracts its own SIFT;
+2. one shared camera when all images have the same size and EXIF camera, else one per image;
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
    or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
-4. incremental or global (GLOMAP) mapping (``auto``, the default: global for a subset that
-   stands alone, incremental for one that shares frames with others, see :func:`chosen_mapper`);
+4. incremental or global (GLOMAP) mapping (``auto``, the default: incremental, then global
+   for a subset that stands alone if incremental left images out, see :func:`mapping_plan`);
    the reconstruction with most registered images wins, images outside it are unregistered;
 5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
    prediction resolution and sparse z-depth/confidence maps from the triangulated points
@@ -77,12 +78,11 @@ class Options(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     features: Literal["embed", "sift"] = Field(
-        "sift",
-        description="'sift' (default): COLMAP's own SIFT extraction at sfm_max_side; 'embed': "
-        "import the local features embed extracted (no second extraction; SIFT matched by "
-        "COLMAP's matcher, other features by LightGlue) and hand the verified matches on to "
-        "match. 'embed' stays opt-in: on fox (67 photos, one subset) its global mapping "
-        "reached AUC@30 83 where COLMAP's own extraction reaches 99.8 (see BENCHMARKS.md)",
+        "embed",
+        description="'embed' (default): import the local features embed extracted (no second "
+        "extraction; SIFT matched by COLMAP's matcher, other features by LightGlue) and hand "
+        "the verified matches on to match; 'sift': COLMAP's own SIFT extraction at "
+        "sfm_max_side (a second extraction, and match then matches every pair again)",
     )
     sfm_max_side: int = Field(
         1600, ge=64, le=8192, description="features 'sift': longest side (px) given to COLMAP"
@@ -128,10 +128,14 @@ class Options(BaseModel):
     )
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",
-        description="COLMAP incremental or global (GLOMAP) mapping; auto (default): global for "
-        "a subset that shares no frame with another (a whole scene: temple_ring 16/16 vs "
-        "13/16), incremental for one that must align through shared frames (GLOMAP "
-        "triangulates too few points for that: the demo's three subsets, AUC@30 62.9 vs 99.97)",
+        description="COLMAP incremental or global (GLOMAP) mapping; auto (default): incremental, "
+        "and for a subset that shares no frame with another (a whole scene) global too when "
+        "incremental leaves images unregistered, keeping the model with more (fox, 67 photos: "
+        "incremental 67/67 at AUC@30 99.9 in 64 s, GLOMAP 67/67 at 48 in 81 s on the same "
+        "matches; temple_ring: incremental 13/16, global 16/16); 'global': GLOMAP "
+        "(incremental where it builds no model); subsets that align through shared frames map "
+        "incrementally (GLOMAP triangulates too few points for that: the demo's subsets, "
+        "AUC@30 62.9 vs 99.97)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"
@@ -174,13 +178,25 @@ def _threads(requested: int) -> int:
     return requested if requested >= 1 else usable_cpus()
 
 
-def chosen_mapper(option: str, subset: SubsetInput) -> Literal["incremental", "global"]:
-    """The mapper that runs on ``subset``: ``option`` unless it is ``auto``, which means global
-    for a subset that stands alone (``shares_frames`` False) and incremental for one that
-    ``align`` must register to others through its shared frames."""
-    if option == "global" or (option == "auto" and not subset.shares_frames):
-        return "global"
-    return "incremental"
+def mapping_plan(option: str, subset: SubsetInput) -> tuple[tuple[str, ...], bool]:
+    """The mappers that may run on ``subset``, in order, and whether a later one also runs when
+    an earlier one's model leaves images unregistered (else only when it built no model).
+
+    ``auto``: incremental first; for a subset that stands alone (``shares_frames`` False),
+    global too when incremental leaves images unregistered (the better model is kept). A subset
+    that ``align`` registers to others through its shared frames maps incrementally only
+    (GLOMAP triangulates too few points for that). ``global``: GLOMAP, incremental when it
+    builds no model. ``incremental``: incremental only.
+    """
+    if option == "incremental" or (option == "auto" and subset.shares_frames):
+        return ("incremental",), False
+    if option == "global":
+        return ("global", "incremental"), False
+    return ("incremental", "global"), True
+
+
+def _model_rank(rec: pycolmap.Reconstruction) -> tuple[int, int]:
+    return rec.num_reg_images(), rec.num_points3D()
 
 
 def _pycolmap() -> ModuleType:
@@ -357,39 +373,28 @@ class Backend:
             return empty
         out_dir = tmp / "sparse"
         out_dir.mkdir()
-        mapper = chosen_mapper(opt.mapper, subset)
+        mappers, until_complete = mapping_plan(opt.mapper, subset)
         subset.say(
-            f"{num_verified:,} pairs verified in {features_s - extract_s:.1f} s; {mapper} mapping"
+            f"{num_verified:,} pairs verified in {features_s - extract_s:.1f} s; "
+            f"{mappers[0]} mapping"
         )
         min_size = min(opt.min_model_size, t)  # two images are a model of a 2-image scene
-        models = self._map(pycolmap, database, image_dir, out_dir, mapper, min_size)
-        models = {k: r for k, r in models.items() if r.num_reg_images() >= min_size}
-        if not models and mapper == "global":  # GLOMAP gives up on some small or weak scenes
-            subset.say("global mapping built no model; incremental mapping")
-            shutil.rmtree(out_dir)
-            out_dir.mkdir()
-            mapper = "global, then incremental"
-            models = self._map(pycolmap, database, image_dir, out_dir, "incremental", min_size)
-            models = {k: r for k, r in models.items() if r.num_reg_images() >= min_size}
-        if not models and single and guessed and opt.shared_camera == "auto" and t > 1:
+        rec, mapper = self._map_best(
+            pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset
+        )
+        if rec is None and single and guessed and opt.shared_camera == "auto" and t > 1:
             subset.say("no model with one shared camera; one camera per image")
             split_shared_camera(pycolmap, database)
             single = False
-            attempts = ("incremental",) if mapper == "incremental" else ("global", "incremental")
-            for attempt in attempts:
-                shutil.rmtree(out_dir)
-                out_dir.mkdir()
-                mapper = f"{attempt}, per-image cameras"
-                models = self._map(pycolmap, database, image_dir, out_dir, attempt, min_size)
-                models = {k: r for k, r in models.items() if r.num_reg_images() >= min_size}
-                if models:
-                    break
-        if not models:
+            rec, mapper = self._map_best(
+                pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset
+            )
+            mapper = f"{mapper}, per-image cameras"
+        if rec is None:
             reason = f"{mapper} mapping built no model of {min_size} or more images"
             empty = self._empty(t, h, w, pred_from_orig, reason)
             empty.matches = handed_on
             return empty
-        rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
         index_of_name = {name: i for i, name in enumerate(names)}
         sparse = read_sparse_model(rec, index_of_name, t, opt.confidence_sigma_px)
         reg = sparse.registered
@@ -414,7 +419,6 @@ class Backend:
                 "num_points": len(sparse.points),
                 "num_pairs": len(pairs),
                 "num_verified_pairs": int(num_verified),
-                "num_models": len(models),
                 "mean_reprojection_error_px": float(sparse.mean_reprojection_error),
                 "camera_model": opt.camera_model,
                 "cameras": 1 if single else t,
@@ -429,6 +433,51 @@ class Backend:
             },
         )
         return prediction
+
+    def _map_best(
+        self,
+        pycolmap: ModuleType,
+        database: Path,
+        image_dir: Path,
+        out_dir: Path,
+        mappers: tuple[str, ...],
+        until_complete: bool,
+        min_size: int,
+        subset: SubsetInput,
+    ) -> tuple[pycolmap.Reconstruction | None, str]:
+        """Run ``mappers`` in order (see :func:`mapping_plan`) and keep the model with the most
+        registered images (then points; the earlier mapper on a tie). The next mapper runs when
+        none built a model of ``min_size`` images, or, with ``until_complete``, while the best
+        one leaves images of the subset unregistered.
+
+        Returns:
+            the model (None: none of ``min_size`` images) and what built it ("incremental",
+            "global", "global, after incremental" when an earlier mapper's model was worse).
+        """
+        t = len(subset)
+        best: pycolmap.Reconstruction | None = None
+        label = " then ".join(mappers)  # what was tried, if nothing is built
+        for k, mapper in enumerate(mappers):
+            if best is not None and (not until_complete or best.num_reg_images() >= t):
+                break
+            if k > 0:
+                subset.say(
+                    f"{mappers[k - 1]} mapping built no model; {mapper} mapping"
+                    if best is None
+                    else f"{mappers[k - 1]} mapping registered {best.num_reg_images()} of {t} "
+                    f"images; {mapper} mapping too"
+                )
+            shutil.rmtree(out_dir, ignore_errors=True)
+            out_dir.mkdir()
+            models = self._map(pycolmap, database, image_dir, out_dir, mapper, min_size)
+            built = [r for r in models.values() if r.num_reg_images() >= min_size]
+            if not built:
+                continue
+            candidate = max(built, key=_model_rank)
+            if best is None or _model_rank(candidate) > _model_rank(best):
+                best = candidate
+                label = mapper if k == 0 else f"{mapper}, after {', '.join(mappers[:k])}"
+        return best, label
 
     def _map(
         self,

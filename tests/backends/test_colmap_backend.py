@@ -32,7 +32,7 @@ from merg3r_flow.backends.colmap_pairs import (  # noqa: E402
     window_pairs,
     write_pairs_file,
 )
-from merg3r_flow.backends.colmap_sfm import Backend, Options, chosen_mapper  # noqa: E402
+from merg3r_flow.backends.colmap_sfm import Backend, Options, mapping_plan  # noqa: E402
 from merg3r_flow.backends.registry import backend_options, create_backend  # noqa: E402
 from merg3r_flow.errors import ConfigError  # noqa: E402
 from merg3r_flow.geometry.cameras import CameraSet  # noqa: E402
@@ -410,27 +410,102 @@ def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
         np.testing.assert_array_equal(getattr(again, key), getattr(pred, key), err_msg=key)
 
 
-def test_auto_mapper_is_global_alone_and_incremental_when_sharing_frames() -> None:
+def test_auto_mapping_plan_tries_global_only_for_a_subset_that_stands_alone() -> None:
     alone = SubsetInput(
         0, np.arange(2), (Path("a"), Path("b")), np.ones((2, 2)), ("a", "b"), Path()
     )
     shared = dataclasses.replace(alone, shares_frames=True)
-    assert chosen_mapper("auto", alone) == "global"
-    assert chosen_mapper("auto", shared) == "incremental"
-    for option in ("incremental", "global"):
-        assert chosen_mapper(option, alone) == chosen_mapper(option, shared) == option
+    assert mapping_plan("auto", alone) == (("incremental", "global"), True)
+    assert mapping_plan("auto", shared) == (("incremental",), False)
+    for subset in (alone, shared):
+        assert mapping_plan("incremental", subset) == (("incremental",), False)
+        assert mapping_plan("global", subset) == (("global", "incremental"), False)
 
 
-def test_room_global_mapper(room: RoomCase) -> None:
-    """The default (auto) mapper on a subset that shares no frame is GLOMAP."""
+class _FakeModel:
+    def __init__(self, registered: int, points: int) -> None:
+        self.registered, self.points = registered, points
+
+    def num_reg_images(self) -> int:
+        return self.registered
+
+    def num_points3D(self) -> int:
+        return self.points
+
+
+@pytest.mark.parametrize(
+    ("option", "built", "ran", "kept", "label"),
+    [
+        # auto, alone: incremental complete -> global never runs
+        (
+            "auto", {"incremental": (10, 500), "global": (10, 900)}, ["incremental"],
+            500, "incremental",
+        ),
+        # auto, alone: incremental leaves images out -> global runs and its better model is kept
+        (
+            "auto", {"incremental": (7, 500), "global": (10, 300)}, ["incremental", "global"],
+            300, "global, after incremental",
+        ),
+        # ... and a worse global model is not
+        (
+            "auto", {"incremental": (7, 500), "global": (6, 900)}, ["incremental", "global"],
+            500, "incremental",
+        ),
+        # explicit global: incremental only when global built nothing
+        ("global", {"incremental": (10, 500), "global": (7, 300)}, ["global"], 300, "global"),
+        (
+            "global", {"incremental": (10, 500), "global": None}, ["global", "incremental"],
+            500, "incremental, after global",
+        ),
+        (
+            "auto", {"incremental": None, "global": None}, ["incremental", "global"],
+            None, "incremental then global",
+        ),
+    ],
+)  # fmt: skip
+def test_map_best_runs_the_plan_and_keeps_the_best_model(
+    tmp_path: Path,
+    option: str,
+    built: dict[str, tuple[int, int] | None],
+    ran: list[str],
+    kept: int | None,
+    label: str,
+) -> None:
+    subset = SubsetInput(
+        0, np.arange(10), tuple(Path(f"{i}") for i in range(10)), np.ones((10, 2)),
+        tuple(f"{i}" for i in range(10)), Path(), report=lambda m: said.append(m),
+    )  # fmt: skip
+    said: list[str] = []
+    calls: list[str] = []
+
+    def fake_map(self, pycolmap, database, image_dir, out_dir, mapper, min_size):
+        calls.append(mapper)
+        spec = built[mapper]
+        return {} if spec is None else {0: _FakeModel(*spec), 1: _FakeModel(2, 10_000)}
+
+    backend = Backend(Options(mapper=option))
+    mappers, until_complete = mapping_plan(option, subset)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Backend, "_map", fake_map)
+        rec, mapper = backend._map_best(
+            None, tmp_path / "db", tmp_path, tmp_path / "out", mappers, until_complete, 3, subset
+        )
+    assert calls == ran
+    assert (None if rec is None else rec.num_points3D()) == kept
+    assert mapper == label
+    assert len(said) == len(ran) - 1  # one line for each mapper after the first
+
+
+def test_room_auto_mapper(room: RoomCase) -> None:
+    """The default (auto) mapper on a subset that shares no frame: incremental registers the
+    whole orbit, so GLOMAP never runs."""
     _root, subset, cameras, _options, _pred = room
     pred = Backend(Options(depth_max_side=64)).predict(subset)
-    assert pred.info["mapper"] == "global"
+    assert pred.info["mapper"] == "incremental"
     pred.validate(len(subset))
-    assert pred.registered.mean() >= 0.8
-    rot_err, centre_err, _s, spread = _aligned_errors(pred, cameras)
-    assert np.median(rot_err) < 1.0 and rot_err.max() < 3.0
-    assert np.max(centre_err) < 0.03 * spread
+    assert pred.registered.all()
+    rot_err, _centre_err, _s, _spread = _aligned_errors(pred, cameras)
+    assert np.median(rot_err) < 1.0
 
 
 @pytest.mark.parametrize("mapper", ["incremental", "global"])

@@ -19,7 +19,7 @@ pytest.importorskip("pycolmap")
 
 BASE = [
     "--set", "partition.subset_size=14", "--set", "export.dense=false",
-    "--set", "infer-subset.backend_options={features: embed}",
+    "--set", "infer-subset.backend_options={features: embed, num_threads: 1}",
 ]  # fmt: skip
 
 
@@ -70,11 +70,11 @@ def test_reused_matches_give_the_model_of_separate_extraction(
 ) -> None:
     """Separate extraction (COLMAP's own SIFT in each subset, match's own matching of every
     pair) against the shared features and reused matches: registered images within 1, AUC@30
-    within 3 points, ATE within a factor of 2."""
+    within 3 points, ATE within a factor of 2 (COLMAP on one thread: bitwise reproducible)."""
     data, w = scene
     alone = tmp_path / "alone"
     settings = [
-        "--set", "infer-subset.backend_options={features: sift}",
+        "--set", "infer-subset.backend_options={features: sift, num_threads: 1}",
         "--set", "match.reuse_subset_matches=false",
         "--set", "embed.features=sift",
     ]  # fmt: skip

@@ -35,7 +35,7 @@ from merg3r_flow.lock import stage_lock
 from merg3r_flow.pipeline import StageContext, StageSpec, Unit
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
-from merg3r_flow.staleness import StageState, read_manifest, stage_state, tree_size
+from merg3r_flow.staleness import StageState, output_modified, read_manifest, stage_state
 from merg3r_flow.store import clean_temporaries, write_json
 from merg3r_flow.workspace import Workspace
 
@@ -60,7 +60,7 @@ def unit_state(ws: Workspace, stage: str, unit: Unit, params_hash: str) -> str |
     unit_dir = ws.stage_dir(stage, unit.name)
     for rel, record in manifest.outputs.items():
         path = unit_dir / rel
-        if not path.exists() or tree_size(path) != record.bytes:
+        if not path.exists() or output_modified(path, record):
             return f"output {rel} missing or modified"
     return None
 

@@ -28,7 +28,7 @@ from merg3r_flow.staleness import (
     resolve_stage_params,
     resolve_with_defaults,
     stage_state,
-    tree_size,
+    tree_stat,
 )
 from merg3r_flow.store import clean_temporaries, write_json
 from merg3r_flow.workspace import Workspace
@@ -57,7 +57,8 @@ def hash_outputs(directory: Path, outputs: list[str], what: str) -> dict[str, Ou
         target = directory / rel
         if not target.exists():
             raise RuntimeError(f"{what} reported output {rel} but did not write it")
-        records[rel] = OutputRecord(hash=hash_tree(target), bytes=tree_size(target))
+        size, mtime = tree_stat(target)
+        records[rel] = OutputRecord(hash=hash_tree(target), bytes=size, mtime_ns=mtime)
     return records
 
 
@@ -152,14 +153,13 @@ def run_stage(
     external = external_inputs(spec, params)
     upstream = {s.stage: s for s in pipeline_status(ws, pipeline, upto=name)}
     for up in spec.upstream:
+        if upstream[up].broken:  # a damaged manifest too (it then has no manifest either)
+            reason = upstream[up].reason
+            fix = "" if "rerun" in reason else f"; rerun `merg3r {up} {ws.root}`"
+            raise StageError(f"stage '{name}' cannot use the output of '{up}': {reason}{fix}")
         if upstream[up].manifest is None:
             raise StageError(
                 f"stage '{name}' needs the output of '{up}': run `merg3r {up} {ws.root}` first"
-            )
-        if upstream[up].broken:
-            raise StageError(
-                f"stage '{name}' cannot use the output of '{up}': {upstream[up].reason}; rerun "
-                f"`merg3r {up} {ws.root}`"
             )
         if upstream[up].state != "fresh":
             log(f"warning: upstream '{up}' is stale ({upstream[up].reason}); using its last output")

@@ -19,7 +19,7 @@ from merg3r_flow.config import params_dict, resolve_params
 from merg3r_flow.errors import ArtifactError, UserError
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.pipeline import Pipeline, StageSpec
-from merg3r_flow.schemas.manifest import Manifest
+from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.store import read_json
 from merg3r_flow.workspace import Workspace
 
@@ -39,12 +39,33 @@ class StageState:
 
 def tree_size(path: Path) -> int:
     """Bytes of a file, or of all files under a directory."""
+    return tree_stat(path)[0]
+
+
+def tree_stat(path: Path) -> tuple[int, int]:
+    """(bytes, latest modification time in ns) of a file, or of all files under a directory
+    (0 for an empty one)."""
     if path.is_file():
-        return path.stat().st_size
-    total = 0
+        st = path.stat()
+        return st.st_size, st.st_mtime_ns
+    total, latest = 0, 0
     for root, _dirs, files in os.walk(path):
-        total += sum((Path(root) / f).stat().st_size for f in files)
-    return total
+        for f in files:
+            st = (Path(root) / f).stat()
+            total += st.st_size
+            latest = max(latest, st.st_mtime_ns)
+    return total, latest
+
+
+def output_modified(path: Path, record: OutputRecord, verify: bool = False) -> bool:
+    """Whether the output at ``path`` differs from its manifest ``record``: another size; or,
+    when ``verify`` is set or a file was written after the record (a same-size edit), another
+    content hash (a copy that only touched the times hashes equal: not modified)."""
+    size, mtime = tree_stat(path)
+    if size != record.bytes:
+        return True
+    touched = record.mtime_ns is not None and mtime != record.mtime_ns
+    return (verify or touched) and hash_tree(path) != record.hash
 
 
 def _short(value: Any) -> str:
@@ -110,7 +131,7 @@ def stage_state(
         path = stage_dir / rel
         if not path.exists():
             return StageState(spec.name, "stale", f"output {rel} is missing", manifest, True)
-        if tree_size(path) != record.bytes or (verify and hash_tree(path) != record.hash):
+        if output_modified(path, record, verify):
             return StageState(spec.name, "stale", f"output {rel} was modified", manifest, True)
     pinned = ", ".join(f"{k}={_short(v)}" for k, v in manifest.cli_overrides.items())
     return StageState(
@@ -216,8 +237,10 @@ def pipeline_status(
         except UserError as exc:  # reported in the table, not fatal for the other stages
             try:
                 manifest = read_manifest(ws, spec.name)
-            except ArtifactError:
-                manifest = None
+            except ArtifactError as damaged:  # the cause (its recorded options are lost)
+                reason = f"manifest is damaged: {damaged}"
+                states[spec.name] = StageState(spec.name, "stale", reason, broken=True)
+                continue
             states[spec.name] = StageState(spec.name, "stale", f"cannot resolve: {exc}", manifest)
             continue
         states[spec.name] = stage_state(ws, spec, params, states, external, verify=verify)

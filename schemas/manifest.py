@@ -11,12 +11,17 @@ from merg3r_flow.schemas.base import JsonSchema
 
 
 class OutputRecord(BaseModel):
-    """One artifact a stage wrote: its content hash and size on disk."""
+    """One artifact a stage wrote: its content hash, size and modification time on disk."""
 
     model_config = ConfigDict(extra="forbid")
 
     hash: str = Field(description="content hash of the file or directory tree (b2:...)")
     bytes: int = Field(ge=0, description="total size in bytes")
+    mtime_ns: int | None = Field(
+        None,
+        description="latest modification time of its files (ns since the epoch): a later one "
+        "makes freshness checks rehash the output (None: sizes only)",
+    )
 
 
 class Manifest(JsonSchema):

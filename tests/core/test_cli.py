@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -107,11 +108,15 @@ def test_status_verify_detects_same_size_corruption(
     w = tmp_path / "w"
     assert cli(["a", str(w)]) == 0
     kept = w / "a" / "values.zarr" / "values" / "zarr.json"
-    text = kept.read_text()
+    text, times = kept.read_text(), kept.stat()
     kept.write_text(text.replace('"float32"', '"float3X"'))  # same size, other bytes
     capsys.readouterr()
+    assert cli(["status", str(w), "--json"]) == 0  # a newer modification time: rehashed
+    row = json.loads(capsys.readouterr().out)[0]
+    assert (row["state"], row["reason"]) == ("stale", "output values.zarr was modified")
+    os.utime(kept, ns=(times.st_atime_ns, times.st_mtime_ns))  # the edit hides its time
     assert cli(["status", str(w), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)[0]["state"] == "fresh"
-    assert cli(["status", str(w), "--json", "--verify"]) == 0
+    assert cli(["status", str(w), "--json", "--verify"]) == 0  # only rehashing sees it
     row = json.loads(capsys.readouterr().out)[0]
     assert (row["state"], row["reason"]) == ("stale", "output values.zarr was modified")

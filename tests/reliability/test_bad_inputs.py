@@ -67,10 +67,14 @@ def test_one_image_fails_with_a_clear_reason(
 
 
 def _tamper_keeping_size(zarr_path: Path) -> None:
-    """Swap two descriptors so that the group's bytes change but its size does not."""
+    """Swap two descriptors so that the group's bytes change but neither its size nor its
+    files' modification times do (bit rot: only rehashing can see it)."""
+    import os
+
     import zarr
 
     before = tree_size(zarr_path)
+    times = {p: p.stat() for p in zarr_path.rglob("*") if p.is_file()}
     group = zarr.open_group(str(zarr_path), mode="r+")
     original = group["descriptors"][...]
     for i, j in itertools.combinations(range(original.shape[0]), 2):
@@ -78,6 +82,8 @@ def _tamper_keeping_size(zarr_path: Path) -> None:
         swapped[[i, j]] = swapped[[j, i]]
         group["descriptors"][...] = swapped
         if tree_size(zarr_path) == before:
+            for path, st in times.items():
+                os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
             return
     raise AssertionError("no swap kept the size")
 
@@ -85,7 +91,8 @@ def _tamper_keeping_size(zarr_path: Path) -> None:
 def test_a_same_size_tampered_upstream_is_refused_before_use(
     dataset: Path, front: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Freshness compares sizes; a stage about to read an upstream artifact rehashes it."""
+    """Freshness compares sizes and times (rehashing what was written since); a stage about to
+    read an upstream artifact rehashes it, which catches what kept both."""
     w = tmp_path / "w"
     shutil.copytree(front, w)
     descriptors = w / "embed" / "descriptors.zarr"

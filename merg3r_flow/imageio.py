@@ -10,13 +10,17 @@ Pixel conventions:
 - Alpha (RGBA, LA, palette transparency) is composited over a stated background colour.
 
 Pillow decodes; OpenCV is used only for 16-bit colour files, which Pillow cannot hold.
-The decompression-bomb guard is our own (``max_pixels``), checked on the header before decoding.
+The decompression-bomb guard is our own (``max_pixels``), checked on the header before decoding;
+Pillow's own (``Image.MAX_IMAGE_PIXELS``, an error above about 179 MP) is off while our functions
+open and decode, so ``max_pixels`` alone decides, above or below Pillow's limit.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,8 +34,9 @@ IMAGE_EXTENSIONS: frozenset[str] = frozenset(
 )
 """Lower-case file extensions of the supported image files."""
 
-DEFAULT_MAX_PIXELS: int = 150_000_000
-"""Default decompression-bomb limit (pixels per image); Pillow's own hard limit is ~179 MP."""
+DEFAULT_MAX_PIXELS: int = 250_000_000
+"""Default decompression-bomb limit (pixels per image, ``embed.max_pixels``); it replaces
+Pillow's own (an error above about 179 MP)."""
 
 _ORIENTATION_TAG = 0x0112
 
@@ -150,11 +155,22 @@ def _orientation(im: Image.Image) -> int:
     return value if 1 <= value <= 8 else 1
 
 
-def _open(path: Path, max_pixels: int) -> Image.Image:
-    """Open lazily (header only) and apply our decompression-bomb limit."""
+@contextlib.contextmanager
+def _our_pixel_limit() -> Iterator[None]:
+    """Pillow's decompression-bomb check off (ours applies) while opening and decoding."""
+    saved = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None
+    try:
+        yield
+    finally:
+        Image.MAX_IMAGE_PIXELS = saved
+
+
+def _open(path: Path, max_pixels: int | None) -> Image.Image:
+    """Open lazily (header only) and apply our decompression-bomb limit (None: no limit)."""
     path = Path(path)
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _our_pixel_limit():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             im = Image.open(path)
     except Image.DecompressionBombError as exc:
@@ -168,7 +184,7 @@ def _open(path: Path, max_pixels: int) -> Image.Image:
     except OSError as exc:
         raise InputError(f"{path}: cannot read image ({exc})") from exc
     w, h = im.size
-    if w * h > max_pixels:
+    if max_pixels is not None and w * h > max_pixels:
         im.close()
         raise InputError(
             f"{path}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels} "
@@ -290,7 +306,7 @@ def load_rgb(
     path: Path | str,
     max_side: int | None = None,
     background: tuple[int, int, int] = (255, 255, 255),
-    max_pixels: int = DEFAULT_MAX_PIXELS,
+    max_pixels: int | None = None,
 ) -> np.ndarray:
     """Load an image as displayed: RGB uint8 ``[H, W, 3]`` with EXIF orientation applied.
 
@@ -299,14 +315,16 @@ def load_rgb(
         max_side: if given, downscale (never upscale) so that ``max(H, W) <= max_side``,
             using JPEG DCT-domain reduction when possible and area interpolation after.
         background: RGB colour (0..255) that transparent pixels are composited over.
-        max_pixels: decompression-bomb limit on ``width * height`` of the stored image.
+        max_pixels: decompression-bomb limit on ``width * height`` of the stored image (None,
+            the default: none; the images of a workspace passed ``embed``'s catalogue, which
+            applied ``embed.max_pixels``).
 
     Raises:
         InputError: missing, unreadable, truncated or too-large file.
     """
     path = Path(path)
     im = _open(path, max_pixels)
-    with im:
+    with im, _our_pixel_limit():
         orientation = _orientation(im)
         bit_depth = _bit_depth(im)
         channels = _mode_channels(im)
@@ -339,7 +357,7 @@ def verify_decodable(path: Path | str, max_pixels: int = DEFAULT_MAX_PIXELS) -> 
     """
     path = Path(path)
     im = _open(path, max_pixels)
-    with im:
+    with im, _our_pixel_limit():
         try:
             if im.format == "JPEG":
                 w, h = im.size

@@ -127,12 +127,12 @@ def run_pipeline(
     from merg3r_flow.staleness import resolve_with_defaults
 
     chosen: dict[str, dict[str, Any]] = {}
-    for name in names:  # every stage's parameters are checked before anything runs
-        spec = pipeline.get(name)
+    for name in pipeline.names:  # every stage's parameters are checked before anything runs,
+        spec = pipeline.get(name)  # those after --upto too (a later run would refuse them)
         _params, values = resolve_with_defaults(
             ws, spec, dict(overrides.get(name, {})), device=device
         )
-        if values:
+        if values and name in names:
             chosen[name] = values
     if chosen:  # the device defaults of the whole run, said once
         defaults = {name: pipeline.get(name).device_defaults for name in chosen}

@@ -27,6 +27,7 @@ from merg3r_flow.config import EXECUTION_ONLY
 from merg3r_flow.descriptors.registry import DEFAULT_BACKEND
 from merg3r_flow.devices import DeviceDefault, usable_cpus
 from merg3r_flow.errors import ConfigError, InputError, option_hint
+from merg3r_flow.imageio import DEFAULT_MAX_PIXELS
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 
 #: most extraction processes ``num_workers=0`` starts (more rarely pay off: disk, memory)
@@ -77,7 +78,11 @@ class EmbedParams(BaseModel):
     batch_size: int | None = Field(None, ge=1, description="images per batch (backend default)")
     skip_bad: bool = Field(False, description="skip unreadable files instead of failing")
     video_fps: float = Field(2.0, gt=0, description="frames per second extracted from a video")
-    max_pixels: int = Field(250_000_000, ge=1, description="largest accepted image (pixels)")
+    max_pixels: int = Field(
+        DEFAULT_MAX_PIXELS,
+        ge=1,
+        description="largest accepted image (pixels; replaces Pillow's own limit of about 179 MP)",
+    )
     min_side: int = Field(16, ge=1, description="smallest accepted image side (pixels)")
 
     @field_validator("images", "superpoint_weights")

@@ -42,34 +42,44 @@ def load_cameras(ws: Workspace) -> tuple[dict[str, np.ndarray], str]:
     Returns:
         ({"pose": [C, 3, 4], "K": [C, 3, 3], "size": [C, 2], "subset": [C]}, source).
     Raises:
-        InputError: neither ``bundle-adjust/cameras.parquet`` nor ``align/cameras.parquet`` can
-            be read.
+        InputError: neither ``bundle-adjust/cameras.parquet`` nor ``align/cameras.parquet``
+            exists, or one that exists is damaged (the message names it and the rerun).
     """
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
     from merg3r_flow.schemas.bundle import BACameraRow
     from merg3r_flow.store import read_table
 
     subset_of: dict[int, int] = {}
-    aligned = None
-    try:
-        aligned = read_table(ws.stage_dir("align") / "cameras.parquet", AlignedCameraRow)
+    damaged: list[str] = []  # files that exist but cannot be read
+
+    def read(stage: str, row: type) -> Any:
+        path = ws.stage_dir(stage) / "cameras.parquet"
+        try:
+            return read_table(path, row)
+        except UserError as exc:
+            if path.exists():
+                damaged.append(
+                    f"{stage}/cameras.parquet is damaged ({' '.join(str(exc).split())}); "
+                    f"rerun `merg3r {stage} {ws.root} --force`"
+                )
+            return None
+
+    aligned = read("align", AlignedCameraRow)
+    if aligned is not None:
         for i, s in zip(
             aligned.column("image_id").to_pylist(),
             aligned.column("primary_subset").to_pylist(),
             strict=True,
         ):
             subset_of[i] = -1 if s is None else int(s)
-    except UserError:
-        aligned = None
-    table, source = None, ""
-    try:
-        table = read_table(ws.stage_dir("bundle-adjust") / "cameras.parquet", BACameraRow)
-        source = "after BA"
-    except UserError:
+    table, source = read("bundle-adjust", BACameraRow), "after BA"
+    if damaged:  # never a silent fall back to older cameras
+        raise InputError(f"{ws.root}: {'; '.join(damaged)}")
+    if table is None:
         table, source = aligned, "aligned"
     if table is None:
         raise InputError(
-            f"{ws.root}: no readable cameras (bundle-adjust/cameras.parquet or "
+            f"{ws.root}: no cameras yet (bundle-adjust/cameras.parquet or "
             "align/cameras.parquet); run the pipeline up to align first"
         )
     rows = [

@@ -60,7 +60,7 @@ def test_view_default_path_and_missing_cameras(workspace_copy: Path, tmp_path: P
     empty = tmp_path / "empty"
     empty.mkdir()
     assert cli("view", empty, "--no-open") == 2
-    with pytest.raises(Exception, match="no readable cameras"):
+    with pytest.raises(Exception, match="no cameras yet"):
         render_viewer(Workspace(empty))
 
 

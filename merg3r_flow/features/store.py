@@ -55,8 +55,13 @@ def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray]) ->
 
     from merg3r_flow.features.registry import make_extractor
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     _worker["extractor"], _worker["load"] = make_extractor(options), load
+    # after the extractor: importing pycolmap installs glog's own SIGTERM handler (a C stack
+    # dump). Ctrl-C reaches the whole process group, SLURM's SIGTERM every process of the job:
+    # the parent handles both (it stops the pool and says where the run stopped); a worker
+    # finishes its one image and exits with the pool, or when the parent is gone
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _extract_one(path: Path) -> Features:

@@ -128,14 +128,11 @@ class Options(BaseModel):
     )
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",
-        description="COLMAP incremental or global (GLOMAP) mapping; auto (default): incremental, "
-        "and for a subset that shares no frame with another (a whole scene) global too when "
-        "incremental leaves images unregistered, keeping the model with more (fox, 67 photos: "
-        "incremental 67/67 at AUC@30 99.9 in 64 s, GLOMAP 67/67 at 48 in 81 s on the same "
-        "matches; temple_ring: incremental 13/16, global 16/16); 'global': GLOMAP "
-        "(incremental where it builds no model); subsets that align through shared frames map "
-        "incrementally (GLOMAP triangulates too few points for that: the demo's subsets, "
-        "AUC@30 62.9 vs 99.97)",
+        description="COLMAP mapping. auto (default): incremental; for a subset that shares no "
+        "frame with another (a whole scene) global (GLOMAP) too when incremental leaves images "
+        "unregistered, keeping the model with more registered images. 'global': GLOMAP, "
+        "incremental where it builds no model. 'incremental': incremental only (measurements "
+        "in BENCHMARKS.md)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"

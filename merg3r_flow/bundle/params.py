@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from merg3r_flow.bundle.problem import CameraState, Normalisation
-from merg3r_flow.bundle.projection import project_torch, rotation_exp
+from merg3r_flow.bundle.projection import project_torch
+from merg3r_flow.geometry.rotations_torch import so3_exp_torch
 
 if TYPE_CHECKING:
     import torch
@@ -135,7 +136,7 @@ class BAParameters:
 
         v = dict(self.deltas)
         v.update(deltas or {})
-        R = rotation_exp(v["rotation"]) @ self._R0  # [N, 3, 3]
+        R = so3_exp_torch(v["rotation"]) @ self._R0  # [N, 3, 3]
         C = self._C0 + v["centre"]
         X = self._X0 + v["points"]
         cam, g = self.camera, self.obs_group
@@ -165,7 +166,7 @@ class BAParameters:
 
         with torch.no_grad():
             d = {k: v.detach().to("cpu", torch.float64) for k, v in self.deltas.items()}
-            R = (rotation_exp(d["rotation"]) @ torch.as_tensor(self.R0)).numpy()
+            R = (so3_exp_torch(d["rotation"]) @ torch.as_tensor(self.R0)).numpy()
         C = self.norm.to_world(self.C0 + d["centre"].numpy())
         t = -np.einsum("nij,nj->ni", R, C)
         f = self.f0 * np.exp(d["focal"].numpy())

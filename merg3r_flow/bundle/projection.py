@@ -3,7 +3,8 @@
 ``pi(X) = (f_x x_d + c_x, f_y y_d + c_y)`` with ``(x, y) = (X_c / Z_c, Y_c / Z_c)``, the camera
 point ``X_c = R X + t`` and ``(x_d, y_d) = (x, y) (1 + k1 (x^2 + y^2))`` (SIMPLE_RADIAL; ``k1 =
 0`` is PINHOLE). Pixels are OpenCV centres: COLMAP's ``img_from_cam`` gives the same pixels
-plus 0.5.
+plus 0.5. The rotations (numpy and torch) live in :mod:`merg3r_flow.geometry.rotations` and
+:mod:`merg3r_flow.geometry.rotations_torch`.
 """
 
 from __future__ import annotations
@@ -93,36 +94,6 @@ def error_stats(errors: np.ndarray) -> dict[str, float]:
 
 
 # --------------------------------------------------------------------------- torch
-
-
-def hat(v: torch.Tensor) -> torch.Tensor:
-    """[..., 3, 3] cross-product matrices of [..., 3] vectors."""
-    import torch
-
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
-
-
-def rotation_exp(omega: torch.Tensor) -> torch.Tensor:
-    """[..., 3, 3] rotations ``exp([omega]_x)`` of axis-angle vectors [..., 3] (radians).
-
-    Rodrigues' formula with ``sin(t) / t`` and ``(1 - cos t) / t^2 = sinc(t/2)^2 / 2`` (no
-    cancellation in float32), and their Taylor series near 0, so values and gradients are
-    smooth everywhere, including ``omega = 0``.
-    """
-    import torch
-
-    t2 = (omega * omega).sum(-1)[..., None, None]
-    small = t2 < 1e-8
-    t2s = torch.where(small, torch.ones_like(t2), t2)
-    t = torch.sqrt(t2s)
-    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
-    half = torch.sin(t / 2.0) / (t / 2.0)
-    b = torch.where(small, 0.5 - t2 / 24.0, 0.5 * half * half)
-    W = hat(omega)
-    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(W)
-    return eye + a * W + b * (W @ W)
 
 
 def project_torch(

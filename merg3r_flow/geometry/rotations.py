@@ -1,8 +1,66 @@
-"""Rotation and direction angles (pure numpy, batched over leading axes)."""
+"""Rotations, their exponential and logarithm, and direction angles (pure numpy, batched over
+leading axes).
+
+The one numpy owner of the SO(3) primitives: :func:`skew` (``[w]_x``), :func:`so3_exp`
+(axis-angle -> matrix) and :func:`so3_log` (matrix -> axis-angle), the latter two through
+scipy's ``Rotation``. The gradient-safe torch version lives in
+:mod:`merg3r_flow.geometry.rotations_torch`.
+"""
 
 from __future__ import annotations
 
 import numpy as np
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[..., 3, 3] cross-product matrices ``[v]_x`` of vectors ``v`` [..., 3]:
+    ``skew(v) @ x == cross(v, x)``."""
+    v = np.asarray(v, np.float64)
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """[..., 3, 3] rotation matrices ``exp([w]_x)`` of axis-angle vectors ``w`` [..., 3]
+    (radians; the rotation is by ``|w|`` about ``w / |w|``, right-hand rule).
+
+    scipy's ``Rotation.from_rotvec`` (through the quaternion; accurate at any angle, including
+    0).
+    """
+    from scipy.spatial.transform import Rotation
+
+    w = np.asarray(w, np.float64)
+    if w.shape[-1:] != (3,):
+        raise ValueError(f"so3_exp: expected [..., 3] axis-angle vectors, got {w.shape}")
+    flat = w.reshape(-1, 3)
+    if not flat.shape[0]:
+        return np.zeros((*w.shape[:-1], 3, 3))
+    return Rotation.from_rotvec(flat).as_matrix().reshape(*w.shape[:-1], 3, 3)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """[..., 3] axis-angle vectors (radians, norm in [0, pi]) of rotation matrices ``R``
+    [..., 3, 3]: the inverse of :func:`so3_exp`.
+
+    scipy's ``Rotation.from_matrix(R).as_rotvec()`` (a matrix that is not exactly a rotation is
+    first replaced by the nearest one).
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"so3_log: expected [..., 3, 3] matrices, got {R.shape}")
+    flat = R.reshape(-1, 3, 3)
+    if not flat.shape[0]:
+        return np.zeros((*R.shape[:-2], 3))
+    return Rotation.from_matrix(flat).as_rotvec().reshape(*R.shape[:-2], 3)
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
@@ -65,8 +123,7 @@ def project_to_rotation(M: np.ndarray) -> np.ndarray:
 
 
 def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
-    """[3, 3] rotation by ``angle`` radians about ``axis`` [3] (right-hand rule, Rodrigues)."""
+    """[3, 3] rotation by ``angle`` radians about ``axis`` [3] (right-hand rule):
+    :func:`so3_exp` of ``angle * axis / |axis|``."""
     k = np.asarray(axis, np.float64)
-    k = k / np.linalg.norm(k)
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * Kx + (1.0 - np.cos(angle)) * (Kx @ Kx)
+    return so3_exp(k / np.linalg.norm(k) * angle)

@@ -7,7 +7,7 @@ import pytest
 
 from merg3r_flow.bundle.params import BAParameters, Observations
 from merg3r_flow.bundle.problem import CameraState
-from merg3r_flow.bundle.projection import project, reprojection_errors, rotation_exp
+from merg3r_flow.bundle.projection import project, reprojection_errors
 from merg3r_flow.bundle.synthetic import synthetic_problem
 from merg3r_flow.matching.verify import project as verify_project
 
@@ -59,21 +59,6 @@ def test_points_behind_and_without_camera() -> None:
                                                                 [60, 50]]))  # fmt: skip
     assert err[0] == pytest.approx(3.0) and np.isinf(err[1]) and np.isnan(err[2])
     assert err[3] == pytest.approx(0.0)
-
-
-def test_rotation_exp_matches_scipy_and_is_smooth_at_zero() -> None:
-    import torch
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(1)
-    w = np.concatenate([rng.normal(size=(20, 3)), 1e-6 * rng.normal(size=(5, 3)), np.zeros((1, 3))])
-    R = rotation_exp(torch.as_tensor(w)).numpy()
-    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
-    w32 = rotation_exp(torch.as_tensor(w, dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(w32, R, atol=2e-6)
-    z = torch.zeros(1, 3, dtype=torch.float64, requires_grad=True)
-    (rotation_exp(z) * torch.arange(9.0, dtype=torch.float64).reshape(3, 3)).sum().backward()
-    assert torch.isfinite(z.grad).all() and z.grad.abs().sum() > 0
 
 
 @pytest.mark.parametrize("radial", [False, True])

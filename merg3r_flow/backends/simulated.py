@@ -45,6 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from merg3r_flow.backends.base import SubsetInput, SubsetPrediction, affine3, resize_crop_affine
 from merg3r_flow.errors import InputError
 from merg3r_flow.geometry.cameras import CameraSet
+from merg3r_flow.geometry.rotations import so3_exp
 from merg3r_flow.geometry.sim3 import Sim3, sim3_from_matrix, sim3_to_matrix, transform_poses
 
 NAME = "simulated"
@@ -132,20 +133,6 @@ class Options(BaseModel):
 
 # --------------------------------------------------------------------------------------------
 # pure helpers
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    """[..., 3, 3] rotation matrices ``exp([w]_x)`` of axis-angle vectors ``w`` [..., 3] (rad)."""
-    w = np.asarray(w, np.float64)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = np.zeros((*w.shape[:-1], 3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * K + b * (K @ K)
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

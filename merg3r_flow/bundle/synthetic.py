@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from merg3r_flow.bundle.problem import BAProblem
+from merg3r_flow.geometry.rotations import so3_exp
 
 
 @dataclass(frozen=True)
@@ -48,13 +49,6 @@ def _look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarr
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.stack([x, y, z])
-
-
-def _axis_angle(w: np.ndarray) -> np.ndarray:
-    """[N, 3, 3] rotations of axis-angle vectors [N, 3]."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(w).as_matrix()
 
 
 def synthetic_problem(
@@ -135,7 +129,7 @@ def synthetic_problem(
     cam, pid, xy, outlier = cam[order], pid[order], xy[order], outlier[order]
 
     sigma_r = np.radians(rotation_noise_deg) / np.sqrt(3)
-    R0 = _axis_angle(rng.normal(scale=sigma_r, size=(num_cameras, 3))) @ poses[:, :, :3]
+    R0 = so3_exp(rng.normal(scale=sigma_r, size=(num_cameras, 3))) @ poses[:, :, :3]
     C0 = centres + rng.normal(scale=centre_noise * ring_radius / np.sqrt(3),
                               size=centres.shape)  # fmt: skip
     start = np.concatenate([R0, -np.einsum("nij,nj->ni", R0, C0)[:, :, None]], axis=2)

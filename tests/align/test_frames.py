@@ -10,8 +10,8 @@ from merg3r_flow.align.fallback import sim3_from_cameras
 from merg3r_flow.align.frames import frame_consensus, held_out_score, sim3_hybrid
 from merg3r_flow.align.pairwise import PairOptions, align_pair
 from merg3r_flow.align.views import SubsetView, camera_centers
-from merg3r_flow.backends.simulated import random_rotation, so3_exp
-from merg3r_flow.geometry.rotations import relative_rotation_angle
+from merg3r_flow.backends.simulated import random_rotation
+from merg3r_flow.geometry.rotations import relative_rotation_angle, so3_exp
 from merg3r_flow.geometry.sim3 import Sim3, apply_sim3, compose_sim3, invert_sim3, transform_poses
 from tests.align.scene import intrinsics, make_view, orbit_cameras, random_sim3
 

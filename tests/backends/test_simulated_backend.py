@@ -18,11 +18,10 @@ from merg3r_flow.backends.simulated import (
     downsample_depth,
     gauge_from_info,
     smooth_field,
-    so3_exp,
 )
 from merg3r_flow.errors import ConfigError, InputError
 from merg3r_flow.geometry.cameras import CameraSet
-from merg3r_flow.geometry.rotations import relative_rotation_angle, rotation_angle
+from merg3r_flow.geometry.rotations import relative_rotation_angle, rotation_angle, so3_exp
 from merg3r_flow.geometry.sim3 import invert_sim3, transform_poses
 from merg3r_flow.io.reference import load_reference
 

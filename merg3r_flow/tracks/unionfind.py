@@ -1,12 +1,12 @@
-"""Multi-view tracks from verified pairwise matches: vectorised union-find over
+"""Multi-view tracks from verified pairwise matches: connected components of the
 (image, keypoint) nodes, then splitting of tracks that hold two keypoints of one image.
 
-Components are found by repeated hooking (every edge links the larger root to the smaller) and
-pointer jumping, all in numpy, so millions of matches take seconds. A component with two
-different keypoints of one image is inconsistent; it is rebuilt by a greedy union over its own
-edges in decreasing match score that refuses any union joining two keypoints of one image (the
-weakest conflicting edges are dropped). Only conflicting components go through this slower
-step.
+Components come from :func:`merg3r_flow.graphs.component_labels` (scipy's sparse-graph
+labelling, so millions of matches take seconds). A component with two different keypoints of
+one image is inconsistent; it is rebuilt by a greedy union (:class:`merg3r_flow.graphs.UnionFind`)
+over its own edges in decreasing match score that refuses any union joining two keypoints of
+one image (the weakest conflicting edges are dropped). Only conflicting components go through
+this slower step.
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from merg3r_flow.graphs import UnionFind, component_labels, smallest_member
 
 
 @dataclass(frozen=True)
@@ -47,28 +49,11 @@ class TrackGraph:
 def connected_components(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """[num_nodes] int64 component label (the smallest node id of the component) per node.
 
-    Vectorised union-find: hook every edge's larger root onto its smaller root (``minimum.at``)
-    and compress paths by pointer jumping until no edge joins two roots.
+    :func:`merg3r_flow.graphs.component_labels` with every component named by its smallest
+    node, so labels live in node-id space (the splitting below names new tracks by nodes too).
     """
-    parent = np.arange(num_nodes, dtype=np.int64)
-    u = np.asarray(u, np.int64)
-    v = np.asarray(v, np.int64)
-    while True:
-        ru, rv = parent[u], parent[v]
-        diff = ru != rv
-        if not diff.any():
-            break
-        lo = np.minimum(ru[diff], rv[diff])
-        hi = np.maximum(ru[diff], rv[diff])
-        np.minimum.at(parent, hi, lo)
-        while True:  # pointer jumping to full compression
-            nxt = parent[parent]
-            if np.array_equal(nxt, parent):
-                break
-            parent = nxt
-        keep = parent[u] != parent[v]
-        u, v = u[keep], v[keep]
-    return parent
+    labels = component_labels(num_nodes, u, v)
+    return smallest_member(labels)[labels]
 
 
 def _split_component(
@@ -76,21 +61,21 @@ def _split_component(
 ) -> tuple[dict[int, int], int]:
     """Greedy conflict-free union of one component's edges (strongest first).
 
-    Returns:
-        node -> local root, and the number of edges refused.
-    """
-    parent = {int(n): int(n) for n in nodes}
-    images = {int(n): {int(node_image[n])} for n in nodes}
+    Args:
+        nodes: [n] the component's node ids, ascending; eu, ev, w: [e] its edges and scores.
 
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
+    Returns:
+        node -> its root node (of the merged set that kept the larger image set; the first
+        end of the edge on a tie), and the number of edges refused.
+    """
+    node_list = [int(n) for n in nodes]
+    local = {n: i for i, n in enumerate(node_list)}
+    uf = UnionFind(len(node_list))
+    images = [{int(node_image[n])} for n in node_list]  # per local root
 
     refused = 0
     for k in np.argsort(-w, kind="stable"):
-        a, b = find(int(eu[k])), find(int(ev[k]))
+        a, b = uf.find(local[int(eu[k])]), uf.find(local[int(ev[k])])
         if a == b:
             continue
         if images[a] & images[b]:
@@ -98,9 +83,10 @@ def _split_component(
             continue
         if len(images[a]) < len(images[b]):
             a, b = b, a
-        parent[b] = a
-        images[a] |= images.pop(b)
-    return {int(n): find(int(n)) for n in nodes}, refused
+        uf.union(b, a)  # a stays the root
+        images[a] |= images[b]
+        images[b] = set()
+    return {n: node_list[uf.find(i)] for i, n in enumerate(node_list)}, refused
 
 
 def build_tracks(

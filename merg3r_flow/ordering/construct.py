@@ -12,25 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from merg3r_flow.graphs import UnionFind
 from merg3r_flow.ordering.oracle import Similarity
 from merg3r_flow.ordering.similarity import TopKGraph
-
-
-class _UnionFind:
-    def __init__(self, n: int) -> None:
-        self.parent = list(range(n))
-
-    def find(self, a: int) -> int:
-        parent = self.parent
-        root = a
-        while parent[root] != root:
-            root = parent[root]
-        while parent[a] != root:
-            parent[a], a = root, parent[a]
-        return root
-
-    def union(self, a: int, b: int) -> None:
-        self.parent[self.find(a)] = self.find(b)
 
 
 def _greedy_accept(
@@ -38,17 +22,15 @@ def _greedy_accept(
     dst: np.ndarray,
     degree: list[int],
     adj: list[list[int]],
-    uf: _UnionFind,
+    uf: UnionFind,
 ) -> int:
     """Accept edges (already sorted best first) under the degree-2 / no-cycle rule."""
     accepted = 0
     for a, b in zip(src.tolist(), dst.tolist(), strict=False):
         if degree[a] >= 2 or degree[b] >= 2:
             continue
-        ra, rb = uf.find(a), uf.find(b)
-        if ra == rb:
-            continue
-        uf.parent[ra] = rb
+        if not uf.union(a, b):
+            continue  # would close a cycle
         degree[a] += 1
         degree[b] += 1
         adj[a].append(b)
@@ -93,7 +75,7 @@ def greedy_path(
     rng = np.random.default_rng(seed)
     degree = [0] * n
     adj: list[list[int]] = [[] for _ in range(n)]
-    uf = _UnionFind(n)
+    uf = UnionFind(n)
     src = np.repeat(np.arange(n, dtype=np.int64), graph.k)
     dst = graph.indices.reshape(-1)
     w = graph.scores.reshape(-1).astype(np.float64)

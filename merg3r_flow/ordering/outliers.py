@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.graphs import component_labels, smallest_member
 from merg3r_flow.ordering.oracle import GraphSimilarity, Similarity, as_similarity
 from merg3r_flow.ordering.similarity import TopKGraph
 
@@ -127,14 +128,6 @@ class OutlierReport:
         return np.flatnonzero(mask).astype(np.int64)
 
 
-def _components(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    g = coo_matrix((np.ones(src.size), (src, dst)), shape=(n, n))
-    return connected_components(g, directed=False)[1]
-
-
 def _links(
     sim: Similarity, labels: np.ndarray, alive: np.ndarray, lab: int, n_labels: int
 ) -> np.ndarray:
@@ -180,28 +173,26 @@ def _group_labels(
 ) -> np.ndarray:
     """[N] int64 group of every alive image (-1 elsewhere): linked components merged, the group
     of ``main`` first, then by size (descending) and smallest image index."""
-    parent = list(range(int(labels.max()) + 1))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
     live = set(links) | {main}
+    src: list[int] = []
+    dst: list[int] = []
     for lab, best in links.items():
         for other in np.flatnonzero(best >= threshold).tolist():
             if other not in live:
                 continue  # a removed component (only reachable with asymmetric similarities)
-            ra, rb = find(lab), find(int(other))
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+            src.append(lab)
+            dst.append(int(other))
+    # every group is named by (its root is) its smallest component label
+    group = component_labels(
+        int(labels.max()) + 1, np.array(src, np.int64), np.array(dst, np.int64)
+    )
+    root_of = smallest_member(group)[group]
     idx = np.flatnonzero(alive)
-    root = np.array([find(int(v)) for v in labels[idx]], np.int64)
+    root = root_of[labels[idx]]
     clusters: dict[int, list[int]] = {}
     for i, r in zip(idx.tolist(), root.tolist(), strict=True):
         clusters.setdefault(r, []).append(i)
-    main_root = find(main)
+    main_root = int(root_of[main])
     rest = sorted((r for r in clusters if r != main_root), key=lambda r: (-len(clusters[r]), r))
     rank = {main_root: 0} | {r: g for g, r in enumerate(rest, start=1)}
     groups = np.full(labels.size, -1, np.int64)
@@ -266,7 +257,7 @@ def detect_outliers(
     src = np.repeat(np.arange(n), graph.k)
     dst = graph.indices.reshape(-1)
     ok = (graph.scores.reshape(-1) >= group_threshold) & alive[src] & alive[dst]
-    labels = _components(n, src[ok], dst[ok])
+    labels = component_labels(n, src[ok], dst[ok])
     groups = np.full(n, -1, np.int64)
     if alive.any():
         sizes = np.bincount(labels[alive], minlength=labels.max() + 1)

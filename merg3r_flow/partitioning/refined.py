@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from merg3r_flow.graphs import UnionFind
 from merg3r_flow.ordering.oracle import Similarity
 from merg3r_flow.partitioning.layout import window_layout, windows
 
@@ -30,22 +31,15 @@ def refined_sequence(path: np.ndarray, sim: Similarity, lookahead: int) -> np.nd
     """[N] int64 path positions of the refined interleaved sequence (see module docstring)."""
     path = np.asarray(path, np.int64)
     n = path.size
-    # next_free[q]: smallest unplaced position >= q (path-compressed), n = none.
-    nxt = list(range(n + 1))
-
-    def find(q: int) -> int:
-        root = q
-        while nxt[root] != root:
-            root = nxt[root]
-        while nxt[q] != root:
-            nxt[q], q = root, nxt[q]
-        return root
+    # find(q): smallest unplaced position >= q (n = none); placing p merges it into p + 1.
+    free = UnionFind(n + 1)
+    find = free.find
 
     out: list[int] = []
     medians: dict[int, float] = {}
     while len(out) < n:
         ref = find(0)
-        nxt[ref] = ref + 1
+        free.union(ref, ref + 1)
         out.append(ref)
         while True:
             first = find(ref + 1)
@@ -68,7 +62,7 @@ def refined_sequence(path: np.ndarray, sim: Similarity, lookahead: int) -> np.nd
             else:
                 dist = np.maximum(lo - s, s - hi)
                 pick = cand[int(np.argmin(dist))]
-            nxt[pick] = pick + 1
+            free.union(pick, pick + 1)
             out.append(pick)
             ref = pick
     return np.asarray(out, np.int64)

@@ -36,7 +36,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.geometry.rotations import skew, so3_exp, so3_log
 from merg3r_flow.geometry.sim3 import Sim3, compose_sim3, identity_sim3, invert_sim3
+from merg3r_flow.graphs import UnionFind, component_labels
 
 
 @dataclass(frozen=True)
@@ -76,23 +78,19 @@ def overlap_pairs(registered: Mapping[int, Iterable[int]]) -> list[tuple[int, in
 def connected_components(
     nodes: Iterable[int], edges: Iterable[tuple[int, int, float]]
 ) -> list[list[int]]:
-    """Components (sorted ids), largest first, ties by smallest id."""
-    parent = {int(n): int(n) for n in nodes}
+    """Components (sorted ids), largest first, ties by smallest id.
 
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for a, b, _ in edges:
-        ra, rb = find(int(a)), find(int(b))
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
+    Every edge end must be one of ``nodes`` (KeyError otherwise).
+    """
+    ids = sorted({int(n) for n in nodes})
+    index = {n: k for k, n in enumerate(ids)}
+    pairs = [(index[int(a)], index[int(b)]) for a, b, _ in edges]
+    u = np.array([p[0] for p in pairs], np.int64)
+    v = np.array([p[1] for p in pairs], np.int64)
     groups: dict[int, list[int]] = defaultdict(list)
-    for n in parent:
-        groups[find(n)].append(n)
-    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g[0]))
+    for n, lab in zip(ids, component_labels(len(ids), u, v).tolist(), strict=True):
+        groups[lab].append(n)
+    return sorted(groups.values(), key=lambda g: (-len(g), g[0]))
 
 
 def pick_reference(nodes: Iterable[int], edges: Iterable[tuple[int, int, float]]) -> int:
@@ -133,39 +131,16 @@ def spanning_tree(
                     out.append(e)
                     queue.append(m)
         return out
-    comp = set(_component_of(root, edges))
-    parent = {n: n for n in comp}
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    out = []
+    ids = sorted({root} | {e.a for e in edges} | {e.b for e in edges})
+    index = {n: k for k, n in enumerate(ids)}
+    uf = UnionFind(len(ids))
+    kruskal = []
     for e in sorted(edges, key=lambda e: (-e.weight, e.a, e.b)):
-        if e.a not in comp:
-            continue
-        ra, rb = find(e.a), find(e.b)
-        if ra != rb:
-            parent[ra] = rb
-            out.append(e)
-    return out
-
-
-def _component_of(root: int, edges: Sequence[Edge]) -> list[int]:
-    adj: dict[int, set[int]] = defaultdict(set)
-    for e in edges:
-        adj[e.a].add(e.b)
-        adj[e.b].add(e.a)
-    seen = {root}
-    stack = [root]
-    while stack:
-        n = stack.pop()
-        for m in adj[n] - seen:
-            seen.add(m)
-            stack.append(m)
-    return sorted(seen)
+        if uf.union(index[e.a], index[e.b]):
+            kruskal.append(e)
+    # the components do not interact: keep the tree edges of root's component
+    root_set = uf.find(index[root])
+    return [e for e in kruskal if uf.find(index[e.a]) == root_set]
 
 
 def chain(root: int, tree: Sequence[Edge]) -> dict[int, Sim3]:
@@ -255,35 +230,20 @@ def _edge_errors(
     world: Mapping[int, Sim3], edges: Sequence[Edge]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-edge (rotation deg, translation / scale_b, |log scale|) of ``E``."""
-    from scipy.spatial.transform import Rotation
-
     rot, tr, ls = [], [], []
     for e in edges:
         pred = compose_sim3(invert_sim3(world[e.a]), world[e.b])
         s, R, t = compose_sim3(invert_sim3(e.a_from_b), pred)
-        rot.append(np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))
+        rot.append(np.degrees(np.linalg.norm(so3_log(R))))
         tr.append(np.linalg.norm(t) / e.scale_b)
         ls.append(abs(np.log(s)))
     return np.array(rot), np.array(tr), np.array(ls)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """[..., 3, 3] cross-product matrices of [..., 3]."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], -1),
-            np.stack([v[..., 2], z, -v[..., 0]], -1),
-            np.stack([-v[..., 1], v[..., 0], z], -1),
-        ],
-        -2,
-    )
-
-
 def _right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     """[E, 3, 3] inverse right Jacobians of SO(3) at rotation vectors [E, 3]."""
     theta = np.linalg.norm(phi, axis=-1)
-    S = _skew(phi)
+    S = skew(phi)
     small = theta < 1e-6
     th = np.where(small, 1.0, theta)
     coef = np.where(small, 1.0 / 12.0, 1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th)))
@@ -337,7 +297,6 @@ def optimise_pose_graph(
     """
     from scipy.sparse import coo_matrix, identity
     from scipy.sparse.linalg import spsolve
-    from scipy.spatial.transform import Rotation
 
     opts = options or PoseGraphOptions()
     free = [n for n in sorted(initial) if n != reference]
@@ -372,7 +331,7 @@ def optimise_pose_graph(
         RE = MRT @ PR
         tE = np.einsum("eij,ej->ei", MRT, Pt - Mt) / Ms[:, None]
         sE = sP / Ms
-        rv = Rotation.from_matrix(RE).as_rotvec()
+        rv = so3_log(RE)
         r = np.concatenate([rv, tE / scale_b[:, None], np.log(sE)[:, None]], axis=1) / sig
         return r, sE, RE, tE
 
@@ -395,7 +354,7 @@ def optimise_pose_graph(
         Ja = np.zeros((E, 7, 7))
         Jb = np.zeros((E, 7, 7))
         Ja[:, 0:3, 0:3] = -Jl_inv @ MRT
-        Ja[:, 3:6, 0:3] = _skew(tE) @ MRT + (MRT @ _skew(Mt)) / Ms[:, None, None]
+        Ja[:, 3:6, 0:3] = skew(tE) @ MRT + (MRT @ skew(Mt)) / Ms[:, None, None]
         Ja[:, 3:6, 3:6] = -MRT / Ms[:, None, None]
         Ja[:, 3:6, 6] = -tE - np.einsum("eij,ej->ei", MRT, Mt) / Ms[:, None]
         Ja[:, 6, 6] = -1.0
@@ -409,7 +368,7 @@ def optimise_pose_graph(
 
     def retract(delta: np.ndarray):
         d = delta.reshape(-1, 7)
-        dR = Rotation.from_rotvec(d[:, :3]).as_matrix()
+        dR = so3_exp(d[:, :3])
         n_ls, n_R, n_t = ls.copy(), Rs.copy(), ts.copy()
         k = len(free)
         n_t[:k] = ts[:k] + np.exp(ls[:k])[:, None] * np.einsum("kij,kj->ki", Rs[:k], d[:, 3:6])

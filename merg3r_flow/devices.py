@@ -130,8 +130,9 @@ def device_line(
     resolved: Mapping[str, Mapping[str, Any]],
     defaults: Mapping[str, Iterable[DeviceDefault]],
 ) -> str:
-    """The one line that says what ``auto`` became, e.g. ``no CUDA device: match.features=sift
-    (ALIKED+LightGlue: 20-60 s per pair on a CPU); --set match.features=aliked to force``.
+    """The one line that says what ``auto`` became, e.g. ``no CUDA device: embed.features=sift
+    (ALIKED+LightGlue is slow on a CPU; see BENCHMARKS.md); --set embed.features=aliked to
+    force``.
 
     Args:
         kind: the device kind they were resolved for.

@@ -44,8 +44,7 @@ class EmbedParams(BaseModel):
         "auto",
         description="local features, extracted once for every stage: aliked/disk/superpoint "
         "(matched by LightGlue) or sift (ratio test); auto: aliked with a CUDA device, sift "
-        "without (ALIKED+LightGlue at 4,096 keypoints measured 20-60 s per pair on a 2-core "
-        "CPU, SIFT about 0.05 s)",
+        "without (ALIKED+LightGlue is slow on a CPU; see BENCHMARKS.md, Local features)",
     )
     max_keypoints: int | None = Field(
         None,
@@ -273,7 +272,10 @@ SPEC = StageSpec(
     uses_device=True,
     device_defaults=(
         DeviceDefault(
-            "features", cuda="aliked", cpu="sift", why="ALIKED+LightGlue: 20-60 s per pair on a CPU"
+            "features",
+            cuda="aliked",
+            cpu="sift",
+            why="ALIKED+LightGlue is slow on a CPU; see BENCHMARKS.md",
         ),
     ),
 )

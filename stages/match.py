@@ -54,8 +54,8 @@ class MatchParams(BaseModel):
         "knn+pseudo_video",
         description="'knn': the paper's per-subset k-NN rule; 'pseudo_video': frames along the "
         "ordering path with skip connections (the paper's ablation); 'knn+pseudo_video' "
-        "(default): both, each pair once (with SIFT on a 500-frame room in 6 subsets: ATE "
-        "0.0011 and AUC@30 99.99, against 0.0084 and 99.06 with knn alone)",
+        "(default): both, each pair once (more accurate than knn alone with SIFT on "
+        "interleaved subsets; see BENCHMARKS.md, The defaults on quiet cores)",
     )
     k: int = Field(5, ge=1, description="new partners per frame and subset (knn)")
     neighbours: Literal["exact", "graph"] = Field(

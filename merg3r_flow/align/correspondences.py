@@ -64,8 +64,8 @@ class CorrespondenceOptions(BaseModel):
         1.15,
         ge=1.0,
         description="bilinear: largest max/min depth ratio of the 4 neighbours (a depth edge; "
-        "must stay above the per-pixel depth noise: 1.05 rejected 55% of the samples at 2% "
-        "per-pixel noise, 89% at 3%)",
+        "must stay above the per-pixel depth noise, or most samples are rejected; see "
+        "BENCHMARKS.md, Alignment end to end)",
     )
 
 

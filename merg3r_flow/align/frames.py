@@ -24,8 +24,9 @@ ratio (an independent scale measurement; the term is dropped where it is unknown
 ``L_e`` the lever arm over which the transform's rotation and scale errors reach the rest of
 subset a (``extent_a``, at least the RMS spread of the kept centres). The scale term matters:
 with the shared frames close together (sliding windows) a wrong scale barely moves the
-left-out centres, yet it drifts the whole chain (baseline-derived camera scales were off by
-12% RMS on 2,000 frames, sliding T=40 O=30). The score is ``sqrt(mean_k e_k^2) / L``.
+left-out centres, yet it drifts the whole chain (baseline-derived camera scales are far off on
+long sliding-window chains; see BENCHMARKS.md, Alignment end to end). The score is
+``sqrt(mean_k e_k^2) / L``.
 """
 
 from __future__ import annotations

@@ -1,16 +1,14 @@
 """SIFT: COLMAP's own extractor (through pycolmap), the CPU default.
 
 :meth:`SiftExtractor.extract` does one decoded image. COLMAP's ``Sift`` class holds the GIL,
-so one process extracts one image at a time (about 0.35 s per 640 x 480 image, 3 s per
-1600 x 900 one); ``embed`` spreads the images over one process per CPU. Reading them back
-from COLMAP's own multi-threaded ``extract_features`` was tried: as fast as COLMAP, but on a
-30-frame room in three subsets those features registered 22 of 30 images (AUC@30 51.5) where
-the same extractor image by image registered 30 (98.3), for a reason not found yet.
+so one process extracts one image at a time; ``embed`` spreads the images over one process per
+CPU. Reading them back from COLMAP's own multi-threaded ``extract_features`` was tried: as fast,
+but those features registered far fewer images of a small synthetic room than the same
+extractor image by image, for a reason not found yet.
 
 COLMAP's SIFT rather than OpenCV's: on a synthetic room the subsets it gives the colmap backend
-reconstruct as well as COLMAP's own pipeline (median rotation error 0.16 deg), where OpenCV's
-SIFT (contrast threshold 0.01, precise upscale) gave 0.43 deg; it is about 2.7x slower
-(0.38 s against 0.14 s per 640 x 480 image on one core).
+reconstruct as well as COLMAP's own pipeline, clearly better than with OpenCV's SIFT, though
+it is slower per image. Timings and accuracies: see BENCHMARKS.md, Local features.
 
 Descriptors are COLMAP's (L1-normalised, square-rooted: RootSIFT, unit L2 norm, 128-d float);
 keypoints are shifted from COLMAP's pixel convention (centre of the top-left pixel at

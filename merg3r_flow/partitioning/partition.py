@@ -18,11 +18,11 @@ whichever of the two is larger, and ``align`` keeps the largest connected compon
 
 Caveat: descriptors cannot tell an unrelated place from a part of one scene that merely looks
 different, and subsets of different groups share no frame, so ``align`` cannot join them even
-when they are one scene. On fox (67 frames of one object) order finds groups of 28, 28 and 9;
-with ``subset_size=40`` the two groups of 28 are split apart and 37 of the 67 frames are aligned
-instead of 65 with ``split_groups=False``. The default ``min_group_images`` (T // 2 = 50 at the
-default T = 100) splits nothing there. ``split_groups`` is therefore off by default: turn it on
-(``--set partition.split_groups=true``) for a folder known to hold several unrelated places.
+when they are one scene: on fox (one object) splitting its groups apart aligned far fewer of
+its frames than ``split_groups=False`` (see BENCHMARKS.md, Divide and conquer). The default
+``min_group_images`` (T // 2 = 50 at the default T = 100) splits nothing there.
+``split_groups`` is therefore off by default: turn it on (``--set partition.split_groups=true``)
+for a folder known to hold several unrelated places.
 """
 
 from __future__ import annotations

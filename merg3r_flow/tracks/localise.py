@@ -6,8 +6,8 @@ tracks whose 3D points come from the registered images. Those 2D-3D corresponden
 pose by pycolmap's LO-RANSAC absolute pose (P3P, or P4Pf when its focal length is unknown),
 refined on the inliers. An image is accepted with at least ``min_inliers`` inliers making up at
 least ``min_inlier_ratio`` of its correspondences; its outlier observations leave their tracks.
-(At a ratio of 0.25, 4 of 51 lego views registered with 35-46% inliers came out rotated by
-about 180 degrees, onto the model's symmetric other side; every pose with >= 50% was right.)
+(A low ratio lets views of a symmetric object register on the model's other side, rotated by
+about 180 degrees; see BENCHMARKS.md, Divide and conquer, for the lego run behind the default.)
 
 Conventions: pixels are original-image pixels with OpenCV centres (COLMAP's +0.5 is applied
 here, for pycolmap, and undone by :func:`colmap_camera_intrinsics`); ``cam_from_world`` [3, 4]

@@ -266,12 +266,12 @@ def test_matches_are_streamed_in_row_groups(
     table is the same as when written in one."""
     import pyarrow.parquet as pq
 
-    from merg3r_flow.stages import match as match_stage
+    from merg3r_flow.matching import pairwise
 
     _, src = scene
     w = tmp_path / "w"
     shutil.copytree(src, w)
-    monkeypatch.setattr(match_stage, "MATCH_ROW_GROUP", 50)
+    monkeypatch.setattr(pairwise, "MATCH_ROW_GROUP", 50)
     assert cli("match", w, "--pairs", "knn", "--force") == 0
     streamed = w / "match" / "matches.parquet"
     assert pq.ParquetFile(streamed).num_row_groups > 1

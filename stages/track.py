@@ -28,7 +28,7 @@ Writes: ``track/observations.parquet`` (:class:`ObservationRow`, sorted by track
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -59,101 +59,10 @@ class TrackParams(BaseModel):
     )
 
 
-def _localise(
-    params: TrackParams,
-    graph: Any,
-    xy: np.ndarray,
-    z: np.ndarray,
-    conf: np.ndarray,
-    images: Any,
-    lost: dict[int, tuple[int, int]],
-) -> tuple[dict[int, dict[str, Any]], np.ndarray, np.ndarray, np.ndarray]:
-    """Register the images of ``lost`` (image id -> (width, height)) against the tracks.
-
-    Returns:
-        (rows of ``track/cameras.parquet`` by image id, cam_from_world [O, 3, 4] and K [O, 3, 3]
-        per observation (NaN for observations of images without a camera), active [O] bool:
-        the observations that stay in the tracks: those of registered images, and the inlier
-        observations of the images registered here).
-    """
-    from merg3r_flow.tracks import locate_tracks
-    from merg3r_flow.tracks.localise import intrinsics_guess, localise_image
-
-    n_obs = graph.track.size
-    cams = np.full((n_obs, 3, 4), np.nan)
-    Ks = np.full((n_obs, 3, 3), np.nan)
-    # images.image_ids is ascending: each observation's camera row by binary search
-    n_cams = len(images.image_ids)
-    rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, max(n_cams - 1, 0))
-    reg = (images.image_ids[rows_of] == graph.image) if n_cams else np.zeros(n_obs, bool)
-    cams[reg], Ks[reg] = images.cam_from_world[rows_of[reg]], images.K[rows_of[reg]]
-    active = reg.copy()
-    sizes = np.stack([images.width, images.height], axis=1)
-    obs_of: dict[int, np.ndarray] = {}
-    if n_obs:  # observations are sorted by (image, keypoint): one block per image
-        for image_id in lost:
-            lo = int(np.searchsorted(graph.image, image_id, side="left"))
-            hi = int(np.searchsorted(graph.image, image_id, side="right"))
-            obs_of[image_id] = np.arange(lo, hi, dtype=np.int64)
-    out: dict[int, dict[str, Any]] = {}
-    for image_id, (w, h) in lost.items():
-        out[image_id] = {
-            "image_id": image_id, "registered": False, "cam_from_world": None, "K": None,
-            "width": int(w), "height": int(h), "correspondences": 0, "inliers": 0,
-            "round": None,
-            "reason": "no verified match with a registered image"
-            if len(obs_of.get(image_id, ())) == 0 else None,
-        }  # fmt: skip
-    pending = [i for i in lost if len(obs_of.get(i, ()))]
-    if not params.localise.enabled:
-        for i in pending:
-            out[i]["reason"] = "not tried (track.localise.enabled is false)"
-        return out, cams, Ks, active
-    for round_ in range(1, params.localise.rounds + 1):
-        if not pending:
-            break
-        points = locate_tracks(
-            graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
-            z[active], conf[active], None, params.triangulation,
-        )  # fmt: skip
-        done = []
-        for image_id in pending:
-            o = obs_of[image_id]
-            o = o[points.valid[graph.track[o]]]
-            w, h = lost[image_id]
-            guess = intrinsics_guess(w, h, sizes, images.K)
-            result = localise_image(xy[o], points.xyz[graph.track[o]], w, h, guess,
-                                    params.localise)  # fmt: skip
-            row = out[image_id]
-            row["correspondences"] = result.correspondences
-            if not result.ok:
-                row["reason"] = result.reason
-                continue
-            keep = o[result.inliers]
-            cams[obs_of[image_id]], Ks[obs_of[image_id]] = result.cam_from_world, result.K
-            active[keep] = True
-            row.update(
-                registered=True, cam_from_world=_flat(result.cam_from_world), K=_flat(result.K),
-                inliers=int(result.inliers.sum()), round=round_, reason=None,
-            )  # fmt: skip
-            done.append(image_id)
-        if not done:
-            break
-        pending = [i for i in pending if i not in done]
-    return out, cams, Ks, active
-
-
-def _flat(values: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
-
-
 def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.features.store import FeatureStore, features_path
-    from merg3r_flow.imageio import load_rgb
     from merg3r_flow.matching.depth_source import DepthSource
-    from merg3r_flow.matching.verify import sample_grid
-    from merg3r_flow.progress import progress_bar
     from merg3r_flow.results import read_aligned
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
     from merg3r_flow.schemas.matching import (
@@ -163,7 +72,9 @@ def run(ctx: StageContext) -> StageResult:
         TrackRow,
     )
     from merg3r_flow.store import read_table, write_rows, write_table
-    from merg3r_flow.tracks import build_tracks, locate_tracks, sample_colours
+    from merg3r_flow.tracks import build_tracks, locate_tracks
+    from merg3r_flow.tracks.localise import localise_lost_images
+    from merg3r_flow.tracks.observations import sample_observations
     from merg3r_flow.tracks.positions import FROM_DEPTH
 
     params: TrackParams = ctx.params
@@ -184,36 +95,12 @@ def run(ctx: StageContext) -> StageResult:
     depth = DepthSource(
         ctx.inputs["infer-subset"], ctx.inputs["align"], images, params.cache_images
     )
-    paths = image_paths(ctx.inputs["embed"]) if params.colours else {}
-
+    paths = image_paths(ctx.inputs["embed"]) if params.colours else None
     n_obs = graph.track.size
-    xy = np.zeros((n_obs, 2), np.float64)
-    z = np.zeros(n_obs, np.float64)
-    conf = np.zeros(n_obs, np.float64)
-    rgb = np.zeros((n_obs, 3), np.uint8)
-    # observations are sorted by (image, keypoint): one contiguous block per image
-    starts = np.flatnonzero(np.r_[True, graph.image[1:] != graph.image[:-1]]) if n_obs else []
-    bounds = np.r_[starts, n_obs].astype(np.int64)
-    with progress_bar("observations", len(starts)) as update:
-        spans = zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True)
-        for done, (lo, hi) in enumerate(spans):
-            image_id = int(graph.image[lo])
-            pts = feats.keypoints(image_id)[graph.keypoint[lo:hi]].astype(np.float64)
-            xy[lo:hi] = pts
-            view = depth.view(image_id)
-            if view is not None:
-                z[lo:hi] = sample_grid(
-                    view.depth, view.pred_from_orig, pts, params.depth_interpolation
-                ) * float(view.depth_scale)
-                if view.confidence is not None:
-                    conf[lo:hi] = sample_grid(
-                        view.confidence, view.pred_from_orig, pts, params.depth_interpolation
-                    )
-            if params.colours:
-                rgb[lo:hi] = sample_colours(load_rgb(paths[image_id]), pts)
-            update(done + 1, len(starts))
-
-    localised, cams, Ks, active = _localise(params, graph, xy, z, conf, images, lost)
+    xy, z, conf, rgb = sample_observations(graph, feats, depth, params.depth_interpolation, paths)
+    localised, cams, Ks, active = localise_lost_images(
+        graph, xy, z, conf, images, lost, params.localise, params.triangulation
+    )
     write_rows(
         ctx.out_dir / "cameras.parquet", LocalisedCameraRow,
         [localised[i] for i in sorted(localised)],

@@ -17,9 +17,17 @@ world-to-camera; ``K`` [3, 3].
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.tracks.positions import locate_tracks
+from merg3r_flow.tracks.triangulate import TriangulationOptions
+
+if TYPE_CHECKING:
+    from merg3r_flow.results import AlignedImages
+    from merg3r_flow.tracks.unionfind import TrackGraph
 
 
 class LocaliseOptions(BaseModel):
@@ -150,3 +158,101 @@ def intrinsics_guess(
     if not same.any():
         return None
     return np.median(np.asarray(K, np.float64)[same], axis=0)
+
+
+def _flat(values: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
+
+
+def localise_lost_images(
+    graph: TrackGraph,
+    xy: np.ndarray,
+    z: np.ndarray,
+    conf: np.ndarray,
+    images: AlignedImages,
+    lost: dict[int, tuple[int, int]],
+    options: LocaliseOptions,
+    triangulation: TriangulationOptions,
+) -> tuple[dict[int, dict[str, Any]], np.ndarray, np.ndarray, np.ndarray]:
+    """Register the images of ``lost`` (image id -> (width, height)) against the tracks.
+
+    Up to ``options.rounds`` passes: each locates the tracks from the observations of the
+    images with a camera so far (:func:`~merg3r_flow.tracks.positions.locate_tracks`), then
+    tries :func:`localise_image` on every image still pending; a pass that registers nothing
+    ends the loop.
+
+    Args:
+        graph: the tracks; observations sorted by (image, keypoint).
+        xy, z, conf: [O, 2] pixel, [O] world depth and [O] confidence per observation.
+        images: the registered images (ascending ids).
+        lost: the images ``align`` left out, with their sizes.
+        options: acceptance of a pose (``enabled``, ``rounds``, inlier thresholds).
+        triangulation: DLT acceptance for tracks without depth.
+
+    Returns:
+        (rows of ``track/cameras.parquet`` by image id, cam_from_world [O, 3, 4] and K [O, 3, 3]
+        per observation (NaN for observations of images without a camera), active [O] bool:
+        the observations that stay in the tracks: those of registered images, and the inlier
+        observations of the images registered here).
+    """
+    n_obs = graph.track.size
+    cams = np.full((n_obs, 3, 4), np.nan)
+    Ks = np.full((n_obs, 3, 3), np.nan)
+    # images.image_ids is ascending: each observation's camera row by binary search
+    n_cams = len(images.image_ids)
+    rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, max(n_cams - 1, 0))
+    reg = (images.image_ids[rows_of] == graph.image) if n_cams else np.zeros(n_obs, bool)
+    cams[reg], Ks[reg] = images.cam_from_world[rows_of[reg]], images.K[rows_of[reg]]
+    active = reg.copy()
+    sizes = np.stack([images.width, images.height], axis=1)
+    obs_of: dict[int, np.ndarray] = {}
+    if n_obs:  # observations are sorted by (image, keypoint): one block per image
+        for image_id in lost:
+            lo = int(np.searchsorted(graph.image, image_id, side="left"))
+            hi = int(np.searchsorted(graph.image, image_id, side="right"))
+            obs_of[image_id] = np.arange(lo, hi, dtype=np.int64)
+    out: dict[int, dict[str, Any]] = {}
+    for image_id, (w, h) in lost.items():
+        out[image_id] = {
+            "image_id": image_id, "registered": False, "cam_from_world": None, "K": None,
+            "width": int(w), "height": int(h), "correspondences": 0, "inliers": 0,
+            "round": None,
+            "reason": "no verified match with a registered image"
+            if len(obs_of.get(image_id, ())) == 0 else None,
+        }  # fmt: skip
+    pending = [i for i in lost if len(obs_of.get(i, ()))]
+    if not options.enabled:
+        for i in pending:
+            out[i]["reason"] = "not tried (track.localise.enabled is false)"
+        return out, cams, Ks, active
+    for round_ in range(1, options.rounds + 1):
+        if not pending:
+            break
+        points = locate_tracks(
+            graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
+            z[active], conf[active], None, triangulation,
+        )  # fmt: skip
+        done = []
+        for image_id in pending:
+            o = obs_of[image_id]
+            o = o[points.valid[graph.track[o]]]
+            w, h = lost[image_id]
+            guess = intrinsics_guess(w, h, sizes, images.K)
+            result = localise_image(xy[o], points.xyz[graph.track[o]], w, h, guess, options)
+            row = out[image_id]
+            row["correspondences"] = result.correspondences
+            if not result.ok:
+                row["reason"] = result.reason
+                continue
+            keep = o[result.inliers]
+            cams[obs_of[image_id]], Ks[obs_of[image_id]] = result.cam_from_world, result.K
+            active[keep] = True
+            row.update(
+                registered=True, cam_from_world=_flat(result.cam_from_world), K=_flat(result.K),
+                inliers=int(result.inliers.sum()), round=round_, reason=None,
+            )  # fmt: skip
+            done.append(image_id)
+        if not done:
+            break
+        pending = [i for i in pending if i not in done]
+    return out, cams, Ks, active

@@ -14,6 +14,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from merg3r_flow.devices import DeviceDefault
+from merg3r_flow.linked_defaults import LinkedDefault
 from merg3r_flow.workspace import Workspace
 
 
@@ -89,6 +90,8 @@ class StageSpec:
             unit order); None sums their numeric entries.
         device_defaults: parameters whose ``auto`` default is resolved by the device (see
             :mod:`merg3r_flow.devices`).
+        linked_defaults: parameters whose ``auto`` default is decided by another stage's
+            parameter (see :mod:`merg3r_flow.linked_defaults`).
     """
 
     name: str
@@ -103,6 +106,7 @@ class StageSpec:
     unit_label: str = "unit"
     combine_units: Callable[[list[Mapping[str, Any]]], dict[str, Any]] | None = None
     device_defaults: tuple[DeviceDefault, ...] = ()
+    linked_defaults: tuple[LinkedDefault, ...] = ()
 
     @property
     def fanned(self) -> bool:
@@ -130,6 +134,10 @@ class Pipeline:
                 raise ValueError(
                     f"stage {spec.name}: device defaults need a whole-stage run that takes --device"
                 )
+            names = {s.name for s in self.stages}
+            unknown = [d.stage for d in spec.linked_defaults if d.stage not in names]
+            if unknown:
+                raise ValueError(f"stage {spec.name}: linked default from unknown stage {unknown}")
             missing = [u for u in spec.upstream if u not in seen]
             if missing:
                 raise ValueError(f"stage {spec.name}: upstream {missing} must come before it")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -129,12 +129,15 @@ def run_stage(
     select: list[int] | None = None,
     devices: list[str] | None = None,
     announce: bool = True,
+    peer_overrides: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> RunOutcome:
     """Run stage ``name`` of ``pipeline`` in ``ws`` unless it is fresh (or ``force``).
 
     The old manifest is removed before the stage writes anything, so an interrupted run is never
     mistaken for a finished one; the new manifest is written last. Device defaults are resolved
-    for ``device`` and, with ``announce``, said in one line through ``log``.
+    for ``device`` and, with ``announce``, said in one line through ``log``; linked defaults
+    are decided by ``peer_overrides`` (the other stages' options of ``merg3r run``; None: their
+    last runs', see :func:`~merg3r_flow.staleness.resolve_with_defaults`).
     """
     spec = pipeline.get(name)
     if device is not None:
@@ -145,11 +148,15 @@ def run_stage(
         raise StageError(f"workspace {ws.root} is a file, not a directory; choose another path")
     path = ws.config_path()
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
-    params, chosen = resolve_with_defaults(ws, spec, overrides, device=device)
+    params, chosen = resolve_with_defaults(
+        ws, spec, overrides, device=device, peer_overrides=peer_overrides
+    )
     if chosen and announce:
-        from merg3r_flow.devices import device_kind, device_line
+        from merg3r_flow.devices import device_kind
+        from merg3r_flow.linked_defaults import defaults_lines
 
-        log(device_line(device_kind(device), {name: chosen}, {name: spec.device_defaults}))
+        for line in defaults_lines(device_kind(device), {name: chosen}, {name: spec}):
+            log(line)
     external = external_inputs(spec, params)
     upstream = {s.stage: s for s in pipeline_status(ws, pipeline, upto=name)}
     for up in spec.upstream:

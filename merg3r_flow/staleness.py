@@ -9,6 +9,7 @@ its recorded size.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -18,6 +19,7 @@ from pydantic import BaseModel
 from merg3r_flow.config import params_dict, resolve_params
 from merg3r_flow.errors import ArtifactError, UserError
 from merg3r_flow.hashing import hash_json, hash_tree
+from merg3r_flow.linked_defaults import LinkedDefault
 from merg3r_flow.pipeline import Pipeline, StageSpec
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.store import read_json
@@ -162,25 +164,39 @@ def resolve_with_defaults(
     *,
     device: str | None = None,
     recorded: dict[str, Any] | None = None,
+    peer_overrides: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> tuple[BaseModel, dict[str, Any]]:
-    """(resolved parameters, the device defaults chosen for them).
+    """(resolved parameters, the device and linked defaults chosen for them).
 
     ``device`` is the ``--device`` given (None: CUDA is detected); ``recorded`` are the values a
     previous run chose, re-applied instead of detecting (status, upstream checks).
+    ``peer_overrides`` are the command-line options of the other stages of this run (``merg3r
+    run``), which decide linked defaults (:mod:`merg3r_flow.linked_defaults`) with the
+    configuration file; None (a stage command run alone, a Make stamp): the file alone.
     """
     from merg3r_flow.devices import resolve_device_defaults
+    from merg3r_flow.linked_defaults import resolve_linked_defaults
 
     config = ws.read_config()
     path = ws.config_path()
-    params = resolve_params(
-        spec.params,
-        spec.section,
-        config.get(spec.section),
-        overrides,
-        file_name=str(path) if path else "defaults",
-        base_dir=path.parent if path else None,
-    )
-    return resolve_device_defaults(spec.device_defaults, params, device, recorded)
+
+    def resolve(model: type[BaseModel], section: str, given: Mapping[str, Any] | None):
+        return resolve_params(
+            model,
+            section,
+            config.get(section),
+            given,
+            file_name=str(path) if path else "defaults",
+            base_dir=path.parent if path else None,
+        )
+
+    def source(d: LinkedDefault) -> BaseModel:
+        return resolve(d.params, d.stage, (peer_overrides or {}).get(d.stage))
+
+    params = resolve(spec.params, spec.section, overrides)
+    params, chosen = resolve_device_defaults(spec.device_defaults, params, device, recorded)
+    params, linked = resolve_linked_defaults(spec.linked_defaults, params, source, recorded)
+    return params, {**chosen, **linked}
 
 
 def last_device_defaults(ws: Workspace, spec: StageSpec) -> dict[str, Any] | None:

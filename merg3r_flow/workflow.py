@@ -123,20 +123,21 @@ def run_pipeline(
                 f"{', '.join(names)}"
             )
         names = names[: names.index(upto) + 1]
-    from merg3r_flow.devices import device_kind, device_line
+    from merg3r_flow.devices import device_kind
+    from merg3r_flow.linked_defaults import defaults_lines
     from merg3r_flow.staleness import resolve_with_defaults
 
     chosen: dict[str, dict[str, Any]] = {}
     for name in pipeline.names:  # every stage's parameters are checked before anything runs,
         spec = pipeline.get(name)  # those after --upto too (a later run would refuse them)
         _params, values = resolve_with_defaults(
-            ws, spec, dict(overrides.get(name, {})), device=device
+            ws, spec, dict(overrides.get(name, {})), device=device, peer_overrides=overrides
         )
         if values and name in names:
             chosen[name] = values
-    if chosen:  # the device defaults of the whole run, said once
-        defaults = {name: pipeline.get(name).device_defaults for name in chosen}
-        log(device_line(device_kind(device), chosen, defaults))
+    specs = {name: pipeline.get(name) for name in chosen}
+    for line in defaults_lines(device_kind(device), chosen, specs):  # said once per run
+        log(line)
     reports = []
     for name in names:
         spec = pipeline.get(name)
@@ -151,6 +152,7 @@ def run_pipeline(
                 log=log,
                 devices=devices if spec.fanned else None,
                 announce=False,
+                peer_overrides=overrides,
             )
         except Exception as exc:  # the table shows where the run stopped; the error is raised
             failed = StageReport(name, False, f"failed: {exc}", 0.0, 0, {}, failed=True)
@@ -223,7 +225,7 @@ def plan_run(
         spec = pipeline.get(name)
         has_output = ws.manifest_path(name).is_file()
         params, _chosen = resolve_with_defaults(
-            ws, spec, dict(overrides.get(name, {})), device=device
+            ws, spec, dict(overrides.get(name, {})), device=device, peer_overrides=overrides
         )
         external = external_inputs(spec, params)
         state = stage_state(ws, spec, params, {**current, **states}, external)

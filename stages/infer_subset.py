@@ -83,9 +83,6 @@ def list_units(ctx: StageContext) -> list[Unit]:
     for row in rows:
         members.setdefault(row["subset_id"], []).append(row)
     root = Path(attrs.image_root)
-    subsets_of: dict[int, set[int]] = {}
-    for row in rows:
-        subsets_of.setdefault(int(row["image_id"]), set()).add(int(row["subset_id"]))
     units = []
     for sid in sorted(members):
         entries = sorted(members[sid], key=lambda r: r["position"])
@@ -102,14 +99,12 @@ def list_units(ctx: StageContext) -> list[Unit]:
             sizes=np.array([[r["width"], r["height"]] for r in recs], np.int64),
             names=tuple(r["relpath"] for r in recs),
             dataset_root=root,
-            shares_frames=any(len(subsets_of[i]) > 1 for i in ids),
             descriptors=descriptors,
             features_path=feature_store if local else None,
         )
         fingerprint = hash_json(
             {
                 "images": [[i, r["sha256"]] for i, r in zip(ids, recs, strict=True)],
-                "shares_frames": subset.shares_frames,
                 # the backend may pair images by descriptor similarity: a new embedding reruns
                 "descriptors": None if descriptors is None else hash_bytes(descriptors.tobytes()),
                 "local_features": extraction,

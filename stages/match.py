@@ -55,6 +55,13 @@ class MatchParams(BaseModel):
         "interleaved subsets; see BENCHMARKS.md, The defaults on quiet cores)",
     )
     k: int = Field(5, ge=1, description="new partners per frame and subset (knn)")
+    global_k: int = Field(
+        5,
+        ge=0,
+        description="with knn: also each frame with its global_k most similar frames of the "
+        "whole collection, same neighbours (the pairs between subsets that contiguous subsets "
+        "keep apart, e.g. the two ends of an orbit); 0: none",
+    )
     neighbours: Literal["exact", "graph"] = Field(
         "exact",
         description="knn neighbours: 'exact' cosine k-NN of the global descriptors within each "
@@ -144,6 +151,7 @@ def run(ctx: StageContext) -> StageResult:
         k=params.k,
         skips=params.skips,
         neighbours=params.neighbours,
+        global_k=params.global_k,
     )
     extra = (
         select_lost_pairs(ctx.inputs["embed"], images, lost, params.lost_k)

@@ -3,18 +3,51 @@
 Every large detached descriptor group of ``order`` (its ``group`` column) is partitioned on its
 own (``split_groups``, ``min_group_images``; see :mod:`merg3r_flow.partitioning.partition`).
 
+``strategy: auto`` (the default) becomes the layout that ``infer-subset``'s geometry backend
+reconstructs best (:attr:`merg3r_flow.backends.registry.BackendEntry.subsets`): ``interleave``
+(the paper) for the feed-forward networks, ``sliding`` (contiguous stretches of the
+pseudo-video) for the classical ``colmap`` backend. The choice is said at the start of the run
+and recorded in the manifest (see :mod:`merg3r_flow.linked_defaults`).
+
 Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
 Writes: ``partition/subsets.parquet`` (:class:`SubsetRow`, with each subset's group).
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
+from pydantic import Field
+
+from merg3r_flow.errors import ConfigError
+from merg3r_flow.linked_defaults import LinkedDefault
 from merg3r_flow.partitioning.partition import PartitionOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.stages.infer_subset import InferSubsetParams
 
 
 class PartitionParams(PartitionOptions):
     """Parameters of ``merg3r partition``."""
+
+    strategy: Literal["auto", "interleave", "sliding", "graph"] = Field(  # type: ignore[assignment]
+        "auto",
+        description="interleave (the paper: every subset spans the scene), sliding (contiguous "
+        "stretches of the pseudo-video) or graph (spectral clusters of the similarity graph); "
+        "auto: the one infer-subset's backend reconstructs best (interleave for vggt, pi3 and "
+        "simulated, sliding for colmap)",
+    )
+
+
+def _preferred(backend: str) -> str:
+    from merg3r_flow.backends.registry import preferred_subsets
+
+    return preferred_subsets(backend)
+
+
+def _why(strategy: str) -> str:
+    if strategy == "sliding":
+        return "classical SfM maps neighbouring views; --set partition.strategy=interleave to force"
+    return f"{strategy} subsets for this backend; --set partition.strategy=sliding to force"
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -26,6 +59,10 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.store import open_zarr, read_table, write_table
 
     params: PartitionParams = ctx.params
+    if params.strategy == "auto":
+        raise ConfigError(
+            "partition.strategy is 'auto': resolve it with the stage's linked defaults"
+        )
     order = read_table(ctx.inputs["order"] / "order.parquet", OrderRow)
     group, _attrs = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
@@ -78,6 +115,7 @@ def run(ctx: StageContext) -> StageResult:
             "min_size": min(sizes),
             "max_size": max(sizes),
             "subsets_per_group": {str(g): partition.groups.count(g) for g in split},
+            "strategy": options.strategy,
             "refined": partition.refined,
         },
     )
@@ -85,8 +123,11 @@ def run(ctx: StageContext) -> StageResult:
 
 SPEC = StageSpec(
     name="partition",
-    help="Split the pseudo-video into overlapping interleaved subsets.",
+    help="Split the pseudo-video into overlapping subsets (interleaved or contiguous).",
     params=PartitionParams,
     upstream=("order",),
     run=run,
+    linked_defaults=(
+        LinkedDefault("strategy", "infer-subset", InferSubsetParams, "backend", _preferred, _why),
+    ),
 )

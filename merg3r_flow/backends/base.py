@@ -41,10 +41,6 @@ class SubsetInput:
         sizes: [T, 2] int original (width, height) after EXIF orientation.
         names: T catalogue relative paths (for backends that key ground truth by name).
         dataset_root: the folder the images live in (its parent may hold ground truth).
-        shares_frames: True when some of its images also belong to another subset, so that
-            ``align`` must register this subset to others through them (its reconstruction then
-            needs depth on those frames); False for a subset that stands alone (a whole scene,
-            or a group of its own).
         descriptors: optional [T, D] float32 unit-L2 global descriptors of ``embed``, in subset
             order (backends that choose image pairs by similarity read them).
         scratch_dir: a folder for the backend's temporary files (image copies, databases),
@@ -61,7 +57,6 @@ class SubsetInput:
     sizes: np.ndarray
     names: tuple[str, ...]
     dataset_root: Path
-    shares_frames: bool = False
     descriptors: np.ndarray | None = field(default=None, compare=False)
     scratch_dir: Path | None = None
     features_path: Path | None = None

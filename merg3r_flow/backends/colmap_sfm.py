@@ -13,7 +13,7 @@ a rerun sweeps what a killed run left):
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
    or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
 4. incremental or global (GLOMAP) mapping (``auto``, the default: incremental, then global
-   for a subset that stands alone if incremental left images out, see :func:`mapping_plan`);
+   too if incremental left images out, see :func:`mapping_plan`);
    the reconstruction with most registered images wins, images outside it are unregistered;
 5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
    prediction resolution and sparse z-depth/confidence maps from the triangulated points
@@ -128,11 +128,10 @@ class Options(BaseModel):
     )
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",
-        description="COLMAP mapping. auto (default): incremental; for a subset that shares no "
-        "frame with another (a whole scene) global (GLOMAP) too when incremental leaves images "
-        "unregistered, keeping the model with more registered images. 'global': GLOMAP, "
-        "incremental where it builds no model. 'incremental': incremental only (measurements "
-        "in BENCHMARKS.md)",
+        description="COLMAP mapping. auto (default): incremental, then global (GLOMAP) too when "
+        "incremental leaves images unregistered, keeping the model with more registered "
+        "images. 'global': GLOMAP, incremental where it builds no model. 'incremental': "
+        "incremental only (measurements in BENCHMARKS.md)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"
@@ -175,17 +174,18 @@ def _threads(requested: int) -> int:
     return requested if requested >= 1 else usable_cpus()
 
 
-def mapping_plan(option: str, subset: SubsetInput) -> tuple[tuple[str, ...], bool]:
-    """The mappers that may run on ``subset``, in order, and whether a later one also runs when
+def mapping_plan(option: str) -> tuple[tuple[str, ...], bool]:
+    """The mappers that may run on a subset, in order, and whether a later one also runs when
     an earlier one's model leaves images unregistered (else only when it built no model).
 
-    ``auto``: incremental first; for a subset that stands alone (``shares_frames`` False),
-    global too when incremental leaves images unregistered (the better model is kept). A subset
-    that ``align`` registers to others through its shared frames maps incrementally only
-    (GLOMAP triangulates too few points for that). ``global``: GLOMAP, incremental when it
-    builds no model. ``incremental``: incremental only.
+    ``auto``: incremental first, then global (GLOMAP) too when incremental leaves images
+    unregistered; the model with more registered images is kept. On contiguous subsets
+    (``partition.strategy`` sliding, the default for this backend) incremental mapping often
+    splits a stretch of the pseudo-video into two models, which GLOMAP's global rotation and
+    position averaging keeps in one (BENCHMARKS.md, "Divide and conquer"). ``global``: GLOMAP,
+    incremental when it builds no model. ``incremental``: incremental only.
     """
-    if option == "incremental" or (option == "auto" and subset.shares_frames):
+    if option == "incremental":
         return ("incremental",), False
     if option == "global":
         return ("global", "incremental"), False
@@ -370,7 +370,7 @@ class Backend:
             return empty
         out_dir = tmp / "sparse"
         out_dir.mkdir()
-        mappers, until_complete = mapping_plan(opt.mapper, subset)
+        mappers, until_complete = mapping_plan(opt.mapper)
         subset.say(
             f"{num_verified:,} pairs verified in {features_s - extract_s:.1f} s; "
             f"{mappers[0]} mapping"

@@ -19,10 +19,20 @@ from merg3r_flow.errors import ConfigError
 
 @dataclass(frozen=True)
 class BackendEntry:
-    """Where a backend lives: ``module`` defines ``Options`` (pydantic) and ``Backend``."""
+    """Where a backend lives: ``module`` defines ``Options`` (pydantic) and ``Backend``.
+
+    ``subsets`` is the partition strategy (``partition.strategy``) whose subsets the backend
+    reconstructs best, the value of ``partition.strategy: auto``: ``interleave`` for a
+    feed-forward network (the paper: every subset spans the whole scene, so the subsets share
+    a global layout), ``sliding`` for classical structure-from-motion (contiguous stretches of
+    the pseudo-video: neighbouring views match, where every K-th view of an interleaved subset
+    is often too far from the next to map; measurements in BENCHMARKS.md, "Divide and
+    conquer").
+    """
 
     module: str
     help: str
+    subsets: str = "interleave"
 
     def load(self) -> tuple[type[BaseModel], Callable[[Any], GeometryBackend]]:
         mod = importlib.import_module(self.module)
@@ -33,6 +43,7 @@ BACKENDS: dict[str, BackendEntry] = {
     "colmap": BackendEntry(
         "merg3r_flow.backends.colmap_sfm",
         "local structure-from-motion with pycolmap (offline, CPU, no weights; the default)",
+        subsets="sliding",
     ),
     "simulated": BackendEntry(
         "merg3r_flow.backends.simulated",
@@ -63,6 +74,11 @@ def backend_options(name: str, options: Mapping[str, Any] | BaseModel | None = N
 
     model, _factory = _entry(name).load()
     return validate_options(model, options, f"geometry backend {name!r}")
+
+
+def preferred_subsets(name: str) -> str:
+    """The partition strategy that backend ``name`` reconstructs best (``BackendEntry.subsets``)."""
+    return _entry(name).subsets
 
 
 def create_backend(

@@ -33,6 +33,7 @@ def select_pairs(
     k: int,
     skips: Sequence[int],
     neighbours: Literal["exact", "graph"],
+    global_k: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """[P, 2] image-id pairs (a < b) and [P] choosing subset id (-1: pseudo video).
 
@@ -44,6 +45,10 @@ def select_pairs(
         skips: path offsets of the pseudo-video pairs.
         neighbours: ``"exact"`` cosine k-NN of the global descriptors within each subset, or
             ``"graph"``: ``order``'s stored top-k similarity graph restricted to the subset.
+        global_k: with the k-NN rule, also each registered image with its ``global_k`` most
+            similar registered images of the whole collection (the same neighbours, over all
+            images: the pairs between subsets that a contiguous partition keeps apart, such as
+            the two ends of an orbit); their subset id is -1.
     """
     from merg3r_flow.matching.pairs import (
         PairList,
@@ -97,6 +102,12 @@ def select_pairs(
     pairs = np.sort(ids[result.pairs], axis=1) if len(result) else np.zeros((0, 2), np.int64)
     chosen = np.array(subset_ids, np.int64)[result.subset] if len(result) else result.subset
     both = union_pairs(PairList(pairs, chosen), video)
+    if global_k > 0 and subsets:
+        everyone = np.unique(np.concatenate(subsets))
+        whole = subset_knn_pairs([everyone], k=global_k, **source)
+        if len(whole):
+            extra = PairList(np.sort(ids[whole.pairs], axis=1), np.full(len(whole), -1, np.int64))
+            both = union_pairs(both, extra)
     return both.pairs, both.subset
 
 

@@ -410,16 +410,10 @@ def test_room_is_bitwise_deterministic(room: RoomCase) -> None:
         np.testing.assert_array_equal(getattr(again, key), getattr(pred, key), err_msg=key)
 
 
-def test_auto_mapping_plan_tries_global_only_for_a_subset_that_stands_alone() -> None:
-    alone = SubsetInput(
-        0, np.arange(2), (Path("a"), Path("b")), np.ones((2, 2)), ("a", "b"), Path()
-    )
-    shared = dataclasses.replace(alone, shares_frames=True)
-    assert mapping_plan("auto", alone) == (("incremental", "global"), True)
-    assert mapping_plan("auto", shared) == (("incremental",), False)
-    for subset in (alone, shared):
-        assert mapping_plan("incremental", subset) == (("incremental",), False)
-        assert mapping_plan("global", subset) == (("global", "incremental"), False)
+def test_mapping_plans() -> None:
+    assert mapping_plan("auto") == (("incremental", "global"), True)
+    assert mapping_plan("incremental") == (("incremental",), False)
+    assert mapping_plan("global") == (("global", "incremental"), False)
 
 
 class _FakeModel:
@@ -484,7 +478,7 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
         return {} if spec is None else {0: _FakeModel(*spec), 1: _FakeModel(2, 10_000)}
 
     backend = Backend(Options(mapper=option))
-    mappers, until_complete = mapping_plan(option, subset)
+    mappers, until_complete = mapping_plan(option)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Backend, "_map", fake_map)
         rec, mapper = backend._map_best(

@@ -46,7 +46,6 @@ class Backend:
             model="fake",
             version="1",
             info={
-                "shares_frames": int(subset.shares_frames),
                 "scratch_dir": str(subset.scratch_dir),
                 "scratch_exists": int(
                     subset.scratch_dir is not None and subset.scratch_dir.is_dir()

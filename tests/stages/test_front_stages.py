@@ -119,7 +119,8 @@ def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> No
     def partition(**params: object) -> tuple[dict[int, set[int]], dict[int, int], dict]:
         out = tmp_path / "partition"
         out.mkdir(exist_ok=True)
-        opts = PartitionParams(**{"subset_size": 10, "overlap": 3, "split_groups": True, **params})
+        given = {"subset_size": 10, "overlap": 3, "split_groups": True, "strategy": "interleave"}
+        opts = PartitionParams(**{**given, **params})
         result = run_partition(StageContext(Workspace(w), opts, out, {"order": order_dir}))
         members: dict[int, set[int]] = {}
         group: dict[int, int] = {}

@@ -85,28 +85,6 @@ def test_units_contract_and_noop(
     assert "1 of 3 subsets ran" in capsys.readouterr().out
 
 
-def test_units_know_whether_their_subset_shares_frames(
-    partitioned: Path, tmp_path: Path, fake_backend: None
-) -> None:
-    """``SubsetInput.shares_frames`` (what the colmap backend's ``mapper: auto`` reads) is True
-    for overlapping subsets and False for a subset holding the whole scene; a change of it
-    reruns the unit."""
-    w = _copy(partitioned, tmp_path)
-    assert cli("infer-subset", w, "--backend", "fake") == 0
-    for k in range(3):
-        _group, attrs = open_zarr(
-            w / "infer-subset" / f"subset_{k:04d}" / "prediction.zarr", SubsetPredictionGroup
-        )
-        assert attrs.info["shares_frames"] == 1
-    assert cli("partition", w, "--subset-size", "100") == 0
-    assert cli("infer-subset", w, "--backend", "fake") == 0
-    group, attrs = open_zarr(
-        w / "infer-subset" / "subset_0000" / "prediction.zarr", SubsetPredictionGroup
-    )
-    assert group["image_ids"].shape[0] == 20
-    assert attrs.info["shares_frames"] == 0
-
-
 def test_backend_scratch_lives_in_the_unit_folder_and_is_swept(
     partitioned: Path, tmp_path: Path, fake_backend: None
 ) -> None:

@@ -19,37 +19,21 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from merg3r_flow import __version__
+from merg3r_flow.cli.console import console, err_console, print_outcome
+from merg3r_flow.cli.eval import eval_command
+from merg3r_flow.cli.inspect_cmds import register as register_inspect_commands
+from merg3r_flow.cli.schemas_cmd import schemas_command
+from merg3r_flow.cli.slurm import build_slurm_app
+from merg3r_flow.cli.stage_commands import make_stage_command
+from merg3r_flow.cli.synth import synth_command
+from merg3r_flow.cli.workflow_cmds import register as register_workflow_commands
 from merg3r_flow.errors import UserError, os_error_message, set_hint_style
 from merg3r_flow.pipeline import Pipeline, default_pipeline
 
 _state = {"verbose": False}
-console = Console(stderr=False, highlight=False, soft_wrap=True)
-err_console = Console(stderr=True, highlight=False, soft_wrap=True)
-
-
-def _print_outcome(outcome: Any, message: str | None) -> None:
-    if message is not None:
-        err_console.print(message)
-        return
-    m = outcome.manifest
-    if not outcome.ran and outcome.reason == "fresh":
-        console.print(f"{outcome.stage}: fresh, nothing to do (--force reruns)")
-        return
-    if not outcome.ran:  # a fanned stage run for some units: those are fresh, others are not
-        console.print(
-            f"{outcome.stage}: the selected units are fresh, nothing to do (--force reruns "
-            f"them); the stage is not complete: {outcome.reason}"
-        )
-        return
-    counts = ", ".join(f"{k}={v}" for k, v in m.summary.items() if not isinstance(v, dict | list))
-    console.print(
-        f"{outcome.stage}: done in {m.wall_time_s:.1f} s, peak RSS "
-        f"{m.peak_rss_bytes / 2**20:.0f} MiB ({outcome.reason}){'; ' + counts if counts else ''}"
-    )
 
 
 def _print_version(value: bool) -> None:
@@ -102,10 +86,6 @@ def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
 
 def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Typer:
     """The typer application for ``pipeline`` (tests pass a pipeline of test stages)."""
-    from merg3r_flow.cli.slurm import build_slurm_app
-    from merg3r_flow.cli.stage_commands import make_stage_command
-    from merg3r_flow.cli.workflow_cmds import register as register_workflow_commands
-
     app = typer.Typer(
         name="merg3r",
         help="merg3r-flow: divide-and-conquer 3D reconstruction from large image collections.",
@@ -130,7 +110,7 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
         _state["verbose"] = verbose
 
     for spec in pipeline().stages:
-        app.command(spec.name, help=spec.help)(make_stage_command(spec, pipeline, _print_outcome))
+        app.command(spec.name, help=spec.help)(make_stage_command(spec, pipeline, print_outcome))
     app.command("status")(_status_command(pipeline))
     register_workflow_commands(app, pipeline)
     _register_tools(app, pipeline)
@@ -140,11 +120,6 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
 
 def _register_tools(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
     """Commands that are not pipeline stages."""
-    from merg3r_flow.cli.eval import eval_command
-    from merg3r_flow.cli.inspect_cmds import register as register_inspect_commands
-    from merg3r_flow.cli.schemas_cmd import schemas_command
-    from merg3r_flow.cli.synth import synth_command
-
     app.command("synth")(synth_command)
     app.command("eval")(eval_command)
     app.command("schemas")(schemas_command)

@@ -9,7 +9,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from rich.table import Table
 
+from merg3r_flow.cli.console import console
 from merg3r_flow.pipeline import Pipeline
 from merg3r_flow.workspace import Workspace
 
@@ -73,7 +75,6 @@ def build_slurm_app(pipeline: Callable[[], Pipeline]) -> typer.Typer:
         ] = False,
     ) -> None:
         """Submit the stale part of the pipeline: only failed or stale subsets are computed."""
-        from merg3r_flow.cli.app import console
         from merg3r_flow.slurm.options import make_options
         from merg3r_flow.slurm.submit import submit
 
@@ -176,10 +177,6 @@ def slurm_report(ws: Workspace, pipeline: Pipeline) -> dict[str, Any]:
 
 
 def _print_report(report: dict[str, Any]) -> None:
-    from rich.table import Table
-
-    from merg3r_flow.cli.app import console
-
     jobs = report["jobs"]
     if jobs:
         table = Table(title=f"SLURM jobs of {report['workspace']} (slurm/jobs.json)")

@@ -32,10 +32,23 @@ from merg3r_flow.config import params_dict
 from merg3r_flow.errors import StageError, UserError
 from merg3r_flow.hashing import hash_json
 from merg3r_flow.lock import stage_lock
-from merg3r_flow.pipeline import StageContext, StageSpec, Unit
+from merg3r_flow.manifests import (
+    RunOutcome,
+    build_manifest,
+    hash_outputs,
+    incomplete_manifest,
+    now,
+)
+from merg3r_flow.pipeline import StageContext, StageResult, StageSpec, Unit
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
-from merg3r_flow.staleness import StageState, output_modified, read_manifest, stage_state
+from merg3r_flow.staleness import (
+    StageState,
+    output_modified,
+    read_manifest,
+    stage_state,
+    verify_upstream,
+)
 from merg3r_flow.store import clean_temporaries, write_json
 from merg3r_flow.workspace import Workspace
 
@@ -76,8 +89,6 @@ def _run_one(
     device: str | None,
 ) -> Manifest:
     """Compute one unit under its lock and write its manifest last (also a worker entry)."""
-    from merg3r_flow.runner import _now, build_manifest, hash_outputs
-
     ws = Workspace(Path(ws_root))
     unit_dir = ws.stage_dir(stage, unit.name)
     unit_dir.mkdir(parents=True, exist_ok=True)
@@ -91,7 +102,7 @@ def _run_one(
             inputs={k: Path(v) for k, v in upstream_dirs.items()},
             device=device,
         )
-        started = _now()
+        started = now()
         with ResourceMonitor() as monitor:
             result = spec_run_unit(ctx, unit, unit_dir)
         outputs = hash_outputs(unit_dir, result.outputs, f"{stage} {unit.name}")
@@ -140,10 +151,8 @@ def run_fanned(
     select: list[int] | None = None,
     devices: list[str] | None = None,
     log: Log = lambda _msg: None,
-) -> Any:
+) -> RunOutcome:
     """Run the selected (default: all) stale units, then write the stage manifest if complete."""
-    from merg3r_flow.runner import RunOutcome, _now, build_manifest, verify_upstream
-
     assert spec.units is not None and spec.run_unit is not None
     name = spec.name
     out_dir = ws.stage_dir(name)
@@ -173,7 +182,7 @@ def run_fanned(
     todo = [u for u in chosen if force or unit_state(ws, name, u, params_hash) is not None]
     ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing
     failures: dict[str, str] = {}
-    started = _now()
+    started = now()
     clock = {"start": time.monotonic(), "finished": 0}
     if todo:
         fresh = len(chosen) - len(todo)
@@ -260,20 +269,14 @@ def run_fanned(
                 f"are done; rerun `merg3r {name} {ws.root}` to retry only the failed ones"
             )
         if incomplete:
-            manifest = Manifest(
-                stage=name,
-                params=params_dict(params),
-                params_hash=params_hash,
-                inputs={},
-                outputs={},
-                output_hash="",
-                package_version="",
-                started_at=started,
-                finished_at=_now(),
-                wall_time_s=monitor.wall_time_s,
-                peak_rss_bytes=monitor.peak_rss_bytes,
-                device="-",
-                summary={"done": len(units) - len(incomplete), "of": len(units)},
+            manifest = incomplete_manifest(
+                name,
+                params,
+                params_hash,
+                started,
+                monitor,
+                done=len(units) - len(incomplete),
+                of=len(units),
             )
             return RunOutcome(
                 name,
@@ -298,8 +301,6 @@ def run_fanned(
             summary.update(spec.combine_units(unit_summaries))
         inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
         inputs.update(external)
-        from merg3r_flow.pipeline import StageResult
-
         manifest = build_manifest(
             name,
             None,

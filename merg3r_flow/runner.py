@@ -5,116 +5,33 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
 
-from merg3r_flow import __version__
 from merg3r_flow.config import check_sections, params_dict
-from merg3r_flow.errors import ArtifactError, StageError
-from merg3r_flow.hashing import hash_json, hash_tree
+from merg3r_flow.devices import device_kind, device_line, require_device
+from merg3r_flow.errors import StageError
+from merg3r_flow.fanout import run_fanned, unit_state
+from merg3r_flow.hashing import canonical_json, hash_json
 from merg3r_flow.lock import stage_lock
-from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec, Unit
+from merg3r_flow.manifests import RunOutcome, build_manifest, hash_outputs, now
+from merg3r_flow.pipeline import Pipeline, StageContext, Unit
 from merg3r_flow.resources import ResourceMonitor
-from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.staleness import (
-    StageState,
     external_inputs,
     pipeline_status,
     read_manifest,
     resolve_stage_params,
     resolve_with_defaults,
     stage_state,
-    tree_stat,
+    verify_upstream,
 )
-from merg3r_flow.store import clean_temporaries, write_json
+from merg3r_flow.store import atomic_path, clean_temporaries, write_json
 from merg3r_flow.workspace import Workspace
 
 Log = Callable[[str], None]
-
-
-@dataclass(frozen=True)
-class RunOutcome:
-    """What ``run_stage`` did: ran (with the reason), or found the stage fresh."""
-
-    stage: str
-    ran: bool
-    reason: str
-    manifest: Manifest
-
-
-def _now() -> datetime:
-    return datetime.now(UTC)
-
-
-def hash_outputs(directory: Path, outputs: list[str], what: str) -> dict[str, OutputRecord]:
-    """Content hash and size of every output (paths relative to ``directory``)."""
-    records = {}
-    for rel in outputs:
-        target = directory / rel
-        if not target.exists():
-            raise RuntimeError(f"{what} reported output {rel} but did not write it")
-        size, mtime = tree_stat(target)
-        records[rel] = OutputRecord(hash=hash_tree(target), bytes=size, mtime_ns=mtime)
-    return records
-
-
-def verify_upstream(ws: Workspace, spec: StageSpec, upstream: dict[str, StageState]) -> None:
-    """Rehash the outputs of ``spec``'s upstream stages before the stage reads them.
-
-    Freshness checks compare sizes only; this catches a same-size change (a tampered or
-    bit-rotted artifact) before it is used. Raises ArtifactError naming the artifact.
-    """
-    for up in spec.upstream:
-        manifest = upstream[up].manifest
-        assert manifest is not None
-        for rel, record in manifest.outputs.items():
-            if hash_tree(ws.stage_dir(up) / rel) != record.hash:
-                raise ArtifactError(
-                    f"stage '{spec.name}' cannot use {ws.stage_dir(up) / rel}: its content does "
-                    f"not match the hash in the manifest of '{up}' (changed since it was "
-                    f"written); rerun `merg3r {up} {ws.root} --force` with the options it was "
-                    "run with"
-                )
-
-
-def build_manifest(
-    stage: str,
-    unit: str | None,
-    params: BaseModel,
-    overrides: dict[str, Any] | None,
-    inputs: dict[str, str],
-    outputs: dict[str, OutputRecord],
-    started: datetime,
-    monitor: ResourceMonitor,
-    result: StageResult,
-    device_defaults: dict[str, Any] | None = None,
-) -> Manifest:
-    """The manifest of one finished run of a stage (or of one unit of it)."""
-    current = params_dict(params)
-    given = {k for k, v in (overrides or {}).items() if v is not None}
-    return Manifest(
-        stage=stage,
-        unit=unit,
-        params=current,
-        params_hash=hash_json(current),
-        cli_overrides={k: current[k] for k in sorted(given) if k in current},
-        inputs=inputs,
-        outputs=outputs,
-        output_hash=hash_json({k: v.hash for k, v in sorted(outputs.items())}),
-        package_version=__version__,
-        started_at=started,
-        finished_at=_now(),
-        wall_time_s=monitor.wall_time_s,
-        peak_rss_bytes=monitor.peak_rss_bytes,
-        device=result.device,
-        device_defaults=dict(device_defaults or {}),
-        peak_gpu_bytes=monitor.peak_gpu_bytes,
-        summary=result.summary,
-    )
 
 
 def run_stage(
@@ -138,8 +55,6 @@ def run_stage(
     """
     spec = pipeline.get(name)
     if device is not None:
-        from merg3r_flow.devices import require_device
-
         require_device(device)
     if ws.root.exists() and not ws.root.is_dir():
         raise StageError(f"workspace {ws.root} is a file, not a directory; choose another path")
@@ -147,8 +62,6 @@ def run_stage(
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
     params, chosen = resolve_with_defaults(ws, spec, overrides, device=device)
     if chosen and announce:
-        from merg3r_flow.devices import device_kind, device_line
-
         log(device_line(device_kind(device), {name: chosen}, {name: spec.device_defaults}))
     external = external_inputs(spec, params)
     upstream = {s.stage: s for s in pipeline_status(ws, pipeline, upto=name)}
@@ -165,8 +78,6 @@ def run_stage(
             log(f"warning: upstream '{up}' is stale ({upstream[up].reason}); using its last output")
 
     if spec.fanned:
-        from merg3r_flow.fanout import run_fanned
-
         return run_fanned(
             ws,
             spec,
@@ -191,7 +102,7 @@ def run_stage(
         verify_upstream(ws, spec, upstream)
         ws.manifest_path(name).unlink(missing_ok=True)
         clean_temporaries(out_dir)
-        started = _now()
+        started = now()
         context = StageContext(
             workspace=ws,
             params=params,
@@ -233,11 +144,6 @@ def write_stamp(
     decides freshness apart from the upstream manifests (which are Make prerequisites). Returns
     whether the file changed.
     """
-    from pathlib import Path
-
-    from merg3r_flow.hashing import canonical_json
-    from merg3r_flow.store import atomic_path
-
     spec = pipeline.get(name)
     params = resolve_stage_params(ws, spec, overrides)
     content = canonical_json(
@@ -289,12 +195,6 @@ def write_unit_stamp(
     subsets holding it stale. It is also rewritten when the unit's manifest disagrees (the unit
     was last computed with other parameters, or is missing). Returns whether the file changed.
     """
-    from pathlib import Path
-
-    from merg3r_flow.fanout import unit_state
-    from merg3r_flow.hashing import canonical_json
-    from merg3r_flow.store import atomic_path
-
     params, units = stage_units(ws, pipeline, name, overrides)
     by_index = {u.index: u for u in units}
     if index not in by_index:

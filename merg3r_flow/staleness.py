@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from merg3r_flow.config import params_dict, resolve_params
+from merg3r_flow.config import check_sections, params_dict, resolve_params
 from merg3r_flow.errors import ArtifactError, UserError
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.pipeline import Pipeline, StageSpec
@@ -142,6 +142,25 @@ def stage_state(
     )
 
 
+def verify_upstream(ws: Workspace, spec: StageSpec, upstream: dict[str, StageState]) -> None:
+    """Rehash the outputs of ``spec``'s upstream stages before the stage reads them.
+
+    Freshness checks compare sizes only; this catches a same-size change (a tampered or
+    bit-rotted artifact) before it is used. Raises ArtifactError naming the artifact.
+    """
+    for up in spec.upstream:
+        manifest = upstream[up].manifest
+        assert manifest is not None
+        for rel, record in manifest.outputs.items():
+            if hash_tree(ws.stage_dir(up) / rel) != record.hash:
+                raise ArtifactError(
+                    f"stage '{spec.name}' cannot use {ws.stage_dir(up) / rel}: its content does "
+                    f"not match the hash in the manifest of '{up}' (changed since it was "
+                    f"written); rerun `merg3r {up} {ws.root} --force` with the options it was "
+                    "run with"
+                )
+
+
 def resolve_stage_params(
     ws: Workspace,
     spec: StageSpec,
@@ -218,8 +237,6 @@ def pipeline_status(
     Parameters resolve as defaults < configuration file < the last run's command-line options.
     A stage whose parameters cannot resolve is reported with the reason, not raised.
     """
-    from merg3r_flow.config import check_sections
-
     path = ws.config_path()
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
     states: dict[str, StageState] = {}

@@ -17,14 +17,13 @@ from merg3r_flow.fanout import run_fanned, unit_state
 from merg3r_flow.hashing import canonical_json, hash_json
 from merg3r_flow.lock import stage_lock
 from merg3r_flow.manifests import RunOutcome, build_manifest, hash_outputs, now
+from merg3r_flow.params import resolve_stage_params, resolve_with_defaults
 from merg3r_flow.pipeline import Pipeline, StageContext, Unit
 from merg3r_flow.resources import ResourceMonitor
 from merg3r_flow.staleness import (
     external_inputs,
     pipeline_status,
     read_manifest,
-    resolve_stage_params,
-    resolve_with_defaults,
     stage_state,
     verify_upstream,
 )

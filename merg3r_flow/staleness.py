@@ -15,9 +15,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from merg3r_flow.config import check_sections, params_dict, resolve_params
+from merg3r_flow.config import check_sections, params_dict
 from merg3r_flow.errors import ArtifactError, UserError
 from merg3r_flow.hashing import hash_json, hash_tree
+from merg3r_flow.params import resolve_stage_params
 from merg3r_flow.pipeline import Pipeline, StageSpec
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.store import read_json
@@ -159,47 +160,6 @@ def verify_upstream(ws: Workspace, spec: StageSpec, upstream: dict[str, StageSta
                     f"written); rerun `merg3r {up} {ws.root} --force` with the options it was "
                     "run with"
                 )
-
-
-def resolve_stage_params(
-    ws: Workspace,
-    spec: StageSpec,
-    overrides: dict[str, Any] | None = None,
-    *,
-    device: str | None = None,
-    recorded: dict[str, Any] | None = None,
-) -> BaseModel:
-    """Resolved parameters of a stage: defaults < workspace configuration < overrides, then
-    each ``auto`` device default resolved for ``device`` (see :func:`resolve_with_defaults`)."""
-    return resolve_with_defaults(ws, spec, overrides, device=device, recorded=recorded)[0]
-
-
-def resolve_with_defaults(
-    ws: Workspace,
-    spec: StageSpec,
-    overrides: dict[str, Any] | None = None,
-    *,
-    device: str | None = None,
-    recorded: dict[str, Any] | None = None,
-) -> tuple[BaseModel, dict[str, Any]]:
-    """(resolved parameters, the device defaults chosen for them).
-
-    ``device`` is the ``--device`` given (None: CUDA is detected); ``recorded`` are the values a
-    previous run chose, re-applied instead of detecting (status, upstream checks).
-    """
-    from merg3r_flow.devices import resolve_device_defaults
-
-    config = ws.read_config()
-    path = ws.config_path()
-    params = resolve_params(
-        spec.params,
-        spec.section,
-        config.get(spec.section),
-        overrides,
-        file_name=str(path) if path else "defaults",
-        base_dir=path.parent if path else None,
-    )
-    return resolve_device_defaults(spec.device_defaults, params, device, recorded)
 
 
 def last_device_defaults(ws: Workspace, spec: StageSpec) -> dict[str, Any] | None:

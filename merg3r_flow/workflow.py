@@ -13,7 +13,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from merg3r_flow.config import deep_merge, did_you_mean
+from merg3r_flow.devices import device_kind, device_line
 from merg3r_flow.errors import ConfigError
+from merg3r_flow.params import resolve_with_defaults
 from merg3r_flow.pipeline import Pipeline
 from merg3r_flow.workspace import Workspace
 
@@ -123,9 +125,6 @@ def run_pipeline(
                 f"{', '.join(names)}"
             )
         names = names[: names.index(upto) + 1]
-    from merg3r_flow.devices import device_kind, device_line
-    from merg3r_flow.staleness import resolve_with_defaults
-
     chosen: dict[str, dict[str, Any]] = {}
     for name in pipeline.names:  # every stage's parameters are checked before anything runs,
         spec = pipeline.get(name)  # those after --upto too (a later run would refuse them)
@@ -203,13 +202,7 @@ def plan_run(
     A stage whose upstream will rerun is planned to run too (it reruns unless that upstream
     reproduces its output exactly, which the plan cannot know).
     """
-    from merg3r_flow.staleness import (
-        StageState,
-        external_inputs,
-        pipeline_status,
-        resolve_with_defaults,
-        stage_state,
-    )
+    from merg3r_flow.staleness import StageState, external_inputs, pipeline_status, stage_state
 
     overrides = overrides or {}
     current = {s.stage: s for s in pipeline_status(ws, pipeline)}

@@ -221,7 +221,7 @@ def unit_statuses(
     """
     from merg3r_flow.fanout import unit_state
     from merg3r_flow.hashing import hash_json
-    from merg3r_flow.staleness import resolve_stage_params
+    from merg3r_flow.params import resolve_stage_params
 
     assert spec.units is not None
     params = resolve_stage_params(ws, spec)

@@ -157,7 +157,8 @@ def _check_params(
     """Resolve every stage's parameters now (a bad configuration fails here, not in a job);
     stages about to run also check their user inputs (e.g. the image folder exists)."""
     from merg3r_flow.config import check_sections
-    from merg3r_flow.staleness import external_inputs, resolve_stage_params
+    from merg3r_flow.params import resolve_stage_params
+    from merg3r_flow.staleness import external_inputs
 
     path = ws.config_path() if ws.root.is_dir() else None
     if path is not None:

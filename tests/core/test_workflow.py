@@ -65,7 +65,7 @@ def test_nested_settings_set_one_key_and_keep_the_others(
 ) -> None:
     """--set STAGE.MAPPING.KEY=V sets one key of a mapping parameter, keeping the other keys
     of merg3r.yaml; an unknown key is named as it was typed (--set STAGE.KEY)."""
-    from merg3r_flow.staleness import resolve_stage_params
+    from merg3r_flow.params import resolve_stage_params
     from merg3r_flow.workspace import Workspace
 
     pipe = default_pipeline()

@@ -9,17 +9,16 @@ its recorded size.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from merg3r_flow.config import params_dict, resolve_params
+from merg3r_flow.config import check_sections, params_dict
 from merg3r_flow.errors import ArtifactError, UserError
 from merg3r_flow.hashing import hash_json, hash_tree
-from merg3r_flow.linked_defaults import LinkedDefault
+from merg3r_flow.params import resolve_stage_params
 from merg3r_flow.pipeline import Pipeline, StageSpec
 from merg3r_flow.schemas.manifest import Manifest, OutputRecord
 from merg3r_flow.store import read_json
@@ -144,59 +143,23 @@ def stage_state(
     )
 
 
-def resolve_stage_params(
-    ws: Workspace,
-    spec: StageSpec,
-    overrides: dict[str, Any] | None = None,
-    *,
-    device: str | None = None,
-    recorded: dict[str, Any] | None = None,
-) -> BaseModel:
-    """Resolved parameters of a stage: defaults < workspace configuration < overrides, then
-    each ``auto`` device default resolved for ``device`` (see :func:`resolve_with_defaults`)."""
-    return resolve_with_defaults(ws, spec, overrides, device=device, recorded=recorded)[0]
+def verify_upstream(ws: Workspace, spec: StageSpec, upstream: dict[str, StageState]) -> None:
+    """Rehash the outputs of ``spec``'s upstream stages before the stage reads them.
 
-
-def resolve_with_defaults(
-    ws: Workspace,
-    spec: StageSpec,
-    overrides: dict[str, Any] | None = None,
-    *,
-    device: str | None = None,
-    recorded: dict[str, Any] | None = None,
-    peer_overrides: Mapping[str, Mapping[str, Any]] | None = None,
-) -> tuple[BaseModel, dict[str, Any]]:
-    """(resolved parameters, the device and linked defaults chosen for them).
-
-    ``device`` is the ``--device`` given (None: CUDA is detected); ``recorded`` are the values a
-    previous run chose, re-applied instead of detecting (status, upstream checks).
-    ``peer_overrides`` are the command-line options of the other stages of this run (``merg3r
-    run``), which decide linked defaults (:mod:`merg3r_flow.linked_defaults`) with the
-    configuration file; None (a stage command run alone, a Make stamp): the file alone.
+    Freshness checks compare sizes only; this catches a same-size change (a tampered or
+    bit-rotted artifact) before it is used. Raises ArtifactError naming the artifact.
     """
-    from merg3r_flow.devices import resolve_device_defaults
-    from merg3r_flow.linked_defaults import resolve_linked_defaults
-
-    config = ws.read_config()
-    path = ws.config_path()
-
-    def resolve(model: type[BaseModel], section: str, given: Mapping[str, Any] | None):
-        return resolve_params(
-            model,
-            section,
-            config.get(section),
-            given,
-            file_name=str(path) if path else "defaults",
-            base_dir=path.parent if path else None,
-        )
-
-    def source(d: LinkedDefault) -> BaseModel:
-        return resolve(d.params, d.stage, (peer_overrides or {}).get(d.stage))
-
-    params = resolve(spec.params, spec.section, overrides)
-    params, chosen = resolve_device_defaults(spec.device_defaults, params, device, recorded)
-    params, linked = resolve_linked_defaults(spec.linked_defaults, params, source, recorded)
-    return params, {**chosen, **linked}
+    for up in spec.upstream:
+        manifest = upstream[up].manifest
+        assert manifest is not None
+        for rel, record in manifest.outputs.items():
+            if hash_tree(ws.stage_dir(up) / rel) != record.hash:
+                raise ArtifactError(
+                    f"stage '{spec.name}' cannot use {ws.stage_dir(up) / rel}: its content does "
+                    f"not match the hash in the manifest of '{up}' (changed since it was "
+                    f"written); rerun `merg3r {up} {ws.root} --force` with the options it was "
+                    "run with"
+                )
 
 
 def last_device_defaults(ws: Workspace, spec: StageSpec) -> dict[str, Any] | None:
@@ -234,8 +197,6 @@ def pipeline_status(
     Parameters resolve as defaults < configuration file < the last run's command-line options.
     A stage whose parameters cannot resolve is reported with the reason, not raised.
     """
-    from merg3r_flow.config import check_sections
-
     path = ws.config_path()
     check_sections(ws.read_config(), pipeline.names, str(path) if path else "configuration")
     states: dict[str, StageState] = {}

@@ -13,6 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from merg3r_flow.artifacts import ArtifactSpec, artifact_path, check_declarations
 from merg3r_flow.devices import DeviceDefault
 from merg3r_flow.workspace import Workspace
 
@@ -34,6 +35,10 @@ class StageContext:
     out_dir: Path
     inputs: dict[str, Path]
     device: str | None = None
+
+    def input_path(self, stage: str, name: str) -> Path:
+        """Path of the upstream ``stage``'s declared artifact ``name`` (a whole-stage one)."""
+        return artifact_path(self.inputs[stage], stage, name)
 
 
 @dataclass
@@ -89,6 +94,9 @@ class StageSpec:
             unit order); None sums their numeric entries.
         device_defaults: parameters whose ``auto`` default is resolved by the device (see
             :mod:`merg3r_flow.devices`).
+        outputs: every artifact the stage writes (see :mod:`merg3r_flow.artifacts`): the one
+            declaration of its layout, read by inspect and by the stages and engine code that
+            read its artifacts; ``StageResult.outputs`` lists the ones a run wrote.
     """
 
     name: str
@@ -103,6 +111,10 @@ class StageSpec:
     unit_label: str = "unit"
     combine_units: Callable[[list[Mapping[str, Any]]], dict[str, Any]] | None = None
     device_defaults: tuple[DeviceDefault, ...] = ()
+    outputs: tuple[ArtifactSpec, ...] = ()
+
+    def __post_init__(self) -> None:
+        check_declarations(self.name, self.outputs, self.units is not None)
 
     @property
     def fanned(self) -> bool:

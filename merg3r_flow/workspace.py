@@ -33,6 +33,23 @@ class Workspace:
     def stage_dir(self, stage: str, unit: str | None = None) -> Path:
         return self.root / stage / unit if unit else self.root / stage
 
+    def artifact(self, stage: str, name: str, unit: str | None = None) -> Path:
+        """Path of the declared artifact ``name`` of ``stage`` (of its unit ``unit`` for a
+        per-unit artifact; see :mod:`merg3r_flow.artifacts`)."""
+        from merg3r_flow.artifacts import artifact_spec
+
+        spec = artifact_spec(stage, name)
+        if spec.per_unit != (unit is not None):
+            raise ValueError(f"{stage}/{spec.pattern}: give a unit exactly when it is per unit")
+        return spec.at(self.stage_dir(stage, unit))
+
+    def unit_dirs(self, stage: str, holding: str | None = None) -> list[Path]:
+        """The unit folders of the fanned-out ``stage``, sorted (with ``holding``: those where
+        that per-unit artifact exists)."""
+        from merg3r_flow.artifacts import unit_dirs
+
+        return unit_dirs(self.stage_dir(stage), stage, holding)
+
     def manifest_path(self, stage: str, unit: str | None = None) -> Path:
         return self.stage_dir(stage, unit) / "manifest.json"
 

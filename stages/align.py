@@ -14,7 +14,7 @@ estimate every pair check rejected, when another subset has one); images no subs
 registered stay unregistered.
 
 Reads: ``infer-subset/subset_KKKK/prediction.zarr``, ``embed/catalog.parquet``.
-Writes: ``align/subsets.parquet``, ``align/pairs.parquet``, ``align/cameras.parquet``.
+Writes: the artifacts of ``SPEC.outputs`` (subsets, pairs, cameras).
 """
 
 from __future__ import annotations
@@ -27,7 +27,22 @@ from pydantic import BaseModel, ConfigDict, Field
 from merg3r_flow.align.fuse import FusionOptions
 from merg3r_flow.align.graph import PoseGraphOptions
 from merg3r_flow.align.pairwise import PairOptions
+from merg3r_flow.artifacts import ArtifactSpec, artifact_path, unit_dirs
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.artifacts import AlignedCameraRow, AlignedPairRow, AlignedSubsetRow
+
+SUBSETS = ArtifactSpec(
+    "subsets", "subsets.parquet", "table", AlignedSubsetRow,
+    help="each subset's world_from_subset Sim(3), component, and whether it is the reference",
+)  # fmt: skip
+PAIRS = ArtifactSpec(
+    "pairs", "pairs.parquet", "table", AlignedPairRow,
+    help="each overlapping pair of subsets: its a_from_b, method, inliers and residuals",
+)  # fmt: skip
+CAMERAS = ArtifactSpec(
+    "cameras", "cameras.parquet", "table", AlignedCameraRow,
+    help="one fused world camera per usable image (or unregistered), with its primary subset",
+)  # fmt: skip
 
 
 class AlignParams(BaseModel):
@@ -58,8 +73,9 @@ def no_frame_message(infer_dir: Path, views: dict[int, Any], workspace: Path) ->
     from merg3r_flow.store import open_zarr
 
     reasons = []
-    for unit_dir in sorted(infer_dir.glob("subset_*")):
-        _group, attrs = open_zarr(unit_dir / "prediction.zarr", SubsetPredictionGroup)
+    for unit_dir in unit_dirs(infer_dir, "infer-subset"):
+        prediction = artifact_path(unit_dir, "infer-subset", "prediction")
+        _group, attrs = open_zarr(prediction, SubsetPredictionGroup)
         n = len(views[attrs.subset_id].image_ids)
         why = attrs.info.get("failure", "no frame registered")
         reasons.append(f"subset {attrs.subset_id} ({n} images): {why}")
@@ -87,19 +103,14 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.align.pairwise import align_pair
     from merg3r_flow.align.views import SubsetView, camera_centers, frame_scores
     from merg3r_flow.errors import InputError
-    from merg3r_flow.schemas.artifacts import (
-        AlignedCameraRow,
-        AlignedPairRow,
-        AlignedSubsetRow,
-        CatalogRow,
-        SubsetPredictionGroup,
-    )
+    from merg3r_flow.schemas.artifacts import CatalogRow, SubsetPredictionGroup
     from merg3r_flow.store import open_zarr, read_table, write_rows
 
     params: AlignParams = ctx.params
     views: dict[int, SubsetView] = {}
-    for unit_dir in sorted(ctx.inputs["infer-subset"].glob("subset_*")):
-        group, attrs = open_zarr(unit_dir / "prediction.zarr", SubsetPredictionGroup)
+    for unit_dir in unit_dirs(ctx.inputs["infer-subset"], "infer-subset"):
+        prediction = artifact_path(unit_dir, "infer-subset", "prediction")
+        group, attrs = open_zarr(prediction, SubsetPredictionGroup)
         views[attrs.subset_id] = SubsetView.from_group(attrs.subset_id, group)
     if not views:
         raise InputError(f"{ctx.inputs['infer-subset']}: no subset predictions")
@@ -141,7 +152,7 @@ def run(ctx: StageContext) -> StageResult:
             "is_reference": s == kept.reference, "component": component.get(s, -1),
             "registered_frames": len(registered[s]),
         })  # fmt: skip
-    write_rows(ctx.out_dir / "subsets.parquet", AlignedSubsetRow, subset_rows)
+    write_rows(SUBSETS.at(ctx.out_dir), AlignedSubsetRow, subset_rows)
 
     pair_rows = []
     for p in pairs:
@@ -159,7 +170,7 @@ def run(ctx: StageContext) -> StageResult:
             "rotation": None if sim is None else _flat(sim[1]),
             "translation": None if sim is None else _flat(sim[2]),
         })  # fmt: skip
-    write_rows(ctx.out_dir / "pairs.parquet", AlignedPairRow, pair_rows)
+    write_rows(PAIRS.at(ctx.out_dir), AlignedPairRow, pair_rows)
 
     accepted: dict[tuple[int, int], int] = {}
     rejected: dict[tuple[int, int], int] = {}
@@ -188,7 +199,7 @@ def run(ctx: StageContext) -> StageResult:
             K_original=k_orig[reg], score=frame_scores(view)[reg],
             suspect=suspect(s, view.image_ids[reg].tolist()),
         ))  # fmt: skip
-    catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow).to_pylist()
+    catalog = read_table(ctx.input_path("embed", "catalog"), CatalogRow).to_pylist()
     usable = [r for r in catalog if r["usable"]]
     all_ids = np.array([r["image_id"] for r in usable], np.int64)
     fused = fuse_cameras(CameraEstimates.concatenate(parts), all_ids, params.fusion)
@@ -204,9 +215,9 @@ def run(ctx: StageContext) -> StageResult:
             "source_subsets": list(fused.source_subsets[i]),
             "primary_subset": int(fused.chosen_subset[i]) if ok else None,
         })  # fmt: skip
-    write_rows(ctx.out_dir / "cameras.parquet", AlignedCameraRow, cam_rows)
+    write_rows(CAMERAS.at(ctx.out_dir), AlignedCameraRow, cam_rows)
     return StageResult(
-        outputs=["subsets.parquet", "pairs.parquet", "cameras.parquet"],
+        outputs=[SUBSETS.path, PAIRS.path, CAMERAS.path],
         summary={
             "subsets": len(views), "aligned_subsets": len(world), "pairs": len(pairs),
             "fallbacks": sum(p.method in ("cameras", "hybrid") for p in pairs),
@@ -227,4 +238,5 @@ SPEC = StageSpec(
     params=AlignParams,
     upstream=("embed", "infer-subset"),
     run=run,
+    outputs=(SUBSETS, PAIRS, CAMERAS),
 )

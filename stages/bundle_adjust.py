@@ -18,14 +18,9 @@ The registered cameras are align's and those ``track`` registered against the tr
 Reads: ``track/observations.parquet``, ``track/tracks.parquet``, ``track/cameras.parquet``,
 ``align/cameras.parquet``,
 ``embed/catalog.parquet`` (and the images for ``exif``).
-Writes: ``bundle-adjust/cameras.parquet`` (:class:`BACameraRow`, every image of
-``align/cameras.parquet``), ``points.parquet`` (:class:`BAPointRow`, the kept tracks),
-``observations.parquet`` (:class:`BAObservationRow`, every track observation in input order;
-errors are ``nan`` where the image has no camera and ``inf`` where the point is behind it),
-``history.parquet`` (:class:`BAHistoryRow`: adam every ``log_every`` steps and after the last;
-ceres the start and the end), ``stats.json`` (:class:`BAStats`; errors over the kept
-observations, finite ones: the summary's ``behind_after`` counts kept observations whose point
-ended behind its camera).
+Writes: the artifacts of ``SPEC.outputs`` (cameras, points, observations, history, stats).
+The summary's ``behind_after`` counts kept observations whose point ended behind its camera
+(infinite errors, left out of ``stats.json``).
 """
 
 from __future__ import annotations
@@ -38,9 +33,38 @@ from typing import Any
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.bundle.options import BAOptions
 from merg3r_flow.config import PATH_OR_KEYWORDS
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.bundle import (
+    BACameraRow,
+    BAHistoryRow,
+    BAObservationRow,
+    BAPointRow,
+    BAStats,
+)
+
+CAMERAS = ArtifactSpec(
+    "cameras", "cameras.parquet", "table", BACameraRow,
+    help="every image of align's cameras: refined where registered, with its mean error",
+)  # fmt: skip
+POINTS = ArtifactSpec(
+    "points", "points.parquet", "table", BAPointRow, help="the kept tracks' refined points"
+)
+OBSERVATIONS = ArtifactSpec(
+    "observations", "observations.parquet", "table", BAObservationRow,
+    help="every track observation in input order: errors before and after (nan where the "
+    "image has no camera, inf where the point is behind it) and whether it was kept",
+)  # fmt: skip
+HISTORY = ArtifactSpec(
+    "history", "history.parquet", "table", BAHistoryRow,
+    help="the loss: adam every log_every steps and after the last; ceres the start and the end",
+)  # fmt: skip
+STATS = ArtifactSpec(
+    "stats", "stats.json", "json", BAStats,
+    help="solver, counts and the errors over the kept observations (finite ones)",
+)  # fmt: skip
 
 
 class BundleAdjustParams(BAOptions):
@@ -110,7 +134,7 @@ def _known_intrinsics(ctx: StageContext, params: BundleAdjustParams, images: Any
         return intrinsics_from_exif(
             [paths[int(i)] for i in images.image_ids], images.width, images.height
         )
-    catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow).to_pylist()
+    catalog = read_table(ctx.input_path("embed", "catalog"), CatalogRow).to_pylist()
     name = {r["image_id"]: r["relpath"] for r in catalog}
     return intrinsics_from_colmap(
         Path(params.intrinsics_from), [name[int(i)] for i in images.image_ids],
@@ -124,25 +148,18 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.features.base import resolve_torch_device
     from merg3r_flow.results import read_registered
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
-    from merg3r_flow.schemas.bundle import (
-        BACameraRow,
-        BAHistoryRow,
-        BAObservationRow,
-        BAPointRow,
-        BAStats,
-        ErrorStats,
-    )
+    from merg3r_flow.schemas.bundle import ErrorStats
     from merg3r_flow.schemas.matching import ObservationRow, TrackRow
     from merg3r_flow.store import read_table, write_json, write_rows, write_table
 
     params: BundleAdjustParams = ctx.params
-    obs_path = ctx.inputs["track"] / "observations.parquet"
+    obs_path = ctx.input_path("track", "observations")
     obs = read_table(obs_path, ObservationRow)
-    tracks = read_table(ctx.inputs["track"] / "tracks.parquet", TrackRow)
+    tracks = read_table(ctx.input_path("track", "tracks"), TrackRow)
     o = {k: obs.column(k).to_numpy() for k in obs.column_names}
     t = {k: tracks.column(k).to_numpy() for k in tracks.column_names if k != "method"}
     images = read_registered(ctx.inputs["align"], ctx.inputs["track"])
-    all_cams = read_table(ctx.inputs["align"] / "cameras.parquet", AlignedCameraRow).to_pylist()
+    all_cams = read_table(ctx.input_path("align", "cameras"), AlignedCameraRow).to_pylist()
     if not len(o["track_id"]):
         raise InputError(
             f"{obs_path}: no track observations, nothing to adjust: no two images share a "
@@ -196,11 +213,11 @@ def run(ctx: StageContext) -> StageResult:
             "observations": int(cam_count[i]) if ok else 0,
             "mean_error": float(cam_mean[i]) if ok and cam_count[i] else None,
         })  # fmt: skip
-    write_rows(ctx.out_dir / "cameras.parquet", BACameraRow, cam_rows)
+    write_rows(CAMERAS.at(ctx.out_dir), BACameraRow, cam_rows)
 
     p = np.flatnonzero(result.point_kept)
     write_table(
-        ctx.out_dir / "points.parquet",
+        POINTS.at(ctx.out_dir),
         BAPointRow,
         {
             "track_id": track_ids[p],
@@ -212,7 +229,7 @@ def run(ctx: StageContext) -> StageResult:
         },
     )  # fmt: skip
     write_table(
-        ctx.out_dir / "observations.parquet",
+        OBSERVATIONS.at(ctx.out_dir),
         BAObservationRow,
         {
             "track_id": o["track_id"].astype(np.int64), "image_id": o["image_id"],
@@ -223,7 +240,7 @@ def run(ctx: StageContext) -> StageResult:
             "kept": kept,
         },
     )  # fmt: skip
-    write_rows(ctx.out_dir / "history.parquet", BAHistoryRow, result.history)
+    write_rows(HISTORY.at(ctx.out_dir), BAHistoryRow, result.history)
     before_stats = error_stats(result.error_before[kept])
     after_stats = error_stats(result.error_after[kept])
     stats = BAStats(
@@ -235,7 +252,7 @@ def run(ctx: StageContext) -> StageResult:
         wall_time_s=round(result.wall_time_s, 4),
         before=ErrorStats(**before_stats), after=ErrorStats(**after_stats),
     )  # fmt: skip
-    write_json(ctx.out_dir / "stats.json", stats)
+    write_json(STATS.at(ctx.out_dir), stats)
     summary: dict[str, Any] = {
         "solver": params.solver, "images": stats.images, "points": stats.points,
         "observations": stats.observations, "observations_kept": stats.observations_kept,
@@ -251,10 +268,7 @@ def run(ctx: StageContext) -> StageResult:
     if "ceres_loss" in result.info:
         summary["ceres_loss"] = result.info["ceres_loss"]
     return StageResult(
-        outputs=[
-            "cameras.parquet", "points.parquet", "observations.parquet", "history.parquet",
-            "stats.json",
-        ],
+        outputs=[a.path for a in (CAMERAS, POINTS, OBSERVATIONS, HISTORY, STATS)],
         summary=summary,
         device=result.device,
     )  # fmt: skip
@@ -269,4 +283,5 @@ SPEC = StageSpec(
     run=run,
     external_inputs=intrinsics_fingerprint,
     uses_device=True,
+    outputs=(CAMERAS, POINTS, OBSERVATIONS, HISTORY, STATS),
 )

@@ -9,9 +9,8 @@ default global descriptor (``local-vlad``) is their VLAD aggregate, and the colm
 (``histogram``, ``aliked-vlad``, ``dinov2``, ``tiny``) read the images again.
 
 Reads: the image folder (or a video file, whose frames are extracted into ``embed/frames``).
-Writes: ``embed/catalog.parquet`` (:class:`CatalogRow`), ``embed/features.zarr``
-(:class:`FeaturesGroup`) and ``embed/descriptors.zarr`` (:class:`DescriptorsGroup`); rows of
-both Zarr groups = usable images in ``image_id`` order.
+Writes: the artifacts of ``SPEC.outputs`` (catalogue, local features, global descriptors; rows
+of both Zarr groups = usable images in ``image_id`` order).
 """
 
 from __future__ import annotations
@@ -23,12 +22,31 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.config import EXECUTION_ONLY
 from merg3r_flow.descriptors.registry import DEFAULT_BACKEND
 from merg3r_flow.devices import DeviceDefault, usable_cpus
 from merg3r_flow.errors import ConfigError, InputError, option_hint
 from merg3r_flow.imageio import DEFAULT_MAX_PIXELS
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
+from merg3r_flow.schemas.matching import FeaturesGroup
+
+CATALOG = ArtifactSpec(
+    "catalog", "catalog.parquet", "table", CatalogRow,
+    help="every image file found: size, hash, status, duplicates; usable ones get an id",
+)  # fmt: skip
+FEATURES = ArtifactSpec(
+    "features", "features.zarr", "zarr", FeaturesGroup,
+    help="local features of every usable image (ragged), extracted once for every stage",
+)  # fmt: skip
+DESCRIPTORS = ArtifactSpec(
+    "descriptors", "descriptors.zarr", "zarr", DescriptorsGroup,
+    help="one global descriptor per usable image, in image_id order",
+)  # fmt: skip
+FRAMES = ArtifactSpec(
+    "frames", "frames", "file", optional=True, help="the frames extracted from a video input"
+)
 
 #: most extraction processes ``num_workers=0`` starts (more rarely pay off: disk, memory)
 MAX_AUTO_WORKERS = 8
@@ -162,7 +180,6 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.descriptors.registry import BACKENDS, backend_options, create_backend
     from merg3r_flow.features.store import FeatureStore, features_path, write_features
     from merg3r_flow.progress import progress_bar
-    from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
     from merg3r_flow.store import write_table, zarr_writer
 
     params: EmbedParams = ctx.params
@@ -182,10 +199,10 @@ def run(ctx: StageContext) -> StageResult:
         skip_bad=params.skip_bad, max_pixels=params.max_pixels, min_side=params.min_side
     )
     is_video = source.is_file()
-    frames_dir = ctx.out_dir / "frames"
-    outputs = ["catalog.parquet", "features.zarr", "descriptors.zarr"]
+    frames_dir = FRAMES.at(ctx.out_dir)
+    outputs = [CATALOG.path, FEATURES.path, DESCRIPTORS.path]
     if is_video:
-        outputs.append("frames")
+        outputs.append(FRAMES.path)
     scan = catalog_input(source, frames_dir=frames_dir, options=options, fps=params.video_fps)
     usable = scan.usable()
     if not usable:
@@ -198,7 +215,7 @@ def run(ctx: StageContext) -> StageResult:
     usable_ids = {r.image_id for r in usable}
     records = scan.records
     write_table(
-        ctx.out_dir / "catalog.parquet",
+        CATALOG.at(ctx.out_dir),
         CatalogRow,
         {
             "image_id": [r.image_id for r in records],
@@ -235,7 +252,7 @@ def run(ctx: StageContext) -> StageResult:
         image_root=str(scan.root),
     )
     n = len(paths)
-    with zarr_writer(ctx.out_dir / "descriptors.zarr", DescriptorsGroup, attrs) as group:
+    with zarr_writer(DESCRIPTORS.at(ctx.out_dir), DescriptorsGroup, attrs) as group:
         group.create_array("image_ids", data=np.array([r.image_id for r in usable], np.int64))
         out = group.create_array(
             "descriptors", shape=(n, dim), dtype="float32", chunks=(min(n, 1024), dim)
@@ -278,4 +295,5 @@ SPEC = StageSpec(
             why="ALIKED+LightGlue is slow on a CPU; see BENCHMARKS.md",
         ),
     ),
+    outputs=(CATALOG, FEATURES, DESCRIPTORS, FRAMES),
 )

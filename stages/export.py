@@ -1,5 +1,7 @@
 """Stage ``export``: the refined reconstruction as a COLMAP model and point clouds.
 
+Writes the artifacts of ``SPEC.outputs``; what they hold:
+
 - ``export/sparse/0/``: a COLMAP 4 model (binary, or text with ``--model-format text``) of the
   registered bundle-adjusted cameras at each image's original resolution, the images named by
   their catalogue path with their 2D keypoints (the kept observations, or every keypoint with
@@ -50,9 +52,29 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.bundle import ExportStats, ImageFateRow
 
-MODEL_DIR = "sparse/0"
+MODEL = ArtifactSpec(
+    "model", "sparse", "colmap", help="the COLMAP model folder (the model itself in sparse/0)"
+)
+FATES = ArtifactSpec(
+    "images", "images.parquet", "table", ImageFateRow,
+    help="the fate of every catalogued image: registered, or the stage that lost it and why",
+)  # fmt: skip
+SPARSE_PLY = ArtifactSpec(
+    "sparse_ply", "sparse.ply", "ply", optional=True,
+    help="the BA points with colours, confidence and error (--sparse-ply)",
+)  # fmt: skip
+DENSE_PLY = ArtifactSpec(
+    "dense_ply", "dense.ply", "ply", optional=True,
+    help="the dense cloud: subset depth lifted with the refined cameras, voxel de-duplicated "
+    "(--dense)",
+)  # fmt: skip
+STATS = ArtifactSpec("stats", "stats.json", "json", ExportStats, help="model and cloud counts")
+
+MODEL_DIR = f"{MODEL.path}/0"
 
 
 class ExportParams(BaseModel):
@@ -205,7 +227,7 @@ def _write_fates(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str
     image_of = {name: i for i, name in names.items()}
     exported = [image_of[image.name] for image in rec.images.values() if image.name in image_of]
     rows = image_fates(read_fate_inputs(ctx.inputs, exported))
-    write_fates(ctx.out_dir / "images.parquet", rows)
+    write_fates(FATES.at(ctx.out_dir), rows)
     return fate_counts(rows)
 
 
@@ -213,7 +235,6 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.export.colmap_model import build_model, write_model
     from merg3r_flow.export.inputs import check_sizes, read_bundle, read_catalogue
     from merg3r_flow.io.ply import write_ply
-    from merg3r_flow.schemas.bundle import ExportStats
     from merg3r_flow.store import write_json
 
     params: ExportParams = ctx.params
@@ -234,15 +255,15 @@ def run(ctx: StageContext) -> StageResult:
         rec, ctx.out_dir / Path(MODEL_DIR).parent, binary=params.model_format == "binary",
         subdir=Path(MODEL_DIR).name,
     )  # fmt: skip
-    outputs = ["sparse"]
+    outputs = [MODEL.path]
     fates = _write_fates(ctx, rec, names)
-    outputs.append("images.parquet")
-    for name, wanted in (("sparse.ply", params.sparse_ply), ("dense.ply", params.dense)):
+    outputs.append(FATES.path)
+    for cloud_spec, wanted in ((SPARSE_PLY, params.sparse_ply), (DENSE_PLY, params.dense)):
         if not wanted:
-            (ctx.out_dir / name).unlink(missing_ok=True)  # no stale cloud of an earlier run
+            cloud_spec.at(ctx.out_dir).unlink(missing_ok=True)  # no stale cloud of an earlier run
     if params.sparse_ply:
-        _write_sparse_ply(ctx.out_dir / "sparse.ply", bundle)
-        outputs.append("sparse.ply")
+        _write_sparse_ply(SPARSE_PLY.at(ctx.out_dir), bundle)
+        outputs.append(SPARSE_PLY.path)
     summary: dict[str, Any] = {}
     dense_points = dense_frames = 0
     voxel_size = None
@@ -250,12 +271,12 @@ def run(ctx: StageContext) -> StageResult:
         result, start_voxel = _dense(ctx, bundle)
         cloud = result.cloud
         write_ply(
-            ctx.out_dir / "dense.ply",
+            DENSE_PLY.at(ctx.out_dir),
             cloud.xyz.astype(np.float32),
             rgb=cloud.rgb,
             extra={"confidence": cloud.confidence},
         )
-        outputs.append("dense.ply")
+        outputs.append(DENSE_PLY.path)
         dense_points, dense_frames, voxel_size = len(cloud), result.frames, cloud.voxel_size
         summary.update(
             dense_points_lifted=result.points_in,
@@ -271,13 +292,13 @@ def run(ctx: StageContext) -> StageResult:
         images=counts.images,
         points=counts.points,
         observations=counts.observations,
-        dense_ply="dense.ply" if params.dense else None,
+        dense_ply=DENSE_PLY.path if params.dense else None,
         dense_points=dense_points,
         dense_frames=dense_frames,
         voxel_size=voxel_size,
     )
-    write_json(ctx.out_dir / "stats.json", stats)
-    outputs.append("stats.json")
+    write_json(STATS.at(ctx.out_dir), stats)
+    outputs.append(STATS.path)
     return StageResult(
         outputs=outputs,
         summary={
@@ -309,4 +330,5 @@ SPEC = StageSpec(
         "bundle-adjust",
     ),
     run=run,
+    outputs=(MODEL, FATES, SPARSE_PLY, DENSE_PLY, STATS),
 )

@@ -7,9 +7,8 @@ loads only its subset's images: memory depends on the subset size and resolution
 Reads: ``partition/subsets.parquet``, ``embed/catalog.parquet``, ``embed/descriptors.zarr``
 (the image root, and the subset's global descriptors for backends that pair images by
 similarity), ``embed/features.zarr`` (the local features, for the colmap backend).
-Writes: ``infer-subset/subset_KKKK/prediction.zarr`` (:class:`SubsetPredictionGroup`), and
-for a backend that matched embed's features itself, ``subset_KKKK/pairs.parquet``
-(:class:`SubsetPairRow`) and ``subset_KKKK/matches.parquet`` (:class:`SubsetMatchRow`),
+Writes: the artifacts of ``SPEC.outputs``, in one folder per unit (``subset_KKKK``): the
+prediction, and for a backend that matched embed's features itself, its pairs and matches,
 which ``match`` reuses.
 """
 
@@ -25,9 +24,27 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec, Unit
+from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
+from merg3r_flow.schemas.matching import SubsetMatchRow, SubsetPairRow
 
 DEFAULT_BACKEND = "colmap"
+
+#: the unit folders, one per subset: ``subset_KKKK`` (see :func:`list_units`)
+UNIT_PATTERN = "subset_*"
+PREDICTION = ArtifactSpec(
+    "prediction", "prediction.zarr", "zarr", SubsetPredictionGroup, unit=UNIT_PATTERN,
+    help="the subset's cameras, intrinsics, depth and confidence, and which frames registered",
+)  # fmt: skip
+PAIRS = ArtifactSpec(
+    "pairs", "pairs.parquet", "table", SubsetPairRow, unit=UNIT_PATTERN, optional=True,
+    help="the image pairs a backend matched on embed's features itself (the colmap backend)",
+)  # fmt: skip
+MATCHES = ArtifactSpec(
+    "matches", "matches.parquet", "table", SubsetMatchRow, unit=UNIT_PATTERN, optional=True,
+    help="those pairs' verified matches, by catalogue image id, which match reuses",
+)  # fmt: skip
 
 
 class InferSubsetParams(BaseModel):
@@ -71,14 +88,15 @@ def list_units(ctx: StageContext) -> list[Unit]:
     if local:
         _fg, fattrs = open_zarr(feature_store, FeaturesGroup)
         extraction = {"extractor": fattrs.extractor, "options": fattrs.extractor_options}
-    desc_group, attrs = open_zarr(embed / "descriptors.zarr", DescriptorsGroup)
+    desc_group, attrs = open_zarr(ctx.input_path("embed", "descriptors"), DescriptorsGroup)
     desc_ids = np.asarray(desc_group["image_ids"][:], np.int64)
     desc_all = np.asarray(desc_group["descriptors"][:], np.float32)
     desc_row = {int(i): n for n, i in enumerate(desc_ids.tolist())}
     catalog = {
-        r["image_id"]: r for r in read_table(embed / "catalog.parquet", CatalogRow).to_pylist()
+        r["image_id"]: r
+        for r in read_table(ctx.input_path("embed", "catalog"), CatalogRow).to_pylist()
     }
-    rows = read_table(ctx.inputs["partition"] / "subsets.parquet", SubsetRow).to_pylist()
+    rows = read_table(ctx.input_path("partition", "subsets"), SubsetRow).to_pylist()
     members: dict[int, list[dict[str, Any]]] = {}
     for row in rows:
         members.setdefault(row["subset_id"], []).append(row)
@@ -141,7 +159,6 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
     """Reconstruct one subset and write its prediction group."""
     from merg3r_flow.backends.base import intrinsics_to_original
     from merg3r_flow.backends.registry import backend_options, create_backend
-    from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
     from merg3r_flow.store import write_zarr
 
     params: InferSubsetParams = ctx.params
@@ -188,11 +205,11 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
         "registered": pred.registered.astype(bool),
     }
     chunks = {"depth": (1, h, w), "confidence": (1, h, w)} if t and h and w else {}
-    write_zarr(out_dir / "prediction.zarr", SubsetPredictionGroup, attrs, arrays, chunks=chunks)
-    outputs = ["prediction.zarr"]
+    write_zarr(PREDICTION.at(out_dir), SubsetPredictionGroup, attrs, arrays, chunks=chunks)
+    outputs = [PREDICTION.path]
     if pred.matches is not None:
         write_subset_matches(out_dir, subset.image_ids, pred.matches)
-        outputs += ["pairs.parquet", "matches.parquet"]
+        outputs += [PAIRS.path, MATCHES.path]
     return StageResult(
         outputs=outputs,
         summary={
@@ -208,7 +225,6 @@ def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
 def write_subset_matches(out_dir: Path, image_ids: np.ndarray, matches: Any) -> None:
     """Write a backend's own verified matches (:class:`SubsetMatches`) by catalogue image id,
     each pair as ``image_a < image_b``."""
-    from merg3r_flow.schemas.matching import SubsetMatchRow, SubsetPairRow
     from merg3r_flow.store import write_table
 
     pair_cols: dict[str, list[int]] = {"image_a": [], "image_b": [], "inliers": []}
@@ -224,10 +240,10 @@ def write_subset_matches(out_dir: Path, image_ids: np.ndarray, matches: Any) -> 
         cols["kp_a"].append(m[:, 0])
         cols["image_b"].append(np.full(len(m), b, np.int64))
         cols["kp_b"].append(m[:, 1])
-    write_table(out_dir / "pairs.parquet", SubsetPairRow, pair_cols)
+    write_table(PAIRS.at(out_dir), SubsetPairRow, pair_cols)
     empty = {"image_a": np.int64, "kp_a": np.int32, "image_b": np.int64, "kp_b": np.int32}
     write_table(
-        out_dir / "matches.parquet",
+        MATCHES.at(out_dir),
         SubsetMatchRow,
         {k: np.concatenate(v) if v else np.zeros(0, empty[k]) for k, v in cols.items()},
     )
@@ -260,4 +276,5 @@ SPEC = StageSpec(
     run_unit=run_unit,
     unit_label="subset",
     combine_units=combine_units,
+    outputs=(PREDICTION, PAIRS, MATCHES),
 )

@@ -22,8 +22,7 @@ Reads: ``embed/features.zarr`` (the local features, extracted once by ``embed``)
 ``embed/descriptors.zarr``, ``order/order.parquet``, ``order/similarity.zarr``,
 ``partition/subsets.parquet``, ``infer-subset/subset_KKKK/prediction.zarr``,
 ``align/cameras.parquet``, ``align/subsets.parquet``.
-Writes: ``match/pairs.parquet`` (:class:`MatchPairRow`), ``match/matches.parquet``
-(:class:`MatchRow`).
+Writes: the artifacts of ``SPEC.outputs`` (pairs, verified matches).
 """
 
 from __future__ import annotations
@@ -35,11 +34,22 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.features.store import FeatureStore, features_path
 from merg3r_flow.matching.depth_source import DepthSource
 from merg3r_flow.matching.matchers import MatcherOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.results import read_aligned
+from merg3r_flow.schemas.matching import MatchPairRow, MatchRow
+
+PAIRS = ArtifactSpec(
+    "pairs", "pairs.parquet", "table", MatchPairRow,
+    help="every pair matched: its rule, raw and verified match counts, how it was verified",
+)  # fmt: skip
+MATCHES = ArtifactSpec(
+    "matches", "matches.parquet", "table", MatchRow,
+    help="the verified matches: (image, keypoint) pairs with their score",
+)  # fmt: skip
 
 
 class MatchParams(BaseModel):
@@ -120,7 +130,6 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.matching.pairwise import match_and_verify
     from merg3r_flow.matching.reuse import subset_matches
     from merg3r_flow.matching.selection import lost_images, select_lost_pairs, select_pairs
-    from merg3r_flow.schemas.matching import MatchPairRow
     from merg3r_flow.store import write_table
 
     params: MatchParams = ctx.params
@@ -177,13 +186,13 @@ def run(ctx: StageContext) -> StageResult:
         verify=verify,
         fundamental_px=params.fundamental_px,
         min_fundamental_inliers=params.min_fundamental_inliers,
-        out_path=ctx.out_dir / "matches.parquet",
+        out_path=MATCHES.at(ctx.out_dir),
     )
-    write_table(ctx.out_dir / "pairs.parquet", MatchPairRow, pair_cols)
+    write_table(PAIRS.at(ctx.out_dir), MatchPairRow, pair_cols)
     raw = int(sum(pair_cols["raw_matches"]))
     verified = int(sum(pair_cols["verified_matches"]))
     return StageResult(
-        outputs=["pairs.parquet", "matches.parquet"],
+        outputs=[PAIRS.path, MATCHES.path],
         summary={
             "images": len(images.image_ids) + len(lost), "registered_images": len(images.image_ids),
             "unregistered_images": len(lost), "unregistered_pairs": num_lost_pairs,
@@ -207,4 +216,5 @@ SPEC = StageSpec(
     run=run,
     external_inputs=weights_fingerprint,
     uses_device=True,
+    outputs=(PAIRS, MATCHES),
 )

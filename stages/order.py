@@ -1,9 +1,7 @@
 """Stage ``order``: the pseudo-video, a max-similarity Hamiltonian path over the images.
 
 Reads: ``embed/descriptors.zarr``.
-Writes: ``order/order.parquet`` (:class:`OrderRow`: the path, then outliers, each kept image
-with its detached descriptor group) and ``order/similarity.zarr`` (:class:`SimilarityGroup`:
-top-k graph, dense M when small, and the path weight against its provable upper bound).
+Writes: the artifacts of ``SPEC.outputs`` (the order and the similarity graph).
 """
 
 from __future__ import annotations
@@ -14,9 +12,20 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.ordering.order import OrderOptions
 from merg3r_flow.ordering.similarity import TopKGraph
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.artifacts import OrderRow, SimilarityGroup
+
+ORDER = ArtifactSpec(
+    "order", "order.parquet", "table", OrderRow,
+    help="the path, then the outliers; each kept image with its detached descriptor group",
+)  # fmt: skip
+SIMILARITY = ArtifactSpec(
+    "similarity", "similarity.zarr", "zarr", SimilarityGroup,
+    help="top-k graph, dense M when small, the path weight against its provable upper bound",
+)  # fmt: skip
 
 
 class OrderParams(OrderOptions):
@@ -50,7 +59,7 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
     from merg3r_flow.store import open_zarr, read_table
 
     params: OrderParams = ctx.params
-    _group, attrs = open_zarr(ctx.inputs["embed"] / "descriptors.zarr", DescriptorsGroup)
+    _group, attrs = open_zarr(ctx.input_path("embed", "descriptors"), DescriptorsGroup)
     backend = create_backend(attrs.backend, attrs.backend_options)
     if not isinstance(backend, PairRescorer):
         raise ConfigError(
@@ -58,7 +67,7 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
             f"backend does not have; embed with {option_hint('embed', 'backend', 'dinov2')} or "
             f"pass {option_hint('order', 'similarity', 'descriptor')}"
         )
-    catalog = read_table(ctx.inputs["embed"] / "catalog.parquet", CatalogRow)
+    catalog = read_table(ctx.input_path("embed", "catalog"), CatalogRow)
     relpath = dict(
         zip(
             catalog.column("image_id").to_pylist(),
@@ -82,11 +91,11 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
 def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.ordering.order import order_from_similarity, order_images
     from merg3r_flow.ordering.similarity import similarity_matrix, topk_graph
-    from merg3r_flow.schemas.artifacts import DescriptorsGroup, OrderRow, SimilarityGroup
+    from merg3r_flow.schemas.artifacts import DescriptorsGroup
     from merg3r_flow.store import open_zarr, write_table, write_zarr
 
     params: OrderParams = ctx.params
-    group, _attrs = open_zarr(ctx.inputs["embed"] / "descriptors.zarr", DescriptorsGroup)
+    group, _attrs = open_zarr(ctx.input_path("embed", "descriptors"), DescriptorsGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
     descriptors = np.asarray(group["descriptors"][:], np.float32)
     own = {"store_dense_max_n", "similarity", "mnn_alpha", "mnn_candidates"}
@@ -102,7 +111,7 @@ def run(ctx: StageContext) -> StageResult:
     path, outliers = result.path, result.outliers
     sim_next = [None if not np.isfinite(v) else float(v) for v in result.similarity_to_next]
     write_table(
-        ctx.out_dir / "order.parquet",
+        ORDER.at(ctx.out_dir),
         OrderRow,
         {
             "rank": list(range(len(path))) + [None] * len(outliers),
@@ -136,9 +145,9 @@ def run(ctx: StageContext) -> StageResult:
         num_outliers=len(outliers),
     )
     chunks = {"similarity": (min(n, 1024), min(n, 1024))}
-    write_zarr(ctx.out_dir / "similarity.zarr", SimilarityGroup, attrs, arrays, chunks=chunks)
+    write_zarr(SIMILARITY.at(ctx.out_dir), SimilarityGroup, attrs, arrays, chunks=chunks)
     return StageResult(
-        outputs=["order.parquet", "similarity.zarr"],
+        outputs=[ORDER.path, SIMILARITY.path],
         summary={
             "images": n,
             "outliers": len(outliers),
@@ -158,4 +167,5 @@ SPEC = StageSpec(
     params=OrderParams,
     upstream=("embed",),
     run=run,
+    outputs=(ORDER, SIMILARITY),
 )

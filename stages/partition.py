@@ -4,13 +4,20 @@ Every large detached descriptor group of ``order`` (its ``group`` column) is par
 own (``split_groups``, ``min_group_images``; see :mod:`merg3r_flow.partitioning.partition`).
 
 Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
-Writes: ``partition/subsets.parquet`` (:class:`SubsetRow`, with each subset's group).
+Writes: the artifacts of ``SPEC.outputs`` (the subsets, each with its group).
 """
 
 from __future__ import annotations
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.partitioning.partition import PartitionOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.artifacts import SubsetRow
+
+SUBSETS = ArtifactSpec(
+    "subsets", "subsets.parquet", "table", SubsetRow,
+    help="the overlapping subsets: one row per (subset, image), with each subset's group",
+)  # fmt: skip
 
 
 class PartitionParams(PartitionOptions):
@@ -26,8 +33,8 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.store import open_zarr, read_table, write_table
 
     params: PartitionParams = ctx.params
-    order = read_table(ctx.inputs["order"] / "order.parquet", OrderRow)
-    group, _attrs = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
+    order = read_table(ctx.input_path("order", "order"), OrderRow)
+    group, _attrs = open_zarr(ctx.input_path("order", "similarity"), SimilarityGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
     row_of = {int(v): i for i, v in enumerate(image_ids)}
     kept, kept_groups = [], []
@@ -55,7 +62,7 @@ def run(ctx: StageContext) -> StageResult:
     partition = partition_sequence(path, options, similarity, groups)
     rows = partition.records()
     write_table(
-        ctx.out_dir / "subsets.parquet",
+        SUBSETS.at(ctx.out_dir),
         SubsetRow,
         {
             "subset_id": [r["subset"] for r in rows],
@@ -68,7 +75,7 @@ def run(ctx: StageContext) -> StageResult:
     sizes = [len(s) for s in partition.subsets]
     split = sorted(set(partition.groups))
     return StageResult(
-        outputs=["subsets.parquet"],
+        outputs=[SUBSETS.path],
         summary={
             "subsets": len(sizes),
             "images": partition.n_images,
@@ -89,4 +96,5 @@ SPEC = StageSpec(
     params=PartitionParams,
     upstream=("order",),
     run=run,
+    outputs=(SUBSETS,),
 )

@@ -21,9 +21,7 @@ in the earlier passes extend. Observations of images that stay unregistered are 
 
 Reads: ``match/matches.parquet``, ``embed/features.zarr``, ``align/cameras.parquet``,
 ``align/subsets.parquet``, ``infer-subset/subset_KKKK/prediction.zarr``, ``embed`` (images).
-Writes: ``track/observations.parquet`` (:class:`ObservationRow`, sorted by track),
-``track/tracks.parquet`` (:class:`TrackRow`) and ``track/cameras.parquet``
-(:class:`LocalisedCameraRow`: every image align left out, registered here or why not).
+Writes: the artifacts of ``SPEC.outputs`` (observations, tracks, the cameras registered here).
 """
 
 from __future__ import annotations
@@ -33,9 +31,24 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.matching import LocalisedCameraRow, ObservationRow, TrackRow
 from merg3r_flow.tracks.localise import LocaliseOptions
 from merg3r_flow.tracks.triangulate import TriangulationOptions
+
+OBSERVATIONS = ArtifactSpec(
+    "observations", "observations.parquet", "table", ObservationRow,
+    help="the kept tracks' observations, sorted by track",
+)  # fmt: skip
+TRACKS = ArtifactSpec(
+    "tracks", "tracks.parquet", "table", TrackRow,
+    help="one 3D point per kept track: position, confidence, colour, depth or triangulation",
+)  # fmt: skip
+CAMERAS = ArtifactSpec(
+    "cameras", "cameras.parquet", "table", LocalisedCameraRow,
+    help="every image align left out: registered here against the tracks, or why not",
+)  # fmt: skip
 
 
 class TrackParams(BaseModel):
@@ -65,12 +78,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.matching.depth_source import DepthSource
     from merg3r_flow.results import read_aligned
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
-    from merg3r_flow.schemas.matching import (
-        LocalisedCameraRow,
-        MatchRow,
-        ObservationRow,
-        TrackRow,
-    )
+    from merg3r_flow.schemas.matching import MatchRow
     from merg3r_flow.store import read_table, write_rows, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks
     from merg3r_flow.tracks.localise import localise_lost_images
@@ -78,14 +86,14 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.tracks.positions import FROM_DEPTH
 
     params: TrackParams = ctx.params
-    matches = read_table(ctx.inputs["match"] / "matches.parquet", MatchRow)
+    matches = read_table(ctx.input_path("match", "matches"), MatchRow)
     col = {k: matches.column(k).to_numpy() for k in ("image_a", "kp_a", "image_b", "kp_b")}
     graph = build_tracks(
         col["image_a"], col["kp_a"], col["image_b"], col["kp_b"],
         matches.column("score").to_numpy().astype(np.float64),
     )  # fmt: skip
     images = read_aligned(ctx.inputs["align"])
-    aligned_rows = read_table(ctx.inputs["align"] / "cameras.parquet", AlignedCameraRow)
+    aligned_rows = read_table(ctx.input_path("align", "cameras"), AlignedCameraRow)
     lost = {
         int(r["image_id"]): (int(r["width"]), int(r["height"]))
         for r in aligned_rows.to_pylist()
@@ -102,7 +110,7 @@ def run(ctx: StageContext) -> StageResult:
         graph, xy, z, conf, images, lost, params.localise, params.triangulation
     )
     write_rows(
-        ctx.out_dir / "cameras.parquet", LocalisedCameraRow,
+        CAMERAS.at(ctx.out_dir), LocalisedCameraRow,
         [localised[i] for i in sorted(localised)],
     )  # fmt: skip
     points = locate_tracks(
@@ -116,7 +124,7 @@ def run(ctx: StageContext) -> StageResult:
     order = np.argsort(track_of_obs, kind="stable")
     sel = np.flatnonzero(obs)[order]
     write_table(
-        ctx.out_dir / "observations.parquet",
+        OBSERVATIONS.at(ctx.out_dir),
         ObservationRow,
         {
             "track_id": track_of_obs[order],
@@ -129,7 +137,7 @@ def run(ctx: StageContext) -> StageResult:
     kept = np.flatnonzero(keep)
     method = np.where(points.method[kept] == FROM_DEPTH, "depth", "triangulation")
     write_table(
-        ctx.out_dir / "tracks.parquet",
+        TRACKS.at(ctx.out_dir),
         TrackRow,
         {
             "track_id": np.arange(kept.size, dtype=np.int64),
@@ -143,7 +151,7 @@ def run(ctx: StageContext) -> StageResult:
     lengths = points.length[kept]
     tried = [r for r in localised.values() if r["correspondences"] > 0]
     return StageResult(
-        outputs=["observations.parquet", "tracks.parquet", "cameras.parquet"],
+        outputs=[OBSERVATIONS.path, TRACKS.path, CAMERAS.path],
         summary={
             "matches": matches.num_rows, "tracks": int(kept.size),
             "observations": int(lengths.sum()),
@@ -167,4 +175,5 @@ SPEC = StageSpec(
     params=TrackParams,
     upstream=("embed", "infer-subset", "align", "match"),
     run=run,
+    outputs=(OBSERVATIONS, TRACKS, CAMERAS),
 )

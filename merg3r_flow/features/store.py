@@ -19,9 +19,6 @@ from merg3r_flow.features.base import FeatureOptions, Features
 
 V = TypeVar("V")
 
-#: name of the store inside the ``embed`` stage directory
-FEATURES_ZARR = "features.zarr"
-
 
 class LRU(Generic[V]):
     """A tiny least-recently-used cache of ``load(key)`` results."""
@@ -42,8 +39,10 @@ class LRU(Generic[V]):
 
 
 def features_path(embed_dir: Path) -> Path:
-    """Where ``embed`` wrote the local features."""
-    return Path(embed_dir) / FEATURES_ZARR
+    """Where ``embed`` wrote the local features (its artifact ``features``)."""
+    from merg3r_flow.artifacts import artifact_path
+
+    return artifact_path(embed_dir, "embed", "features")
 
 
 #: in a worker process of :func:`extract_in_processes`: its extractor and image loader

@@ -1,11 +1,11 @@
-"""What every stage writes, and a description of each artifact on disk.
+"""A description of each artifact on disk, for ``merg3r inspect``.
 
-``STAGE_ARTIFACTS`` maps a stage to the artifacts it writes (a path pattern relative to
-``W/<stage>/`` and the contract that reads it). :func:`describe_artifact` reads one artifact
-through :mod:`merg3r_flow.store` (so it is validated against its schema) and returns its size,
-row count and columns (tables), arrays with shape, dtype and value range (Zarr), content (JSON)
-or vertex count and bounding box (PLY). A damaged artifact is described, not raised: ``ok`` is
-false and ``error`` holds the store's message.
+What each stage writes is its ``StageSpec.outputs`` (see :mod:`merg3r_flow.artifacts`).
+:func:`describe_artifact` reads one artifact through :mod:`merg3r_flow.store` (so it is
+validated against its schema) and returns its size, row count and columns (tables), arrays
+with shape, dtype and value range (Zarr), content (JSON) or vertex count and bounding box
+(PLY). A damaged artifact is described, not raised: ``ok`` is false and ``error`` holds the
+store's message.
 
 Value ranges are exact (Zarr arrays are scanned in blocks of bounded size); non-finite values
 are counted (``nonfinite``) and left out of the range, never returned as NaN.
@@ -13,122 +13,35 @@ are counted (``nonfinite``) and left out of the range, never returned as NaN.
 
 from __future__ import annotations
 
-import fnmatch
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
+from merg3r_flow import artifacts
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.errors import UserError
-from merg3r_flow.schemas.artifacts import (
-    AlignedCameraRow,
-    AlignedPairRow,
-    AlignedSubsetRow,
-    CatalogRow,
-    DescriptorsGroup,
-    OrderRow,
-    SimilarityGroup,
-    SubsetPredictionGroup,
-    SubsetRow,
-)
-from merg3r_flow.schemas.base import ArtifactSchema, JsonSchema, TableSchema, ZarrSchema
-from merg3r_flow.schemas.bundle import (
-    BACameraRow,
-    BAHistoryRow,
-    BAObservationRow,
-    BAPointRow,
-    BAStats,
-    ExportStats,
-    ImageFateRow,
-)
-from merg3r_flow.schemas.matching import (
-    FeaturesGroup,
-    LocalisedCameraRow,
-    MatchPairRow,
-    MatchRow,
-    ObservationRow,
-    SubsetMatchRow,
-    SubsetPairRow,
-    TrackRow,
-)
-
-Kind = Literal["table", "zarr", "json", "ply", "colmap", "file"]
+from merg3r_flow.schemas.base import JsonSchema, TableSchema, ZarrSchema
 
 #: Elements read at once when scanning a Zarr array for its range.
 _BLOCK_ELEMENTS = 4_000_000
-
-
-@dataclass(frozen=True)
-class ArtifactSpec:
-    """One artifact of a stage: a path pattern under ``W/<stage>/`` and how to read it."""
-
-    pattern: str
-    kind: Kind
-    schema: type[ArtifactSchema] | None = None
-
-
-STAGE_ARTIFACTS: dict[str, tuple[ArtifactSpec, ...]] = {
-    "embed": (
-        ArtifactSpec("catalog.parquet", "table", CatalogRow),
-        ArtifactSpec("features.zarr", "zarr", FeaturesGroup),
-        ArtifactSpec("descriptors.zarr", "zarr", DescriptorsGroup),
-    ),
-    "order": (
-        ArtifactSpec("order.parquet", "table", OrderRow),
-        ArtifactSpec("similarity.zarr", "zarr", SimilarityGroup),
-    ),
-    "partition": (ArtifactSpec("subsets.parquet", "table", SubsetRow),),
-    "infer-subset": (
-        ArtifactSpec("subset_*/prediction.zarr", "zarr", SubsetPredictionGroup),
-        ArtifactSpec("subset_*/pairs.parquet", "table", SubsetPairRow),
-        ArtifactSpec("subset_*/matches.parquet", "table", SubsetMatchRow),
-    ),
-    "align": (
-        ArtifactSpec("subsets.parquet", "table", AlignedSubsetRow),
-        ArtifactSpec("pairs.parquet", "table", AlignedPairRow),
-        ArtifactSpec("cameras.parquet", "table", AlignedCameraRow),
-    ),
-    "match": (
-        ArtifactSpec("pairs.parquet", "table", MatchPairRow),
-        ArtifactSpec("matches.parquet", "table", MatchRow),
-    ),
-    "track": (
-        ArtifactSpec("observations.parquet", "table", ObservationRow),
-        ArtifactSpec("tracks.parquet", "table", TrackRow),
-        ArtifactSpec("cameras.parquet", "table", LocalisedCameraRow),
-    ),
-    "bundle-adjust": (
-        ArtifactSpec("cameras.parquet", "table", BACameraRow),
-        ArtifactSpec("points.parquet", "table", BAPointRow),
-        ArtifactSpec("observations.parquet", "table", BAObservationRow),
-        ArtifactSpec("history.parquet", "table", BAHistoryRow),
-        ArtifactSpec("stats.json", "json", BAStats),
-    ),
-    "export": (
-        ArtifactSpec("stats.json", "json", ExportStats),
-        ArtifactSpec("images.parquet", "table", ImageFateRow),
-        ArtifactSpec("sparse", "colmap"),
-        ArtifactSpec("sparse.ply", "ply"),
-        ArtifactSpec("dense.ply", "ply"),
-    ),
-}
+#: How an undeclared path is described: its size only.
+_PLAIN_FILE = ArtifactSpec("file", "file", "file")
 
 
 def spec_for(stage: str, relpath: str) -> ArtifactSpec:
-    """The spec matching ``relpath`` of ``stage`` (a plain ``file`` spec when none matches)."""
-    for spec in STAGE_ARTIFACTS.get(stage, ()):
-        if fnmatch.fnmatchcase(relpath, spec.pattern):
-            return spec
-    return ArtifactSpec(relpath, "file")
+    """The declared artifact matching ``relpath`` of ``stage`` (a plain ``file`` spec, only its
+    kind and schema meaningful, when none matches)."""
+    found = artifacts.spec_for(stage, relpath)
+    return found if found is not None else _PLAIN_FILE
 
 
 def stage_artifact_paths(stage_dir: Path, stage: str, recorded: list[str]) -> list[str]:
-    """Relative paths of the stage's artifacts: those the manifest recorded, then any known
+    """Relative paths of the stage's artifacts: those the manifest recorded, then any declared
     artifact present on disk that it did not record, in a stable order."""
     out = list(dict.fromkeys(recorded))
-    for spec in STAGE_ARTIFACTS.get(stage, ()):
+    for spec in artifacts.stage_outputs(stage):
         for path in sorted(stage_dir.glob(spec.pattern)):
             rel = path.relative_to(stage_dir).as_posix()
             if rel not in out:

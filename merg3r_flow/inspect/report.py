@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from merg3r_flow.artifacts import artifact_path
 from merg3r_flow.errors import UserError
 from merg3r_flow.inspect import plots
 from merg3r_flow.inspect.collect import inspect_stage
@@ -107,7 +108,7 @@ def _rank_of(ws: Workspace) -> dict[int, int]:
     from merg3r_flow.schemas.artifacts import OrderRow
     from merg3r_flow.store import read_table
 
-    rows = read_table(ws.stage_dir("order") / "order.parquet", OrderRow).to_pylist()
+    rows = read_table(ws.artifact("order", "order"), OrderRow).to_pylist()
     ranked = sorted((r for r in rows if r["rank"] is not None), key=lambda r: r["rank"])
     out = {r["image_id"]: i for i, r in enumerate(ranked)}
     for r in rows:
@@ -153,14 +154,14 @@ def _order_section(ws: Workspace) -> list[str]:
     from merg3r_flow.store import open_zarr, read_table
 
     out: list[str] = []
-    rows = read_table(ws.stage_dir("order") / "order.parquet", OrderRow).to_pylist()
+    rows = read_table(ws.artifact("order", "order"), OrderRow).to_pylist()
     ranked = sorted((r for r in rows if r["rank"] is not None), key=lambda r: r["rank"])
     outliers = [r for r in rows if r["is_outlier"]]
     relpath = dict(
         (r["image_id"], r["relpath"])
-        for r in read_table(ws.stage_dir("embed") / "catalog.parquet", CatalogRow).to_pylist()
+        for r in read_table(ws.artifact("embed", "catalog"), CatalogRow).to_pylist()
     )
-    _g, desc = open_zarr(ws.stage_dir("embed") / "descriptors.zarr", DescriptorsGroup)
+    _g, desc = open_zarr(ws.artifact("embed", "descriptors"), DescriptorsGroup)
     root = Path(desc.image_root)
     n_out = min(len(outliers), MAX_THUMBNAILS // 4)
     picked = [ranked[i] for i in plots.even_indices(len(ranked), MAX_THUMBNAILS - n_out)]
@@ -190,7 +191,7 @@ def _order_section(ws: Workspace) -> list[str]:
         "outliers outlined in red)</h3>"
         f'<div class="thumbs">{"".join(tiles)}</div>'
     )
-    group, _sim = open_zarr(ws.stage_dir("order") / "similarity.zarr", Sim)
+    group, _sim = open_zarr(ws.artifact("order", "similarity"), Sim)
     image_ids = np.asarray(group["image_ids"][:], dtype=np.int64)
     row_of = {int(i): k for k, i in enumerate(image_ids)}
     path = np.array([row_of[r["image_id"]] for r in ranked if r["image_id"] in row_of])
@@ -218,7 +219,7 @@ def _partition_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.artifacts import SubsetRow
     from merg3r_flow.store import read_table
 
-    table = read_table(ws.stage_dir("partition") / "subsets.parquet", SubsetRow)
+    table = read_table(ws.artifact("partition", "subsets"), SubsetRow)
     rank_of = _rank_of(ws)
     image = table.column("image_id").to_pylist()
     subset = np.asarray(table.column("subset_id").to_pylist(), dtype=np.int64)
@@ -238,7 +239,8 @@ def _infer_section(ws: Workspace) -> list[str]:
     picked = [folders[i] for i in plots.even_indices(len(folders), MAX_SUBSET_PANELS)]
     panels = []
     for folder in picked:
-        group, attrs = open_zarr(folder / "prediction.zarr", SubsetPredictionGroup)
+        prediction = artifact_path(folder, "infer-subset", "prediction")
+        group, attrs = open_zarr(prediction, SubsetPredictionGroup)
         centres = plots.camera_centres(np.asarray(group["cam_from_world"][:]))
         panels.append((attrs.subset_id, centres, np.asarray(group["registered"][:], dtype=bool)))
     caption = f"Cameras of {len(picked)} of {len(folders)} subsets, each in its own frame"
@@ -249,7 +251,7 @@ def _align_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.artifacts import AlignedPairRow
     from merg3r_flow.store import read_table
 
-    pairs = read_table(ws.stage_dir("align") / "pairs.parquet", AlignedPairRow).to_pylist()
+    pairs = read_table(ws.artifact("align", "pairs"), AlignedPairRow).to_pylist()
     if not pairs:
         return ["<p>No subset pairs (a single subset).</p>"]
     labels = [f"{p['subset_a']}-{p['subset_b']}" for p in pairs]
@@ -275,7 +277,7 @@ def _match_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.matching import MatchPairRow
     from merg3r_flow.store import read_table
 
-    pairs = read_table(ws.stage_dir("match") / "pairs.parquet", MatchPairRow)
+    pairs = read_table(ws.artifact("match", "pairs"), MatchPairRow)
     rank_of = _rank_of(ws)
     a = np.array([rank_of.get(i, 0) for i in pairs.column("image_a").to_pylist()], np.int64)
     b = np.array([rank_of.get(i, 0) for i in pairs.column("image_b").to_pylist()], np.int64)
@@ -306,9 +308,9 @@ def _topdown(ws: Workspace, stage: str, xyz: np.ndarray, rgb: np.ndarray | None,
     from merg3r_flow.store import read_table
 
     if stage == "align":
-        table = read_table(ws.stage_dir("align") / "cameras.parquet", AlignedCameraRow)
+        table = read_table(ws.artifact("align", "cameras"), AlignedCameraRow)
     else:
-        table = read_table(ws.stage_dir("bundle-adjust") / "cameras.parquet", BACameraRow)
+        table = read_table(ws.artifact("bundle-adjust", "cameras"), BACameraRow)
     ids, T = _cameras(table)
     subset_of = _primary_subsets(ws)
     subset = np.array([subset_of.get(int(i), -1) for i in ids]) if subset_of else None
@@ -322,7 +324,7 @@ def _primary_subsets(ws: Workspace) -> dict[int, int]:
 
     try:
         t = _read_columns(
-            ws.stage_dir("align") / "cameras.parquet", AlignedCameraRow,
+            ws.artifact("align", "cameras"), AlignedCameraRow,
             ["image_id", "primary_subset"],
         )  # fmt: skip
     except ArtifactError:
@@ -338,7 +340,7 @@ def _primary_subsets(ws: Workspace) -> dict[int, int]:
 def _track_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.matching import TrackRow
 
-    path = ws.stage_dir("track") / "tracks.parquet"
+    path = ws.artifact("track", "tracks")
     t = _read_columns(path, TrackRow, ["length", "confidence", "method"])
     length = np.asarray(t.column("length").to_numpy(), dtype=np.int64)
     conf = np.asarray(t.column("confidence").to_numpy(), dtype=np.float64)
@@ -354,14 +356,15 @@ def _ba_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.bundle import BAHistoryRow, BAObservationRow, BAPointRow
     from merg3r_flow.store import read_table
 
-    d = ws.stage_dir("bundle-adjust")
-    h = read_table(d / "history.parquet", BAHistoryRow)
+    h = read_table(ws.artifact("bundle-adjust", "history"), BAHistoryRow)
 
     def col(t: Any, name: str) -> np.ndarray:
         return np.asarray(t.column(name).to_numpy(), dtype=np.float64)
 
     obs = _read_columns(
-        d / "observations.parquet", BAObservationRow, ["error_before", "error_after", "kept"]
+        ws.artifact("bundle-adjust", "observations"),
+        BAObservationRow,
+        ["error_before", "error_after", "kept"],
     )
     kept = np.flatnonzero(np.asarray(obs.column("kept").to_numpy(zero_copy_only=False)))
     idx = kept[plots.subsample_indices(kept.size, MAX_OBSERVATIONS)]
@@ -372,7 +375,7 @@ def _ba_section(ws: Workspace) -> list[str]:
         before, after,
     )  # fmt: skip
     out = [_figure(png, "Bundle adjustment: loss curve and reprojection errors")]
-    xyz, rgb = _points(d / "points.parquet", BAPointRow)
+    xyz, rgb = _points(ws.artifact("bundle-adjust", "points"), BAPointRow)
     out.append(_topdown(ws, "bundle-adjust", xyz, rgb, f"Top-down after BA ({len(xyz)} points)"))
     return out
 
@@ -381,7 +384,7 @@ def _export_section(ws: Workspace) -> list[str]:
     from merg3r_flow.errors import InputError
     from merg3r_flow.io.ply import read_ply
 
-    path = ws.stage_dir("export") / "dense.ply"
+    path = ws.artifact("export", "dense_ply")
     if not path.is_file():
         return ["<p>No dense cloud was exported.</p>"]
     try:

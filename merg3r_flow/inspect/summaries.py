@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from merg3r_flow.artifacts import artifact_path
 from merg3r_flow.inspect.artifacts import finite_or_none
 from merg3r_flow.workspace import Workspace
 
@@ -57,7 +58,7 @@ def catalog_names(ws: Workspace) -> dict[int, str]:
     from merg3r_flow.store import read_table
 
     try:
-        table = read_table(ws.stage_dir("embed") / "catalog.parquet", CatalogRow)
+        table = read_table(ws.artifact("embed", "catalog"), CatalogRow)
     except ArtifactError:
         return {}
     return dict(
@@ -70,9 +71,8 @@ def embed_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
     from merg3r_flow.store import open_zarr, read_table
 
-    d = ws.stage_dir("embed")
-    cat = read_table(d / "catalog.parquet", CatalogRow).to_pylist()
-    group, attrs = open_zarr(d / "descriptors.zarr", DescriptorsGroup)
+    cat = read_table(ws.artifact("embed", "catalog"), CatalogRow).to_pylist()
+    group, attrs = open_zarr(ws.artifact("embed", "descriptors"), DescriptorsGroup)
     bad = [
         {"image_id": r["image_id"], "relpath": r["relpath"], "reason": r["reason"]}
         for r in cat
@@ -95,9 +95,8 @@ def order_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.artifacts import OrderRow, SimilarityGroup
     from merg3r_flow.store import open_zarr, read_table
 
-    d = ws.stage_dir("order")
-    rows = read_table(d / "order.parquet", OrderRow).to_pylist()
-    _group, sim = open_zarr(d / "similarity.zarr", SimilarityGroup)
+    rows = read_table(ws.artifact("order", "order"), OrderRow).to_pylist()
+    _group, sim = open_zarr(ws.artifact("order", "similarity"), SimilarityGroup)
     names = catalog_names(ws)
     ranked = sorted((r for r in rows if r["rank"] is not None), key=lambda r: r["rank"])
     outliers = [
@@ -144,7 +143,7 @@ def partition_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.artifacts import SubsetRow
     from merg3r_flow.store import read_table
 
-    table = read_table(ws.stage_dir("partition") / "subsets.parquet", SubsetRow)
+    table = read_table(ws.artifact("partition", "subsets"), SubsetRow)
     subset = _column(table, "subset_id").astype(np.int64)
     image = _column(table, "image_id").astype(np.int64)
     overlap = _column(table, "is_overlap").astype(bool)
@@ -182,8 +181,8 @@ def partition_summary(ws: Workspace) -> dict[str, Any]:
 
 
 def subset_dirs(ws: Workspace) -> list[Path]:
-    """``W/infer-subset/subset_*`` folders holding a prediction, sorted."""
-    return sorted(p.parent for p in ws.stage_dir("infer-subset").glob("subset_*/prediction.zarr"))
+    """``W/infer-subset``'s unit folders holding a prediction, sorted."""
+    return ws.unit_dirs("infer-subset", holding="prediction")
 
 
 def infer_subset_summary(ws: Workspace) -> dict[str, Any]:
@@ -198,7 +197,8 @@ def infer_subset_summary(ws: Workspace) -> dict[str, Any]:
     for folder in subset_dirs(ws):
         entry: dict[str, Any] = {"unit": folder.name, "subset_id": None, "error": None}
         try:
-            group, attrs = open_zarr(folder / "prediction.zarr", SubsetPredictionGroup)
+            prediction = artifact_path(folder, "infer-subset", "prediction")
+            group, attrs = open_zarr(prediction, SubsetPredictionGroup)
             registered = np.asarray(group["registered"][:], dtype=bool)
             ids = np.asarray(group["image_ids"][:], np.int64)
             images.update(ids.tolist())
@@ -232,10 +232,9 @@ def align_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.artifacts import AlignedCameraRow, AlignedPairRow, AlignedSubsetRow
     from merg3r_flow.store import read_table
 
-    d = ws.stage_dir("align")
-    subs = read_table(d / "subsets.parquet", AlignedSubsetRow).to_pylist()
-    pairs_t = read_table(d / "pairs.parquet", AlignedPairRow)
-    cams = read_table(d / "cameras.parquet", AlignedCameraRow)
+    subs = read_table(ws.artifact("align", "subsets"), AlignedSubsetRow).to_pylist()
+    pairs_t = read_table(ws.artifact("align", "pairs"), AlignedPairRow)
+    cams = read_table(ws.artifact("align", "cameras"), AlignedCameraRow)
     pairs = pairs_t.to_pylist()
     residual = _nullable_floats(pairs_t, "median_residual")
     inliers = _nullable_floats(pairs_t, "inlier_fraction")
@@ -286,9 +285,8 @@ def match_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.matching import FeaturesGroup, MatchPairRow
     from merg3r_flow.store import open_zarr, read_table
 
-    d = ws.stage_dir("match")
-    pairs = read_table(d / "pairs.parquet", MatchPairRow)
-    group, attrs = open_zarr(ws.stage_dir("embed") / "features.zarr", FeaturesGroup)
+    pairs = read_table(ws.artifact("match", "pairs"), MatchPairRow)
+    group, attrs = open_zarr(ws.artifact("embed", "features"), FeaturesGroup)
     offsets = np.asarray(group["offsets"][:], dtype=np.int64)
     raw = _column(pairs, "raw_matches").astype(np.int64)
     verified = _column(pairs, "verified_matches").astype(np.int64)
@@ -317,7 +315,7 @@ def track_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.matching import TrackRow
     from merg3r_flow.store import read_table
 
-    tracks = read_table(ws.stage_dir("track") / "tracks.parquet", TrackRow)
+    tracks = read_table(ws.artifact("track", "tracks"), TrackRow)
     length = _column(tracks, "length").astype(np.int64)
     values, counts = np.unique(length, return_counts=True)
     return {
@@ -335,10 +333,9 @@ def bundle_adjust_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.bundle import BACameraRow, BAHistoryRow, BAStats
     from merg3r_flow.store import read_json, read_table
 
-    d = ws.stage_dir("bundle-adjust")
-    stats = read_json(d / "stats.json", BAStats)
-    history = read_table(d / "history.parquet", BAHistoryRow)
-    cams = read_table(d / "cameras.parquet", BACameraRow)
+    stats = read_json(ws.artifact("bundle-adjust", "stats"), BAStats)
+    history = read_table(ws.artifact("bundle-adjust", "history"), BAHistoryRow)
+    cams = read_table(ws.artifact("bundle-adjust", "cameras"), BACameraRow)
     loss = _column(history, "loss").astype(np.float64)
     return {
         "solver": stats.solver,
@@ -366,11 +363,10 @@ def export_summary(ws: Workspace) -> dict[str, Any]:
     from merg3r_flow.schemas.bundle import ExportStats, ImageFateRow
     from merg3r_flow.store import read_json, read_table
 
-    d = ws.stage_dir("export")
-    out = read_json(d / "stats.json", ExportStats).model_dump(mode="json")
-    if not (d / "images.parquet").exists():  # an export of an earlier version
+    out = read_json(ws.artifact("export", "stats"), ExportStats).model_dump(mode="json")
+    if not ws.artifact("export", "images").exists():  # an export of an earlier version
         return out
-    rows = read_table(d / "images.parquet", ImageFateRow).to_pylist()
+    rows = read_table(ws.artifact("export", "images"), ImageFateRow).to_pylist()
     counts = fate_counts(rows)
     lost = [
         {k: r[k] for k in ("image_id", "relpath", "stage", "reason")}

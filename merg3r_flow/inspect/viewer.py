@@ -53,7 +53,7 @@ def load_cameras(ws: Workspace) -> tuple[dict[str, np.ndarray], str]:
     damaged: list[str] = []  # files that exist but cannot be read
 
     def read(stage: str, row: type) -> Any:
-        path = ws.stage_dir(stage) / "cameras.parquet"
+        path = ws.artifact(stage, "cameras")
         try:
             return read_table(path, row)
         except UserError as exc:
@@ -126,9 +126,9 @@ def load_layers(ws: Workspace, max_points: int) -> tuple[list[dict[str, Any]], l
     from merg3r_flow.schemas.matching import TrackRow
 
     sources = [
-        ("aligned (track points)", ws.stage_dir("track") / "tracks.parquet", TrackRow),
-        ("after BA", ws.stage_dir("bundle-adjust") / "points.parquet", BAPointRow),
-        ("dense", ws.stage_dir("export") / "dense.ply", None),
+        ("aligned (track points)", ws.artifact("track", "tracks"), TrackRow),
+        ("after BA", ws.artifact("bundle-adjust", "points"), BAPointRow),
+        ("dense", ws.artifact("export", "dense_ply"), None),
     ]
     layers: list[dict[str, Any]] = []
     notes: list[str] = []

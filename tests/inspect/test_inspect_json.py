@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 import zarr
 
-from merg3r_flow.inspect.artifacts import STAGE_ARTIFACTS, describe_artifact, value_range
+from merg3r_flow.inspect.artifacts import describe_artifact, value_range
 from merg3r_flow.pipeline import default_pipeline
 from merg3r_flow.schemas.registry import artifact_schemas
 
@@ -35,12 +35,13 @@ def inspect_json(capsys: pytest.CaptureFixture[str], w: Path, *stage: str) -> di
 
 
 def test_every_contract_is_inspected() -> None:
-    covered = {s.schema for specs in STAGE_ARTIFACTS.values() for s in specs if s.schema}
+    stages = default_pipeline().stages
+    covered = {a.schema for spec in stages for a in spec.outputs if a.schema}
     # read by inspect through the manifest / eval paths; jobs.json belongs to no stage
     names = {"manifest", "metrics", "slurm_jobs"}
     missing = [s.SCHEMA_NAME for s in artifact_schemas() if s not in covered]
     assert sorted(missing) == sorted(names)
-    assert set(STAGE_ARTIFACTS) == set(default_pipeline().names)
+    assert all(spec.outputs for spec in stages)
 
 
 def test_value_range_counts_nonfinite() -> None:

@@ -488,10 +488,11 @@ def table_to_records(table) -> list[CatalogRecord]:  # table: pyarrow.Table
 
 def image_paths(embed_dir: Path) -> dict[int, Path]:
     """image_id -> file path of every usable catalogued image."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
     from merg3r_flow.store import open_zarr, read_table
 
-    _group, attrs = open_zarr(embed_dir / "descriptors.zarr", DescriptorsGroup)
+    _group, attrs = open_zarr(artifact_path(embed_dir, "embed", "descriptors"), DescriptorsGroup)
     root = Path(attrs.image_root)
-    catalog = read_table(embed_dir / "catalog.parquet", CatalogRow).to_pylist()
+    catalog = read_table(artifact_path(embed_dir, "embed", "catalog"), CatalogRow).to_pylist()
     return {r["image_id"]: root / check_relpath(r["relpath"]) for r in catalog if r["usable"]}

@@ -36,10 +36,11 @@ class AlignedImages:
 
 def read_aligned(align_dir: Path) -> AlignedImages:
     """The registered cameras of ``align/cameras.parquet``, by ascending image id."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
     from merg3r_flow.store import read_table
 
-    rows = read_table(align_dir / "cameras.parquet", AlignedCameraRow).to_pylist()
+    rows = read_table(artifact_path(align_dir, "align", "cameras"), AlignedCameraRow).to_pylist()
     reg = sorted((r for r in rows if r["registered"]), key=lambda r: r["image_id"])
     return AlignedImages(
         image_ids=np.array([r["image_id"] for r in reg], np.int64),
@@ -56,11 +57,12 @@ def read_registered(align_dir: Path, track_dir: Path) -> AlignedImages:
     ``align/cameras.parquet`` and those ``track`` registered against the tracks
     (``track/cameras.parquet``; ``primary_subset`` -1: no subset depth), by ascending image id.
     A workspace whose ``track`` wrote no cameras file gives align's cameras alone."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.matching import LocalisedCameraRow
     from merg3r_flow.store import read_table
 
     aligned = read_aligned(align_dir)
-    path = Path(track_dir) / "cameras.parquet"
+    path = artifact_path(track_dir, "track", "cameras")
     if not path.is_file():
         return aligned
     have = set(aligned.image_ids.tolist())
@@ -92,11 +94,13 @@ def read_registered(align_dir: Path, track_dir: Path) -> AlignedImages:
 
 def aligned_cameras(workspace: Path) -> CameraSet:
     """The registered global cameras of ``align/cameras.parquet``, named by catalogue path."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.artifacts import CatalogRow
     from merg3r_flow.store import read_table
 
     images = read_aligned(workspace / "align")
-    catalog = read_table(workspace / "embed" / "catalog.parquet", CatalogRow).to_pylist()
+    catalog_path = artifact_path(workspace / "embed", "embed", "catalog")
+    catalog = read_table(catalog_path, CatalogRow).to_pylist()
     name = {r["image_id"]: r["relpath"] for r in catalog}
     return CameraSet(
         names=tuple(name[int(i)] for i in images.image_ids),
@@ -110,15 +114,17 @@ def aligned_cameras(workspace: Path) -> CameraSet:
 def workspace_cameras(workspace: Path) -> tuple[CameraSet, str]:
     """(cameras, where they came from): the exported COLMAP model when there is one, else the
     aligned cameras. InputError naming what to run when the workspace has neither."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.io.colmap import read_colmap_model
     from merg3r_flow.io.reference import find_colmap_model
 
-    export = workspace / "export" / "sparse"
+    export = artifact_path(workspace / "export", "export", "model")
     model = find_colmap_model(export) if export.is_dir() else None
     if model is not None:
         return read_colmap_model(model)[0], str(model)
     if (workspace / "align" / "manifest.json").is_file():
-        return aligned_cameras(workspace), str(workspace / "align" / "cameras.parquet")
+        cameras = artifact_path(workspace / "align", "align", "cameras")
+        return aligned_cameras(workspace), str(cameras)
     raise InputError(
         f"{workspace}: no cameras yet (no export/sparse model, no align output); run the "
         "pipeline up to `merg3r align` or pass --prediction MODEL_DIR"

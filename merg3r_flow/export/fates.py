@@ -263,6 +263,7 @@ def read_fate_inputs(dirs: Mapping[str, Path], exported: Iterable[int]) -> FateI
     Raises:
         ArtifactError: an artifact is missing or does not match its schema.
     """
+    from merg3r_flow.artifacts import artifact_path, unit_dirs
     from merg3r_flow.schemas.artifacts import (
         AlignedCameraRow,
         AlignedSubsetRow,
@@ -276,32 +277,33 @@ def read_fate_inputs(dirs: Mapping[str, Path], exported: Iterable[int]) -> FateI
     from merg3r_flow.store import open_zarr, read_table
 
     def rows(stage: str, name: str, schema: Any) -> list[dict[str, Any]]:
-        return read_table(Path(dirs[stage]) / name, schema).to_pylist()
+        return read_table(artifact_path(dirs[stage], stage, name), schema).to_pylist()
 
     predictions: dict[int, dict[int, bool]] = {}
-    for path in sorted(Path(dirs["infer-subset"]).glob("subset_*/prediction.zarr")):
+    for unit in unit_dirs(dirs["infer-subset"], "infer-subset", holding="prediction"):
+        path = artifact_path(unit, "infer-subset", "prediction")
         group, attrs = open_zarr(path, SubsetPredictionGroup)
         ids = np.asarray(group["image_ids"][:], np.int64).tolist()
         flags = np.asarray(group["registered"][:], bool).tolist()
         predictions[attrs.subset_id] = dict(zip(ids, flags, strict=True))
     return FateInputs(
-        catalog=rows("embed", "catalog.parquet", CatalogRow),
-        order=rows("order", "order.parquet", OrderRow),
-        memberships=rows("partition", "subsets.parquet", SubsetRow),
+        catalog=rows("embed", "catalog", CatalogRow),
+        order=rows("order", "order", OrderRow),
+        memberships=rows("partition", "subsets", SubsetRow),
         predictions=predictions,
-        aligned_subsets=rows("align", "subsets.parquet", AlignedSubsetRow),
-        aligned_cameras=rows("align", "cameras.parquet", AlignedCameraRow),
-        ba_cameras=rows("bundle-adjust", "cameras.parquet", BACameraRow),
+        aligned_subsets=rows("align", "subsets", AlignedSubsetRow),
+        aligned_cameras=rows("align", "cameras", AlignedCameraRow),
+        ba_cameras=rows("bundle-adjust", "cameras", BACameraRow),
         localised={
             int(r["image_id"]): r
             for r in (
-                rows("track", "cameras.parquet", LocalisedCameraRow)
-                if "track" in dirs and (Path(dirs["track"]) / "cameras.parquet").is_file()
+                rows("track", "cameras", LocalisedCameraRow)
+                if "track" in dirs and artifact_path(dirs["track"], "track", "cameras").is_file()
                 else []
             )
         },
         track_observations=_observation_counts(
-            Path(dirs["bundle-adjust"]) / "observations.parquet"
+            artifact_path(dirs["bundle-adjust"], "bundle-adjust", "observations")
         ),
         exported=frozenset(int(i) for i in exported),
     )

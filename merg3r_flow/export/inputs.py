@@ -11,9 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
+from merg3r_flow.artifacts import artifact_path
 from merg3r_flow.errors import InputError
 
-BA_TABLES: tuple[str, ...] = ("cameras.parquet", "points.parquet", "observations.parquet")
+#: the bundle-adjust artifacts the export reads (their names in ``bundle-adjust``'s outputs)
+BA_TABLES: tuple[str, ...] = ("cameras", "points", "observations")
 _RERUN_BA = "rerun `merg3r bundle-adjust --force`"
 
 
@@ -100,10 +102,10 @@ class BundleAdjusted:
 def require_bundle(ba_dir: Path) -> None:
     """InputError naming the first missing bundle-adjust table."""
     for name in BA_TABLES:
-        if not (Path(ba_dir) / name).is_file():
+        path = artifact_path(ba_dir, "bundle-adjust", name)
+        if not path.is_file():
             raise InputError(
-                f"{Path(ba_dir) / name}: bundle-adjust output is missing; run "
-                "`merg3r bundle-adjust` first"
+                f"{path}: bundle-adjust output is missing; run `merg3r bundle-adjust` first"
             )
 
 
@@ -112,7 +114,7 @@ def read_cameras(ba_dir: Path) -> RefinedCameras:
     from merg3r_flow.schemas.bundle import BACameraRow
     from merg3r_flow.store import read_table
 
-    path = Path(ba_dir) / "cameras.parquet"
+    path = artifact_path(ba_dir, "bundle-adjust", "cameras")
     rows = read_table(path, BACameraRow).to_pylist()
     reg = sorted((r for r in rows if r["registered"]), key=lambda r: r["image_id"])
     for r in reg:
@@ -142,7 +144,7 @@ def read_points(ba_dir: Path) -> RefinedPoints:
     from merg3r_flow.schemas.bundle import BAPointRow
     from merg3r_flow.store import read_table
 
-    path = Path(ba_dir) / "points.parquet"
+    path = artifact_path(ba_dir, "bundle-adjust", "points")
     t = read_table(path, BAPointRow)
     col = {k: t.column(k).to_numpy() for k in t.column_names}
     order = np.argsort(col["track_id"], kind="stable")
@@ -166,7 +168,7 @@ def read_observations(ba_dir: Path) -> KeptObservations:
     from merg3r_flow.schemas.bundle import BAObservationRow
     from merg3r_flow.store import read_table
 
-    t = read_table(Path(ba_dir) / "observations.parquet", BAObservationRow)
+    t = read_table(artifact_path(ba_dir, "bundle-adjust", "observations"), BAObservationRow)
     col = {k: t.column(k).to_numpy(zero_copy_only=False) for k in t.column_names}
     keep = np.asarray(col["kept"], bool)
     image = col["image_id"][keep].astype(np.int64)
@@ -195,7 +197,7 @@ def read_bundle(ba_dir: Path) -> BundleAdjusted:
     cameras = read_cameras(ba_dir)
     points = read_points(ba_dir)
     obs = read_observations(ba_dir)
-    where = ba_dir / "observations.parquet"
+    where = artifact_path(ba_dir, "bundle-adjust", "observations")
     bad_image = ~np.isin(obs.image_id, cameras.image_ids)
     if bad_image.any():
         raise InputError(
@@ -229,7 +231,7 @@ def read_catalogue(embed_dir: Path) -> dict[int, tuple[str, int, int]]:
     from merg3r_flow.schemas.artifacts import CatalogRow
     from merg3r_flow.store import read_table
 
-    rows = read_table(Path(embed_dir) / "catalog.parquet", CatalogRow).to_pylist()
+    rows = read_table(artifact_path(embed_dir, "embed", "catalog"), CatalogRow).to_pylist()
     return {r["image_id"]: (r["relpath"], r["width"], r["height"]) for r in rows}
 
 

@@ -27,15 +27,18 @@ class DepthSource:
     def __init__(
         self, infer_dir: Path, align_dir: Path, images: AlignedImages, cache: int = 64
     ) -> None:
+        from merg3r_flow.artifacts import artifact_path, unit_dirs
         from merg3r_flow.schemas.artifacts import AlignedSubsetRow, SubsetPredictionGroup
         from merg3r_flow.store import open_zarr, read_table
 
-        subsets = read_table(align_dir / "subsets.parquet", AlignedSubsetRow).to_pylist()
+        subsets_path = artifact_path(align_dir, "align", "subsets")
+        subsets = read_table(subsets_path, AlignedSubsetRow).to_pylist()
         self.scale = {r["subset_id"]: r["scale"] for r in subsets if r["aligned"]}
         self.groups: dict[int, Any] = {}
         self.frame: dict[int, dict[int, int]] = {}
-        for unit_dir in sorted(infer_dir.glob("subset_*")):
-            group, attrs = open_zarr(unit_dir / "prediction.zarr", SubsetPredictionGroup)
+        for unit_dir in unit_dirs(infer_dir, "infer-subset"):
+            prediction = artifact_path(unit_dir, "infer-subset", "prediction")
+            group, attrs = open_zarr(prediction, SubsetPredictionGroup)
             self.groups[attrs.subset_id] = group
             ids = np.asarray(group["image_ids"][:], np.int64)
             self.frame[attrs.subset_id] = {int(i): t for t, i in enumerate(ids)}

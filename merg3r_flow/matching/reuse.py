@@ -27,15 +27,17 @@ def subset_matches(infer_dir: Path, wanted: np.ndarray) -> dict[tuple[int, int],
     Only the wanted pairs' rows are kept, one subset at a time, so memory follows the pairs
     that ``match`` needs, not every pair of every subset.
     """
+    from merg3r_flow.artifacts import artifact_path, unit_dirs
     from merg3r_flow.schemas.matching import SubsetMatchRow, SubsetPairRow
     from merg3r_flow.store import read_table
 
     want = np.unique(pair_keys(wanted))
     best: dict[tuple[int, int], np.ndarray] = {}
-    for unit in sorted(Path(infer_dir).glob("subset_*")):
-        if not (unit / "pairs.parquet").is_file():
+    for unit in unit_dirs(infer_dir, "infer-subset"):
+        pairs_path = artifact_path(unit, "infer-subset", "pairs")
+        if not pairs_path.is_file():
             continue  # a backend that did not match on embed's features
-        pairs = read_table(unit / "pairs.parquet", SubsetPairRow)
+        pairs = read_table(pairs_path, SubsetPairRow)
         keys = pair_keys(
             np.stack([pairs.column("image_a").to_numpy(), pairs.column("image_b").to_numpy()], 1)
         )
@@ -43,7 +45,7 @@ def subset_matches(infer_dir: Path, wanted: np.ndarray) -> dict[tuple[int, int],
         hit = np.isin(keys, want)
         if not hit.any():
             continue
-        table = read_table(unit / "matches.parquet", SubsetMatchRow)
+        table = read_table(artifact_path(unit, "infer-subset", "matches"), SubsetMatchRow)
         a = table.column("image_a").to_numpy().astype(np.int64)
         b = table.column("image_b").to_numpy().astype(np.int64)
         kp = np.stack([table.column("kp_a").to_numpy(), table.column("kp_b").to_numpy()], 1)

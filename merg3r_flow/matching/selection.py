@@ -45,6 +45,7 @@ def select_pairs(
         neighbours: ``"exact"`` cosine k-NN of the global descriptors within each subset, or
             ``"graph"``: ``order``'s stored top-k similarity graph restricted to the subset.
     """
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.matching.pairs import (
         PairList,
         pseudo_video_pairs,
@@ -63,7 +64,7 @@ def select_pairs(
     registered = set(images.image_ids.tolist())
     video = PairList(np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
     if rule in ("pseudo_video", "knn+pseudo_video"):
-        order = read_table(order_dir / "order.parquet", OrderRow).to_pylist()
+        order = read_table(artifact_path(order_dir, "order", "order"), OrderRow).to_pylist()
         path = [
             r["image_id"]
             for r in sorted((r for r in order if r["rank"] is not None), key=lambda r: r["rank"])
@@ -75,7 +76,7 @@ def select_pairs(
             return video.pairs, video.subset
 
     if neighbours == "graph":
-        group, _ = open_zarr(order_dir / "similarity.zarr", SimilarityGroup)
+        group, _ = open_zarr(artifact_path(order_dir, "order", "similarity"), SimilarityGroup)
         ids = np.asarray(group["image_ids"][:], np.int64)
         graph = TopKGraph(
             np.asarray(group["neighbors"][:], np.int64),
@@ -83,12 +84,14 @@ def select_pairs(
         )
         source: dict[str, Any] = {"graph": graph}
     else:
-        group, _ = open_zarr(embed_dir / "descriptors.zarr", DescriptorsGroup)
+        descriptors = artifact_path(embed_dir, "embed", "descriptors")
+        group, _ = open_zarr(descriptors, DescriptorsGroup)
         ids = np.asarray(group["image_ids"][:], np.int64)
         source = {"descriptors": np.asarray(group["descriptors"][:], np.float32)}
     row = {int(i): n for n, i in enumerate(ids)}
     members: dict[int, list[tuple[int, int]]] = {}
-    for r in read_table(partition_dir / "subsets.parquet", SubsetRow).to_pylist():
+    subsets_path = artifact_path(partition_dir, "partition", "subsets")
+    for r in read_table(subsets_path, SubsetRow).to_pylist():
         if r["image_id"] in registered and r["image_id"] in row:
             members.setdefault(r["subset_id"], []).append((r["position"], row[r["image_id"]]))
     subset_ids = sorted(members)
@@ -103,10 +106,12 @@ def select_pairs(
 def lost_images(partition_dir: Path, images: AlignedImages) -> np.ndarray:
     """[A] ids of the images given to a subset that ``align`` left without a camera, ascending
     (those with a global descriptor)."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.artifacts import SubsetRow
     from merg3r_flow.store import read_table
 
-    table = read_table(partition_dir / "subsets.parquet", SubsetRow, columns=["image_id"])
+    subsets = artifact_path(partition_dir, "partition", "subsets")
+    table = read_table(subsets, SubsetRow, columns=["image_id"])
     given = np.unique(table.column("image_id").to_numpy()).astype(np.int64)
     return np.setdiff1d(given, images.image_ids).astype(np.int64)
 
@@ -117,11 +122,12 @@ def select_lost_pairs(
     """[P, 2] image-id pairs (a < b) of every lost image with its ``lost_k`` most similar
     registered and ``lost_k`` most similar lost images
     (:func:`merg3r_flow.matching.pairs.lost_image_pairs`)."""
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.matching.pairs import lost_image_pairs
     from merg3r_flow.schemas.artifacts import DescriptorsGroup
     from merg3r_flow.store import open_zarr
 
-    group, _ = open_zarr(embed_dir / "descriptors.zarr", DescriptorsGroup)
+    group, _ = open_zarr(artifact_path(embed_dir, "embed", "descriptors"), DescriptorsGroup)
     ids = np.asarray(group["image_ids"][:], np.int64)
     row = {int(i): n for n, i in enumerate(ids.tolist())}
     lost_rows = np.array([row[i] for i in lost.tolist() if i in row], np.int64)

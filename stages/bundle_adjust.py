@@ -20,7 +20,7 @@ Reads: ``track/observations.parquet``, ``track/tracks.parquet``, ``track/cameras
 ``embed/catalog.parquet`` (and the images for ``exif``).
 Writes: the artifacts of ``SPEC.outputs`` (cameras, points, observations, history, stats).
 The summary's ``behind_after`` counts kept observations whose point ended behind its camera
-(infinite errors, left out of ``stats.json``).
+(infinite errors, left out of the stats).
 """
 
 from __future__ import annotations

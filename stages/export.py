@@ -1,6 +1,6 @@
 """Stage ``export``: the refined reconstruction as a COLMAP model and point clouds.
 
-Writes the artifacts of ``SPEC.outputs``; what they hold:
+Writes: the artifacts of ``SPEC.outputs``; what they hold:
 
 - ``export/sparse/0/``: a COLMAP 4 model (binary, or text with ``--model-format text``) of the
   registered bundle-adjusted cameras at each image's original resolution, the images named by

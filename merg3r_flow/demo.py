@@ -105,6 +105,7 @@ def run_demo(
         force: rerun every stage.
         log, on_stage: progress callbacks.
     """
+    from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.eval.evaluate import evaluate, write_metrics_json
     from merg3r_flow.io.ply import read_ply
     from merg3r_flow.io.reference import find_colmap_model, load_reference
@@ -135,9 +136,9 @@ def run_demo(
         on_stage=on_stage,
     )
     cameras, _source = workspace_cameras(work)
-    sparse = work / "export" / "sparse"
+    sparse = artifact_path(work / "export", "export", "model")
     model_dir = find_colmap_model(sparse) if sparse.is_dir() else None
-    dense = work / "export" / "dense.ply"
+    dense = artifact_path(work / "export", "export", "dense_ply")
     points = read_ply(dense)["xyz"] if dense.is_file() else None
     reference = load_reference(data)
     if reference.points is None:

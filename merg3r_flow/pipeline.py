@@ -13,6 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from merg3r_flow.artifacts import ArtifactSpec, artifact_path, check_declarations
 from merg3r_flow.devices import DeviceDefault
 from merg3r_flow.linked_defaults import LinkedDefault
 from merg3r_flow.workspace import Workspace
@@ -35,6 +36,10 @@ class StageContext:
     out_dir: Path
     inputs: dict[str, Path]
     device: str | None = None
+
+    def input_path(self, stage: str, name: str) -> Path:
+        """Path of the upstream ``stage``'s declared artifact ``name`` (a whole-stage one)."""
+        return artifact_path(self.inputs[stage], stage, name)
 
 
 @dataclass
@@ -92,6 +97,9 @@ class StageSpec:
             :mod:`merg3r_flow.devices`).
         linked_defaults: parameters whose ``auto`` default is decided by another stage's
             parameter (see :mod:`merg3r_flow.linked_defaults`).
+        outputs: every artifact the stage writes (see :mod:`merg3r_flow.artifacts`): the one
+            declaration of its layout, read by inspect and by the stages and engine code that
+            read its artifacts; ``StageResult.outputs`` lists the ones a run wrote.
     """
 
     name: str
@@ -107,6 +115,10 @@ class StageSpec:
     combine_units: Callable[[list[Mapping[str, Any]]], dict[str, Any]] | None = None
     device_defaults: tuple[DeviceDefault, ...] = ()
     linked_defaults: tuple[LinkedDefault, ...] = ()
+    outputs: tuple[ArtifactSpec, ...] = ()
+
+    def __post_init__(self) -> None:
+        check_declarations(self.name, self.outputs, self.units is not None)
 
     @property
     def fanned(self) -> bool:

@@ -10,7 +10,7 @@ pseudo-video) for the classical ``colmap`` backend. The choice is said at the st
 and recorded in the manifest (see :mod:`merg3r_flow.linked_defaults`).
 
 Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
-Writes: ``partition/subsets.parquet`` (:class:`SubsetRow`, with each subset's group).
+Writes: the artifacts of ``SPEC.outputs`` (the subsets, each with its group).
 """
 
 from __future__ import annotations
@@ -19,11 +19,18 @@ from typing import Literal
 
 from pydantic import Field
 
+from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.errors import ConfigError
 from merg3r_flow.linked_defaults import LinkedDefault
 from merg3r_flow.partitioning.partition import PartitionOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
+from merg3r_flow.schemas.artifacts import SubsetRow
 from merg3r_flow.stages.infer_subset import InferSubsetParams
+
+SUBSETS = ArtifactSpec(
+    "subsets", "subsets.parquet", "table", SubsetRow,
+    help="the overlapping subsets: one row per (subset, image), with each subset's group",
+)  # fmt: skip
 
 
 class PartitionParams(PartitionOptions):
@@ -65,6 +72,8 @@ def run(ctx: StageContext) -> StageResult:
         )
     order = read_table(ctx.inputs["order"] / "order.parquet", OrderRow)
     group, _attrs = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
+    order = read_table(ctx.input_path("order", "order"), OrderRow)
+    group, _attrs = open_zarr(ctx.input_path("order", "similarity"), SimilarityGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
     row_of = {int(v): i for i, v in enumerate(image_ids)}
     kept, kept_groups = [], []
@@ -92,7 +101,7 @@ def run(ctx: StageContext) -> StageResult:
     partition = partition_sequence(path, options, similarity, groups)
     rows = partition.records()
     write_table(
-        ctx.out_dir / "subsets.parquet",
+        SUBSETS.at(ctx.out_dir),
         SubsetRow,
         {
             "subset_id": [r["subset"] for r in rows],
@@ -105,7 +114,7 @@ def run(ctx: StageContext) -> StageResult:
     sizes = [len(s) for s in partition.subsets]
     split = sorted(set(partition.groups))
     return StageResult(
-        outputs=["subsets.parquet"],
+        outputs=[SUBSETS.path],
         summary={
             "subsets": len(sizes),
             "images": partition.n_images,
@@ -130,4 +139,5 @@ SPEC = StageSpec(
     linked_defaults=(
         LinkedDefault("strategy", "infer-subset", InferSubsetParams, "backend", _preferred, _why),
     ),
+    outputs=(SUBSETS,),
 )

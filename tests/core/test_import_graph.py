@@ -16,10 +16,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
-#: The one accepted cycle: the stage registry. ``pipeline.default_pipeline()`` imports
-#: ``merg3r_flow.stages`` (inside the function), whose stage modules import ``pipeline`` for
-#: ``StageSpec``. The edge must stay function-local (checked below).
-ALLOWED_EDGES = {("merg3r_flow.pipeline", "merg3r_flow.stages")}
+#: The one accepted cycle: the stage registry. ``pipeline.default_pipeline()`` and the artifact
+#: lookups by name (``artifacts._layout``) import ``merg3r_flow.stages`` (inside the function),
+#: whose stage modules import ``pipeline`` for ``StageSpec`` and ``artifacts`` for
+#: ``ArtifactSpec``. The edges must stay function-local (checked below).
+ALLOWED_EDGES = {
+    ("merg3r_flow.pipeline", "merg3r_flow.stages"),
+    ("merg3r_flow.artifacts", "merg3r_flow.stages"),
+}
 
 #: Modules that must exist (a rename must update this test, not silently shrink it).
 CORE = {

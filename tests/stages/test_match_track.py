@@ -62,9 +62,50 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     (w / "merg3r.yaml").write_text(json.dumps({"infer-subset": {"backend_options": noise}}))
     assert cli("infer-subset", w, "--backend", "simulated") == 0
     assert cli("align", w) == 0
-    assert cli("match", w, "--pairs", "knn") == 0
+    assert cli("match", w, "--pairs", "knn", "--global-k", "0") == 0  # the paper's rule alone
     assert cli("track", w) == 0
     return data, w
+
+
+def test_global_k_adds_the_most_similar_frames_across_subsets(
+    scene: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """``match.global_k``: the k-NN rule's pairs, plus each registered frame with its global_k
+    most similar registered frames of the whole collection (no subset), which join frames that
+    share no subset."""
+    from merg3r_flow.schemas.artifacts import DescriptorsGroup
+
+    _, w = scene
+    w2 = tmp_path / "w"
+    shutil.copytree(w, w2)
+    assert cli("match", w2, "--pairs", "knn", "--global-k", "3") == 0
+    base = {
+        (p["image_a"], p["image_b"])
+        for p in read_table(w / "match" / "pairs.parquet", MatchPairRow).to_pylist()
+    }
+    rows = read_table(w2 / "match" / "pairs.parquet", MatchPairRow).to_pylist()
+    keys = {(p["image_a"], p["image_b"]) for p in rows}
+    assert base < keys
+    extra = [p for p in rows if (p["image_a"], p["image_b"]) not in base]
+    assert extra and all(p["subset"] is None for p in extra)  # chosen by no subset
+    group, _ = open_zarr(w / "embed" / "descriptors.zarr", DescriptorsGroup)
+    ids = np.asarray(group["image_ids"][:]).tolist()
+    desc = np.asarray(group["descriptors"][:], np.float64)
+    cams = read_table(w / "align" / "cameras.parquet", AlignedCameraRow).to_pylist()
+    registered = sorted(c["image_id"] for c in cams if c["registered"])
+    rows_of = [ids.index(i) for i in registered]
+    sim = desc[rows_of] @ desc[rows_of].T
+    np.fill_diagonal(sim, -np.inf)
+    top = {
+        registered[a]: {registered[b] for b in np.argsort(-sim[a])[:3]} for a in range(len(rows_of))
+    }
+    for a, near in top.items():  # every frame is paired with its 3 most similar frames
+        assert all((min(a, b), max(a, b)) in keys for b in near)
+    members = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+    subsets_of: dict[int, set[int]] = {}
+    for m in members:
+        subsets_of.setdefault(m["image_id"], set()).add(m["subset_id"])
+    assert any(not subsets_of[p["image_a"]] & subsets_of[p["image_b"]] for p in extra)
 
 
 def _ground_truth(
@@ -203,7 +244,7 @@ def test_tracks_are_consistent_and_reproject(scene: tuple[Path, Path]) -> None:
     assert np.median(err) < 1.5 and np.quantile(err, 0.9) < 4.0, np.quantile(err, [0.5, 0.9])
 
 
-def test_default_pairs_are_the_knn_rule_plus_the_pseudo_video(
+def test_default_pairs_are_the_knn_rule_plus_the_pseudo_video_plus_global_knn(
     scene: tuple[Path, Path], tmp_path: Path
 ) -> None:
     from merg3r_flow.schemas.artifacts import OrderRow
@@ -230,12 +271,15 @@ def test_default_pairs_are_the_knn_rule_plus_the_pseudo_video(
     }
     knn_keys = [(p["image_a"], p["image_b"]) for p in knn]
     keys = [(p["image_a"], p["image_b"]) for p in pairs]
-    # the knn pairs first, in their order and with their subsets, then the missing path pairs
+    # the knn pairs first, in their order and with their subsets, then the missing path pairs,
+    # then the global k-NN pairs that neither gave (test_global_k_adds_...)
     assert keys[: len(knn)] == knn_keys
     assert [p["subset"] for p in pairs[: len(knn)]] == [p["subset"] for p in knn]
-    assert set(keys[len(knn) :]) == video - set(knn_keys)
+    n_video = len(video - set(knn_keys))
+    assert set(keys[len(knn) : len(knn) + n_video]) == video - set(knn_keys)
+    assert set(keys[len(knn) + n_video :]).isdisjoint(video | set(knn_keys))
     assert all(p["subset"] is None for p in pairs[len(knn) :])
-    assert len(set(keys)) == len(keys) > len(knn)
+    assert len(set(keys)) == len(keys) > len(knn) + n_video
 
 
 def test_pseudo_video_pairs_with_aliked(scene: tuple[Path, Path], tmp_path: Path) -> None:
@@ -272,7 +316,7 @@ def test_matches_are_streamed_in_row_groups(
     w = tmp_path / "w"
     shutil.copytree(src, w)
     monkeypatch.setattr(pairwise, "MATCH_ROW_GROUP", 50)
-    assert cli("match", w, "--pairs", "knn", "--force") == 0
+    assert cli("match", w, "--pairs", "knn", "--global-k", "0", "--force") == 0
     streamed = w / "match" / "matches.parquet"
     assert pq.ParquetFile(streamed).num_row_groups > 1
     once = read_table(src / "match" / "matches.parquet", MatchRow)

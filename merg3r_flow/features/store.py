@@ -8,6 +8,9 @@ of the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (
 
 from __future__ import annotations
 
+import contextlib
+import itertools
+import threading
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -63,6 +66,23 @@ def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray]) ->
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+@contextlib.contextmanager
+def _signals_ignored() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored in this process for the block (the previous handlers after;
+    nothing changes outside the main thread, where Python cannot set handlers)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
 def _extract_one(path: Path) -> Features:
     return _worker["extractor"].extract(_worker["load"](path))
 
@@ -89,6 +109,13 @@ def extract_in_processes(
     pending: deque[Future[Features]] = deque()
     todo = iter(paths)
     try:
+        # the pool starts a process on each of the first submits: they start with SIGINT and
+        # SIGTERM ignored (inherited through exec, and Python keeps an ignored SIGINT), so a
+        # Ctrl-C while a worker is still importing prints nothing there; the parent's own
+        # handlers are back as soon as the workers exist
+        with _signals_ignored():
+            for path in itertools.islice(todo, workers):
+                pending.append(pool.submit(_extract_one, path))
         for path in todo:
             pending.append(pool.submit(_extract_one, path))
             if len(pending) >= 2 * workers:

@@ -51,8 +51,9 @@ def images(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("wait", [0.0, 1.0], ids=["while-workers-import", "while-extracting"])
 def test_interrupting_parallel_extraction(
-    images: Path, tmp_path: Path, sig: signal.Signals
+    images: Path, tmp_path: Path, sig: signal.Signals, wait: float
 ) -> None:
     ws, tag = tmp_path / "w", uuid.uuid4().hex
     env = {**os.environ, "MERG3R_TEST_TAG": tag, "MERG3R_PROGRESS_SECONDS": "0.2"}
@@ -68,7 +69,7 @@ def test_interrupting_parallel_extraction(
     while time.monotonic() < deadline and len(_processes_tagged(tag)) < 3:
         time.sleep(0.05)  # the run and its two extraction processes
     assert len(_processes_tagged(tag)) >= 3, "the extraction processes never started"
-    time.sleep(1.0)  # well inside the extraction
+    time.sleep(wait)  # 0: the workers are still importing; 1 s: inside the extraction
     os.killpg(proc.pid, sig)  # the whole group: a terminal's Ctrl-C, SLURM's SIGTERM
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-2000:]

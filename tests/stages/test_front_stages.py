@@ -294,3 +294,59 @@ def test_dinov2_with_mnn_rescoring(
     assert cli("embed", other, "--images", scene / "images", "--backend", "tiny") == 0
     assert cli("order", other, "--similarity", "mnn") == 2
     assert "needs patch tokens" in capsys.readouterr().err
+
+
+def test_partition_strategy_follows_the_backend(
+    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``partition.strategy: auto``: contiguous stretches of the pseudo-video (sliding) for the
+    classical colmap backend, interleaved subsets for the simulated (and neural) backends, as
+    ``merg3r run`` was given the backend or the configuration file says; said in one line and
+    recorded in the manifest, and a changed backend reruns partition."""
+    import json
+
+    from merg3r_flow.partitioning.layout import windows
+
+    w = tmp_path / "w"
+    base = ["run", scene / "images", "-w", w, "--upto", "partition"]
+    common = ["--set", "embed.backend=histogram", "--set", "partition.subset_size=10"]
+    assert cli(*base, *common) == 0
+    out = "".join(capsys.readouterr())
+    assert "partition.strategy=sliding (from infer-subset.backend" in out
+    manifest = json.loads((w / "partition" / "manifest.json").read_text())
+    assert manifest["params"]["strategy"] == "sliding"
+    assert manifest["device_defaults"]["strategy"] == "sliding"
+    path = [
+        r["image_id"]
+        for r in sorted(
+            read_table(w / "order" / "order.parquet", OrderRow).to_pylist(),
+            key=lambda r: (r["rank"] is None, r["rank"]),
+        )
+        if not r["is_outlier"]
+    ]
+    rows = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+    got = [
+        [r["image_id"] for r in sorted(rows, key=lambda r: r["position"]) if r["subset_id"] == s]
+        for s in sorted({r["subset_id"] for r in rows})
+    ]
+    assert got == [list(x) for x in windows(np.array(path), 10, 5)]  # consecutive stretches
+    # the run is given a network-like backend: interleaved subsets, partition reruns
+    assert cli(*base, *common, "--set", "infer-subset.backend=simulated") == 0
+    out = "".join(capsys.readouterr())
+    assert "partition.strategy=interleave" in out and "partition: done" in out
+    assert (
+        json.loads((w / "partition" / "manifest.json").read_text())["params"]["strategy"]
+        == "interleave"
+    )
+    # a stage run alone reads the backend from the configuration file
+    (w / "merg3r.yaml").write_text("infer-subset:\n  backend: colmap\n")
+    assert cli("partition", w, "--subset-size", "10") == 0
+    assert (
+        json.loads((w / "partition" / "manifest.json").read_text())["params"]["strategy"]
+        == "sliding"
+    )
+    # an explicit strategy wins over the backend's
+    assert cli("partition", w, "--subset-size", "10", "--strategy", "graph") == 0
+    assert (
+        json.loads((w / "partition" / "manifest.json").read_text())["params"]["strategy"] == "graph"
+    )

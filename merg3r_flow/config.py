@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import difflib
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -185,3 +185,29 @@ def params_dict(params: BaseModel) -> dict[str, Any]:
     """The JSON form of resolved parameters, as recorded in manifests and stamps (without the
     :data:`EXECUTION_ONLY` ones)."""
     return params.model_dump(mode="json", exclude=set(execution_only(type(params))) or None)
+
+
+AUTO = "auto"
+"""The value of a parameter whose default is decided when the run starts (by the device, or by
+another stage's parameter)."""
+
+
+def replace_auto(
+    params: P,
+    keys: Iterable[str],
+    decide: Callable[[str], Any],
+    recorded: Mapping[str, Any] | None = None,
+) -> tuple[P, dict[str, Any]]:
+    """``params`` with every field of ``keys`` that is ``auto`` replaced by ``decide(key)`` (or
+    by ``recorded[key]``, the value a previous run chose, where there is one), and the values
+    chosen; validated once."""
+    chosen: dict[str, Any] = {}
+    for key in keys:
+        if getattr(params, key) != AUTO:
+            continue
+        chosen[key] = recorded[key] if recorded is not None and key in recorded else decide(key)
+    if not chosen:
+        return params, {}
+    values = params.model_dump()
+    values.update(chosen)
+    return type(params).model_validate(values), chosen

@@ -22,9 +22,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 
+from merg3r_flow.config import AUTO, replace_auto
 from merg3r_flow.errors import ConfigError
 
-AUTO = "auto"
 Kind = Literal["cuda", "cpu"]
 
 
@@ -110,19 +110,10 @@ def resolve_device_defaults(
     Returns:
         (parameters with no ``auto`` left in those fields, {key: chosen value}).
     """
-    chosen: dict[str, Any] = {}
-    for d in defaults:
-        if getattr(params, d.key) != AUTO:
-            continue
-        if recorded is not None and d.key in recorded:
-            chosen[d.key] = recorded[d.key]
-        else:
-            chosen[d.key] = d.value(device_kind(device))
-    if not chosen:
-        return params, {}
-    values = params.model_dump()
-    values.update(chosen)
-    return type(params).model_validate(values), chosen
+    by_key = {d.key: d for d in defaults}
+    return replace_auto(
+        params, by_key, lambda key: by_key[key].value(device_kind(device)), recorded
+    )
 
 
 def device_line(

@@ -23,7 +23,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-AUTO = "auto"
+from merg3r_flow.config import replace_auto
 
 
 @dataclass(frozen=True)
@@ -64,19 +64,13 @@ def resolve_linked_defaults(
     Returns:
         (parameters with no ``auto`` left in those fields, {key: chosen value}).
     """
-    chosen: dict[str, Any] = {}
-    for d in defaults:
-        if getattr(params, d.key) != AUTO:
-            continue
-        if recorded is not None and d.key in recorded:
-            chosen[d.key] = recorded[d.key]
-        else:
-            chosen[d.key] = d.choose(getattr(source_params(d), d.field))
-    if not chosen:
-        return params, {}
-    values = params.model_dump()
-    values.update(chosen)
-    return type(params).model_validate(values), chosen
+    by_key = {d.key: d for d in defaults}
+
+    def decide(key: str) -> Any:
+        d = by_key[key]
+        return d.choose(getattr(source_params(d), d.field))
+
+    return replace_auto(params, by_key, decide, recorded)
 
 
 def linked_line(stage: str, defaults: Iterable[LinkedDefault], chosen: Mapping[str, Any]) -> str:

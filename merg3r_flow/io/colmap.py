@@ -2,8 +2,9 @@
 
 Conventions: a :class:`CameraSet` keeps OpenCV pixel centres (the centre of the top-left pixel
 is (0, 0)); COLMAP puts that centre at (0.5, 0.5). So the principal point gets ``+0.5`` when
-writing and ``-0.5`` when reading. Poses are ``cam_from_world`` in both, with the same (OpenCV)
-camera axes, so they are copied unchanged.
+writing and ``-0.5`` when reading (the converters of :mod:`merg3r_flow.geometry.cameras`).
+Poses are ``cam_from_world`` in both, with the same (OpenCV) camera axes, so they are copied
+unchanged.
 
 Camera models read: ``SIMPLE_PINHOLE``, ``PINHOLE``, ``SIMPLE_RADIAL``, ``RADIAL``, ``OPENCV``;
 their distortion maps onto OpenCV's ``(k1, k2, p1, p2)`` exactly (COLMAP's radial models are
@@ -22,7 +23,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from merg3r_flow.errors import InputError
-from merg3r_flow.geometry.cameras import CameraSet
+from merg3r_flow.geometry.cameras import (
+    COLMAP_MODELS,
+    CameraSet,
+    K_from_colmap_camera,
+    colmap_params_from_K,
+)
 
 if TYPE_CHECKING:
     import pycolmap
@@ -31,13 +37,7 @@ if TYPE_CHECKING:
 MODEL_STEMS: tuple[str, ...] = ("cameras", "images", "points3D", "rigs", "frames")
 
 #: COLMAP camera models this reader understands.
-SUPPORTED_MODELS: tuple[str, ...] = (
-    "SIMPLE_PINHOLE",
-    "PINHOLE",
-    "SIMPLE_RADIAL",
-    "RADIAL",
-    "OPENCV",
-)
+SUPPORTED_MODELS: tuple[str, ...] = COLMAP_MODELS
 
 
 def is_colmap_model(path: Path) -> bool:
@@ -50,35 +50,13 @@ def is_colmap_model(path: Path) -> bool:
     )
 
 
-def _intrinsics_from_colmap(
-    model: str, params: np.ndarray, where: str
-) -> tuple[np.ndarray, np.ndarray]:
-    """K [3,3] (COLMAP pixel centres) and distortion [4] (k1, k2, p1, p2) of one camera."""
-    p = np.asarray(params, np.float64)
-    dist = np.zeros(4)
-    if model == "SIMPLE_PINHOLE":
-        fx = fy = p[0]
-        cx, cy = p[1], p[2]
-    elif model == "PINHOLE":
-        fx, fy, cx, cy = p[:4]
-    elif model == "SIMPLE_RADIAL":
-        fx = fy = p[0]
-        cx, cy = p[1], p[2]
-        dist[0] = p[3]
-    elif model == "RADIAL":
-        fx = fy = p[0]
-        cx, cy = p[1], p[2]
-        dist[:2] = p[3:5]
-    elif model == "OPENCV":
-        fx, fy, cx, cy = p[:4]
-        dist[:] = p[4:8]
-    else:
+def _check_model(model: str, where: str) -> None:
+    """InputError when a COLMAP camera model is not one of :data:`SUPPORTED_MODELS`."""
+    if model not in SUPPORTED_MODELS:
         raise InputError(
             f"{where}: COLMAP camera model {model} is not supported; use one of "
             f"{', '.join(SUPPORTED_MODELS)} (undistort the images with COLMAP first)"
         )
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return K, dist
 
 
 def load_reconstruction(path: Path) -> pycolmap.Reconstruction:
@@ -114,9 +92,8 @@ def cameras_from_reconstruction(rec: pycolmap.Reconstruction, where: str = "mode
         if not image.has_pose:
             continue
         camera = rec.cameras[image.camera_id]
-        K, dist = _intrinsics_from_colmap(camera.model.name, camera.params, where)
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
+        _check_model(camera.model.name, where)
+        K, dist = K_from_colmap_camera(camera)
         names.append(image.name)
         poses.append(np.asarray(image.cam_from_world().matrix(), np.float64))
         Ks.append(K)
@@ -187,14 +164,9 @@ def build_reconstruction(
     rec = pycolmap.Reconstruction()
     for i, name in enumerate(cameras.names):
         ident = i + 1
-        K = cameras.K[i]
-        fx, fy = K[0, 0], K[1, 1]
-        cx, cy = K[0, 2] + 0.5, K[1, 2] + 0.5
         dist = cameras.distortion[i]
-        if np.any(dist != 0.0):
-            model, params = "OPENCV", [fx, fy, cx, cy, *dist.tolist()]
-        else:
-            model, params = "PINHOLE", [fx, fy, cx, cy]
+        model = "OPENCV" if np.any(dist != 0.0) else "PINHOLE"
+        params = colmap_params_from_K(model, cameras.K[i], dist)
         camera = pycolmap.Camera(
             model=model,
             width=int(cameras.width[i]),

@@ -30,7 +30,11 @@ from typing import Any
 import numpy as np
 
 from merg3r_flow.errors import InputError
-from merg3r_flow.geometry.cameras import CameraSet
+from merg3r_flow.geometry.cameras import (
+    CameraSet,
+    colmap_from_opencv_K,
+    opencv_from_colmap_pixels,
+)
 
 #: OpenGL <-> OpenCV camera axes (flip y and z); its own inverse.
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -127,8 +131,8 @@ def read_transforms_json(path: Path) -> CameraSet:
         fx = float(fy if fx is None else fx)
         fy = float(fx if fy is None else fy)
         cx, cy = _get(frame, meta, "cx"), _get(frame, meta, "cy")
-        cx = (w - 1) / 2.0 if cx is None else float(cx) - 0.5
-        cy = (h - 1) / 2.0 if cy is None else float(cy) - 0.5
+        cx = (w - 1) / 2.0 if cx is None else float(opencv_from_colmap_pixels(float(cx)))
+        cy = (h - 1) / 2.0 if cy is None else float(opencv_from_colmap_pixels(float(cy)))
         for key in _UNSUPPORTED_DIST:
             if float(_get(frame, meta, key) or 0.0) != 0.0:
                 raise InputError(f"{where}: distortion {key} is not supported (k1,k2,p1,p2 only)")
@@ -178,7 +182,7 @@ def write_transforms_json(path: Path, cameras: CameraSet, *, image_dir: str = "i
     for i, name in enumerate(cameras.names):
         M = np.eye(4)
         M[:3] = wfc[i]
-        K = cameras.K[i]
+        K = colmap_from_opencv_K(cameras.K[i])  # instant-ngp's centres are COLMAP's
         k1, k2, p1, p2 = (float(v) for v in cameras.distortion[i])
         frames.append(
             {
@@ -186,8 +190,8 @@ def write_transforms_json(path: Path, cameras: CameraSet, *, image_dir: str = "i
                 "transform_matrix": (M @ GL_FROM_CV).tolist(),
                 "fl_x": float(K[0, 0]),
                 "fl_y": float(K[1, 1]),
-                "cx": float(K[0, 2]) + 0.5,
-                "cy": float(K[1, 2]) + 0.5,
+                "cx": float(K[0, 2]),
+                "cy": float(K[1, 2]),
                 "w": int(cameras.width[i]),
                 "h": int(cameras.height[i]),
                 "k1": k1,

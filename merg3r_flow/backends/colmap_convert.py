@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from merg3r_flow.backends.base import affine3, resize_crop_affine
+from merg3r_flow.geometry.cameras import K_from_colmap_params
 
 if TYPE_CHECKING:
     import pycolmap
@@ -64,21 +65,12 @@ def prediction_layout(sizes: np.ndarray, max_side: int) -> tuple[int, int, np.nd
 
 def colmap_camera_intrinsics(model: str, params: np.ndarray) -> tuple[np.ndarray, float]:
     """Pinhole part ``K`` [3, 3] (OpenCV pixel centres, the camera's own pixels) and radial
-    distortion ``k1`` (0 for pinhole models) of a COLMAP camera."""
-    p = np.asarray(params, np.float64)
-    k1 = 0.0
-    if model == "SIMPLE_PINHOLE":
-        fx = fy = p[0]
-        cx, cy = p[1], p[2]
-    elif model == "PINHOLE":
-        fx, fy, cx, cy = p[:4]
-    elif model == "SIMPLE_RADIAL":
-        fx = fy = p[0]
-        cx, cy, k1 = p[1], p[2], float(p[3])
-    else:
+    distortion ``k1`` (0 for pinhole models) of a COLMAP camera of :data:`PINHOLE_MODELS`
+    (converted by :func:`merg3r_flow.geometry.cameras.K_from_colmap_params`)."""
+    if model not in PINHOLE_MODELS:
         raise ValueError(f"unsupported COLMAP camera model {model}; expected {PINHOLE_MODELS}")
-    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
-    return K, k1
+    K, distortion = K_from_colmap_params(model, params)
+    return K, float(distortion[0])
 
 
 def transfer_intrinsics(K_src: np.ndarray, dst_from_src: np.ndarray) -> np.ndarray:

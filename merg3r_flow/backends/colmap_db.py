@@ -10,7 +10,8 @@ matched by our matcher and written with :func:`write_pair_matches`, then verifie
 Keypoint ``k`` of an image in the database is keypoint ``k`` of the image in
 ``embed/features.zarr``, so verified matches read back by :func:`read_verified_matches` index
 the shared features directly. COLMAP's pixel convention puts the centre of the top-left pixel
-at (0.5, 0.5); ours (OpenCV) at (0, 0): keypoints are written shifted by +0.5.
+at (0.5, 0.5); ours (OpenCV) at (0, 0): keypoints are written shifted by +0.5
+(:func:`merg3r_flow.geometry.cameras.colmap_from_opencv_pixels`).
 """
 
 from __future__ import annotations
@@ -23,9 +24,7 @@ from types import ModuleType
 import numpy as np
 
 from merg3r_flow.features.base import Features
-
-#: COLMAP's pixel centre minus ours (OpenCV)
-COLMAP_PIXEL_SHIFT = 0.5
+from merg3r_flow.geometry.cameras import colmap_from_opencv_pixels
 
 
 def sift_to_colmap(descriptors: np.ndarray) -> np.ndarray:
@@ -99,7 +98,7 @@ def write_feature_database(
             frame.add_data_id(pycolmap.data_t(sensor, image_id))
             db.write_frame(frame)
             db.write_keypoints(
-                image_id, np.asarray(feats.keypoints, np.float32) + COLMAP_PIXEL_SHIFT
+                image_id, colmap_from_opencv_pixels(np.asarray(feats.keypoints, np.float32))
             )
             if with_descriptors:
                 data = sift_to_colmap(feats.descriptors)

@@ -2,7 +2,7 @@
 
 The (sub)problem becomes a pycolmap Reconstruction (COLMAP 4 recipe: per intrinsics group one
 camera and one rig, per image one frame of its group's rig; principal points and observations
-shifted by +0.5 to COLMAP pixel centres) and is solved by
+shifted by +0.5 to COLMAP pixel centres by :mod:`merg3r_flow.geometry.cameras`) and is solved by
 ``pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()`` (what
 ``pycolmap.bundle_adjustment`` runs, plus the summary), with the gauge fixed by two cameras
 (``BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD``; the result is re-anchored afterwards like
@@ -36,6 +36,7 @@ from merg3r_flow.bundle.options import BAOptions
 from merg3r_flow.bundle.params import Observations
 from merg3r_flow.bundle.problem import CameraState
 from merg3r_flow.bundle.projection import reprojection_errors
+from merg3r_flow.geometry.cameras import K_from_colmap_params, colmap_from_opencv_pixels
 
 if TYPE_CHECKING:
     import pycolmap
@@ -57,7 +58,7 @@ def build_ba_reconstruction(
     rec = pycolmap.Reconstruction()
     for g in range(state.num_groups):
         fx, fy = state.focal[g]
-        cx, cy = state.principal[g] + 0.5
+        cx, cy = colmap_from_opencv_pixels(state.principal[g])
         if camera_model == "SIMPLE_RADIAL":
             params = [fx, cx, cy, state.k1[g]]
         else:
@@ -83,10 +84,10 @@ def build_ba_reconstruction(
             pycolmap.Rotation3d(np.ascontiguousarray(pose[:, :3])),
             np.ascontiguousarray(pose[:, 3]),
         )
+        keypoints = np.ascontiguousarray(colmap_from_opencv_pixels(obs.xy[rows]))
         image = pycolmap.Image(
-            name=f"{ident}", keypoints=np.ascontiguousarray(obs.xy[rows] + 0.5),
-            camera_id=group, image_id=ident,
-        )  # fmt: skip
+            name=f"{ident}", keypoints=keypoints, camera_id=group, image_id=ident
+        )
         image.frame_id = ident
         frame.add_data_id(image.data_id)
         rec.add_frame(frame)
@@ -111,14 +112,11 @@ def read_ba_reconstruction(
     )
     focal, principal, k1 = state.focal.copy(), state.principal.copy(), state.k1.copy()
     for g in range(state.num_groups):
-        p = np.asarray(rec.cameras[g + 1].params, np.float64)
+        K, distortion = K_from_colmap_params(camera_model, rec.cameras[g + 1].params)
+        focal[g] = K[0, 0], K[1, 1]
+        principal[g] = K[:2, 2]
         if camera_model == "SIMPLE_RADIAL":
-            focal[g] = p[0]
-            principal[g] = p[1:3] - 0.5
-            k1[g] = p[3]
-        else:
-            focal[g] = p[0:2]
-            principal[g] = p[2:4] - 0.5
+            k1[g] = distortion[0]
     points = np.stack([np.asarray(rec.points3D[i].xyz, np.float64) for i in point_ids])
     return CameraState(pose, state.group.copy(), focal, principal, k1, points.reshape(-1, 3))
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from merg3r_flow.bundle.problem import KnownIntrinsics
 from merg3r_flow.errors import InputError
+from merg3r_flow.geometry.cameras import COLMAP_MODELS, K_from_colmap_camera
 
 if TYPE_CHECKING:
     import pycolmap
@@ -41,7 +42,7 @@ def _camera_intrinsics(
 ) -> tuple[np.ndarray, float]:
     """K [3, 3] (OpenCV centres, the image's pixels) and k1 of a COLMAP camera."""
     model = camera.model.name
-    if model not in ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"):
+    if model not in COLMAP_MODELS:
         raise InputError(
             f"{where}: camera {camera.camera_id} has model {model}; use a pinhole or radial "
             "model (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV) or undistort"
@@ -65,12 +66,7 @@ def _camera_intrinsics(
             f"{where}: camera {camera.camera_id} is {cw}x{ch}, the image is {width}x{height} "
             "(another aspect ratio); give intrinsics of the original images"
         )
-    s = width / cw
-    K = np.array([
-        [camera.focal_length_x * s, 0.0, camera.principal_point_x * s - 0.5],
-        [0.0, camera.focal_length_y * s, camera.principal_point_y * s - 0.5],
-        [0.0, 0.0, 1.0],
-    ])  # fmt: skip
+    K, _distortion = K_from_colmap_camera(camera, scale=width / cw)
     return K, k1
 
 

@@ -4,7 +4,8 @@ Ids: COLMAP image id and frame id = catalogue image id + 1; point3D id = BA trac
 camera ids ``1..C`` in order of first use (ascending image id), one rig per camera (with that
 camera as its only, reference sensor). Pixels: COLMAP puts the centre of the top-left pixel at
 (0.5, 0.5), so principal points and 2D points are written ``+0.5`` from the BA's OpenCV
-centres. Poses ``cam_from_world`` are copied unchanged (same OpenCV camera axes).
+centres (by :mod:`merg3r_flow.geometry.cameras`). Poses ``cam_from_world`` are copied
+unchanged (same OpenCV camera axes).
 
 Cameras: images whose BA intrinsics group (``camera_id``), size and intrinsics are identical
 share one COLMAP camera (unless ``per_image``). Models (``camera_model``):
@@ -27,6 +28,7 @@ import numpy as np
 
 from merg3r_flow.errors import ConfigError, InputError
 from merg3r_flow.export.inputs import BundleAdjusted, RefinedCameras
+from merg3r_flow.geometry.cameras import colmap_from_opencv_pixels, colmap_params_from_K
 
 if TYPE_CHECKING:
     import pycolmap
@@ -73,7 +75,6 @@ def colmap_intrinsics(
         InputError: the camera has skew, or a non-positive focal length.
     """
     fx, fy, skew = float(K[0, 0]), float(K[1, 1]), float(K[0, 1])
-    cx, cy = float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5
     if not (fx > 0 and fy > 0):
         raise InputError(f"{where}: focal lengths {fx}, {fy} are not positive")
     if abs(skew) > 1e-9 * fx:
@@ -87,17 +88,17 @@ def colmap_intrinsics(
             f"camera_model {model}: {where} has radial distortion k1={k1:.3g} that it would "
             "drop; use camera_model auto or SIMPLE_RADIAL"
         )
-    if model == "PINHOLE":
-        return model, (fx, fy, cx, cy)
-    f = 0.5 * (fx + fy)
-    if abs(fx - fy) > FOCAL_TOLERANCE * f:
-        raise ConfigError(
-            f"camera_model {model}: {where} has fx={fx:.2f} and fy={fy:.2f}, too different for "
-            "one focal length; use camera_model auto or PINHOLE"
-        )
-    if model == "SIMPLE_PINHOLE":
-        return model, (f, cx, cy)
-    return "SIMPLE_RADIAL", (f, cx, cy, float(k1))
+    if model != "PINHOLE":
+        f = 0.5 * (fx + fy)
+        if abs(fx - fy) > FOCAL_TOLERANCE * f:
+            raise ConfigError(
+                f"camera_model {model}: {where} has fx={fx:.2f} and fy={fy:.2f}, too different "
+                "for one focal length; use camera_model auto or PINHOLE"
+            )
+    if model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+        model = "SIMPLE_RADIAL"
+    distortion = (float(k1), 0.0, 0.0, 0.0) if model == "SIMPLE_RADIAL" else None
+    return model, colmap_params_from_K(model, K, distortion)
 
 
 def group_cameras(
@@ -223,7 +224,9 @@ def build_model(
         )
         image = pycolmap.Image(
             name=names[image_id],
-            keypoints=np.ascontiguousarray(xy + 0.5, np.float64).reshape(-1, 2),
+            keypoints=np.ascontiguousarray(colmap_from_opencv_pixels(xy), np.float64).reshape(
+                -1, 2
+            ),
             camera_id=int(camera_of[n]),
             image_id=ident,
         )

@@ -30,6 +30,7 @@ from merg3r_flow.features.base import (
     downscale,
     to_original,
 )
+from merg3r_flow.geometry.cameras import opencv_from_colmap_pixels
 
 #: Rec. 601 luminance, what COLMAP's Bitmap uses to make a grey image
 LUMINANCE = np.array([0.299, 0.587, 0.114], np.float32)
@@ -98,7 +99,7 @@ class SiftExtractor:
         small, sx, sy = downscale(image, resize_max_side or self.options.resize_max_side)
         keypoints, descriptors = self._sift(k).extract(grey(small))  # type: ignore[attr-defined]
         keypoints = np.asarray(keypoints, np.float32).reshape(-1, 4)
-        kp = keypoints[:, :2] - 0.5  # COLMAP centres -> OpenCV centres
+        kp = opencv_from_colmap_pixels(keypoints[:, :2])
         return Features(
             to_original(kp, sx, sy),
             np.asarray(descriptors, np.float32).reshape(-1, 128),

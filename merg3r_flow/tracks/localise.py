@@ -10,8 +10,8 @@ least ``min_inlier_ratio`` of its correspondences; its outlier observations leav
 about 180 degrees; see BENCHMARKS.md, Divide and conquer, for the lego run behind the default.)
 
 Conventions: pixels are original-image pixels with OpenCV centres (COLMAP's +0.5 is applied
-here, for pycolmap, and undone by :func:`colmap_camera_intrinsics`); ``cam_from_world`` [3, 4]
-world-to-camera; ``K`` [3, 3].
+here, for pycolmap, and undone, by :mod:`merg3r_flow.geometry.cameras`); ``cam_from_world``
+[3, 4] world-to-camera; ``K`` [3, 3].
 """
 
 from __future__ import annotations
@@ -22,6 +22,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.geometry.cameras import (
+    K_from_colmap_camera,
+    colmap_from_opencv_pixels,
+    colmap_params_from_K,
+)
 from merg3r_flow.tracks.positions import locate_tracks
 from merg3r_flow.tracks.triangulate import TriangulationOptions
 
@@ -104,8 +109,6 @@ def localise_image(
     """
     import pycolmap
 
-    from merg3r_flow.backends.colmap_convert import colmap_camera_intrinsics
-
     xy = np.asarray(xy, np.float64).reshape(-1, 2)
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     n = len(xy)
@@ -116,12 +119,12 @@ def localise_image(
         )  # fmt: skip
     if K_guess is None:
         f, cx, cy = 1.2 * max(width, height), (width - 1) / 2.0, (height - 1) / 2.0
+        K_start = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
     else:
-        K_guess = np.asarray(K_guess, np.float64)
-        f, cx, cy = 0.5 * (K_guess[0, 0] + K_guess[1, 1]), K_guess[0, 2], K_guess[1, 2]
-    camera = pycolmap.Camera(
+        K_start = np.asarray(K_guess, np.float64)
+    camera = pycolmap.Camera(  # f = (fx + fy) / 2 of K_start
         model="SIMPLE_PINHOLE", width=int(width), height=int(height),
-        params=[float(f), float(cx) + 0.5, float(cy) + 0.5],
+        params=list(colmap_params_from_K("SIMPLE_PINHOLE", K_start)),
     )  # fmt: skip
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.estimate_focal_length = K_guess is None
@@ -129,7 +132,7 @@ def localise_image(
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     refinement.refine_focal_length = True
     result = pycolmap.estimate_and_refine_absolute_pose(
-        xy + 0.5, xyz, camera, estimation, refinement
+        colmap_from_opencv_pixels(xy), xyz, camera, estimation, refinement
     )
     if result is None:
         return _failed(n, f"no absolute pose from {n} 2D-3D correspondences (RANSAC failed)")
@@ -144,7 +147,7 @@ def localise_image(
     f = float(np.asarray(camera.params, np.float64)[0])
     if not (np.isfinite(f) and f > 0):
         return _failed(n, f"the absolute pose came with an invalid focal length ({f})")
-    K, _k1 = colmap_camera_intrinsics("SIMPLE_PINHOLE", np.asarray(camera.params, np.float64))
+    K, _distortion = K_from_colmap_camera(camera)
     cam_from_world = np.asarray(result["cam_from_world"].matrix(), np.float64)
     return Localisation(True, cam_from_world, K, n, inliers)
 

@@ -164,13 +164,35 @@ def read_transforms_json(path: Path) -> CameraSet:
     )
 
 
-def write_transforms_json(path: Path, cameras: CameraSet, *, image_dir: str = "images") -> None:
-    """Write ``cameras`` as an instant-ngp ``transforms.json`` (per-frame intrinsics).
+#: the intrinsics keys of a frame; each is written once at the top level when every frame has the
+#: same value, else on every frame (nerfstudio reads a key from the top level when it is there).
+_INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
+#: the distortion keys, top level or per frame together (nerfstudio reads them from the top level
+#: as soon as one of them is there).
+_DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
 
-    Each frame gets ``file_path = image_dir/name``, ``transform_matrix`` (camera-to-world,
-    OpenGL axes), ``fl_x``, ``fl_y``, ``cx``, ``cy`` (COLMAP pixel centres: OpenCV + 0.5),
-    ``w``, ``h``, ``k1``, ``k2``, ``p1``, ``p2``. Written atomically (temporary sibling, then
-    ``os.replace``).
+
+def write_transforms_json(
+    path: Path,
+    cameras: CameraSet,
+    *,
+    image_dir: str = "images",
+    ply_file_path: str | None = None,
+) -> None:
+    """Write ``cameras`` as a nerfstudio / instant-ngp ``transforms.json``.
+
+    ``camera_model`` is ``OPENCV``. Each frame gets ``file_path = image_dir/name`` (relative to
+    the json; the name may hold sub-folders) and ``transform_matrix``: camera-to-world with
+    OpenGL / Blender camera axes (x right, y up, z backward), i.e. ``world_from_cam`` of the
+    OpenCV camera times ``diag(1, -1, -1, 1)``; the world frame is left as it is (no axis swap,
+    no ``applied_transform``), so that points in the model's world (``ply_file_path``) need no
+    change. Intrinsics ``fl_x``, ``fl_y``, ``cx``, ``cy`` (COLMAP pixel centres: OpenCV + 0.5,
+    which is nerfstudio's convention of a ray through pixel (i, j) at (i + 0.5, j + 0.5)),
+    ``w``, ``h`` are written once at the top level where all frames agree, per frame where
+    they differ; distortion ``k1``, ``k2``, ``p1``, ``p2`` likewise, as a group.
+    ``ply_file_path`` (relative to the json), when given, names the sparse points for
+    nerfstudio's Gaussian splatting initialisation. Written atomically (temporary sibling,
+    then ``os.replace``).
     """
     path = Path(path)
     frames = []
@@ -196,7 +218,18 @@ def write_transforms_json(path: Path, cameras: CameraSet, *, image_dir: str = "i
                 "p2": p2,
             }
         )
-    text = json.dumps({"camera_model": "OPENCV", "frames": frames}, indent=2)
+    meta: dict[str, Any] = {"camera_model": "OPENCV"}
+    for keys in (*((k,) for k in _INTRINSIC_KEYS), _DISTORTION_KEYS):
+        if frames and all(f[k] == frames[0][k] for f in frames for k in keys):
+            for k in keys:
+                meta[k] = frames[0][k]
+            for f in frames:
+                for k in keys:
+                    del f[k]
+    if ply_file_path is not None:
+        meta["ply_file_path"] = ply_file_path
+    meta["frames"] = frames
+    text = json.dumps(meta, indent=2)
     from merg3r_flow.store import atomic_path
 
     with atomic_path(path) as tmp:

@@ -29,7 +29,8 @@ def test_instant_ngp_round_trip(tmp_path: Path) -> None:
     )
     write_transforms_json(tmp_path / "transforms.json", cams)
     meta = json.loads((tmp_path / "transforms.json").read_text())
-    assert meta["frames"][0]["cx"] == pytest.approx(480.0)  # COLMAP-style centre in the file
+    assert meta["cx"] == pytest.approx(480.0)  # COLMAP-style centre, shared: top level
+    assert "cx" not in meta["frames"][0] and meta["frames"][0]["file_path"] == "images/0.jpg"
     back = read_transforms_json(tmp_path)
     assert back.names == cams.names
     np.testing.assert_allclose(back.cam_from_world, cams.cam_from_world, atol=1e-12)

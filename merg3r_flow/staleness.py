@@ -45,14 +45,16 @@ def tree_size(path: Path) -> int:
 
 def tree_stat(path: Path) -> tuple[int, int]:
     """(bytes, latest modification time in ns) of a file, or of all files under a directory
-    (0 for an empty one)."""
+    (0 for an empty one). A symbolic link inside a directory counts as itself, not its target
+    (as :func:`merg3r_flow.hashing.hash_tree` hashes it), so a link whose target is gone or
+    changed does not make the artifact unreadable or modified."""
     if path.is_file():
         st = path.stat()
         return st.st_size, st.st_mtime_ns
     total, latest = 0, 0
     for root, _dirs, files in os.walk(path):
         for f in files:
-            st = (Path(root) / f).stat()
+            st = (Path(root) / f).lstat()
             total += st.st_size
             latest = max(latest, st.st_mtime_ns)
     return total, latest

@@ -26,6 +26,20 @@ Writes: the artifacts of ``SPEC.outputs``; what they hold:
   stage that lost it (embed, order, partition, infer-subset, align, bundle-adjust, export) and
   why, in words taken from that stage's artifact. See :mod:`merg3r_flow.export.fates`.
 - ``export/stats.json`` (:class:`~merg3r_flow.schemas.bundle.ExportStats`).
+- ``export/images/`` (``--images link|copy|none``, default ``link``): every image of the model
+  under the model's image name (its catalogue path, sub-folders kept; extracted video frames
+  included), so that nerfstudio's COLMAP dataparser and gsplat's COLMAP parser find them beside
+  ``sparse/0``. Symbolic links: relative to targets inside the workspace (video frames under
+  ``W/embed/``), absolute to targets outside it (the input folder); copies where links are not
+  possible (counted, with a note), and an upright re-encoded copy of an image whose EXIF
+  orientation is not the identity (the cameras are those of the displayed image). Written into
+  a temporary folder renamed into place when complete. See :mod:`merg3r_flow.export.handoff`.
+- ``export/transforms.json`` (``--transforms-json``, default on): a nerfstudio
+  ``transforms.json`` of the model's cameras: ``OPENCV`` (k1 of SIMPLE_RADIAL, other
+  coefficients 0), ``transform_matrix`` camera-to-world in OpenGL camera axes in the model's
+  world frame, principal point in COLMAP pixel centres, intrinsics at the top level where all
+  frames agree, ``file_path`` into ``images/``, ``ply_file_path`` the sparse PLY when written.
+  See :func:`merg3r_flow.io.transforms_json.write_transforms_json`.
 
 Summary: ``unregistered`` counts the usable images without a camera (as before);
 ``unregistered_by_stage`` (stage -> count, only stages that lost an image) counts every
@@ -46,6 +60,8 @@ Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.
 
 from __future__ import annotations
 
+import logging
+import shutil
 from pathlib import Path
 from typing import Any, Literal
 
@@ -55,6 +71,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.schemas.bundle import ExportStats, ImageFateRow
+
+log = logging.getLogger(__name__)
 
 MODEL = ArtifactSpec(
     "model", "sparse", "colmap", help="the COLMAP model folder (the model itself in sparse/0)"
@@ -73,6 +91,14 @@ DENSE_PLY = ArtifactSpec(
     "(--dense)",
 )  # fmt: skip
 STATS = ArtifactSpec("stats", "stats.json", "json", ExportStats, help="model and cloud counts")
+IMAGE_FILES = ArtifactSpec(
+    "image_files", "images", "file", optional=True,
+    help="the registered images under the model's names: links, or copies (--images)",
+)  # fmt: skip
+TRANSFORMS = ArtifactSpec(
+    "transforms", "transforms.json", "file", optional=True,
+    help="nerfstudio transforms.json of the model's cameras (--transforms-json)",
+)  # fmt: skip
 
 MODEL_DIR = f"{MODEL.path}/0"
 
@@ -115,6 +141,14 @@ class ExportParams(BaseModel):
     )
     dense_colours: bool = Field(True, description="colour dense points from the images")
     cache_images: int = Field(2, ge=1, description="depth maps kept in memory")
+    images: Literal["link", "copy", "none"] = Field(
+        "link",
+        description="images/ beside the model, under the model's names: symbolic links "
+        "(copies where links are not possible), copies, or none",
+    )
+    transforms_json: bool = Field(
+        True, description="also write a nerfstudio transforms.json (file paths into images/)"
+    )
 
 
 def _keypoint_reader(embed_dir: Path) -> Any:
@@ -231,6 +265,42 @@ def _write_fates(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str
     return fate_counts(rows)
 
 
+def _write_handoff(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str, Any]:
+    """``images/`` and ``transforms.json`` (see :mod:`merg3r_flow.export.handoff`), or the
+    removal of an earlier run's where not wanted; returns the summary entries."""
+    from merg3r_flow.catalog import image_paths
+    from merg3r_flow.export.handoff import image_sources, write_images, write_transforms
+    from merg3r_flow.store import atomic_path
+
+    params: ExportParams = ctx.params
+    summary: dict[str, Any] = {"images_mode": params.images}
+    folder = IMAGE_FILES.at(ctx.out_dir)
+    if params.images == "none":
+        if folder.is_symlink() or folder.exists():  # no stale folder of an earlier run
+            with atomic_path(folder) as tmp:  # moved aside and removed, never half-deleted
+                tmp.mkdir()
+            shutil.rmtree(folder)
+    else:
+        sources = image_sources(rec, image_paths(ctx.inputs["embed"]), names)
+        counts = write_images(folder, sources, params.images, ctx.workspace.root)
+        summary.update(
+            images_linked=counts.linked, images_copied=counts.copied,
+            images_oriented=counts.oriented, images_link_fallbacks=counts.link_fallbacks,
+        )  # fmt: skip
+        for note in counts.notes:
+            log.warning("export: %s", note)
+            summary["images_note"] = note
+    transforms = TRANSFORMS.at(ctx.out_dir)
+    if params.transforms_json:
+        ply = SPARSE_PLY.path if params.sparse_ply else None
+        summary["transforms_frames"] = write_transforms(
+            transforms, rec, image_dir=IMAGE_FILES.path, ply_file=ply
+        )
+    else:
+        transforms.unlink(missing_ok=True)
+    return summary
+
+
 def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.export.colmap_model import build_model, write_model
     from merg3r_flow.export.inputs import check_sizes, read_bundle, read_catalogue
@@ -285,6 +355,8 @@ def run(ctx: StageContext) -> StageResult:
             dense_coarsenings=result.coarsenings,
             dense_start_voxel=round(float(start_voxel), 9),
         )
+    summary.update(_write_handoff(ctx, rec, names))
+    outputs += [a.path for a in (IMAGE_FILES, TRANSFORMS) if a.at(ctx.out_dir).exists()]
     stats = ExportStats(
         model_dir=MODEL_DIR,
         model_format=params.model_format,
@@ -330,5 +402,5 @@ SPEC = StageSpec(
         "bundle-adjust",
     ),
     run=run,
-    outputs=(MODEL, FATES, SPARSE_PLY, DENSE_PLY, STATS),
+    outputs=(MODEL, FATES, SPARSE_PLY, DENSE_PLY, STATS, IMAGE_FILES, TRANSFORMS),
 )

@@ -79,7 +79,8 @@ def test_export_writes_model_clouds_and_stats(workspace: tuple[Path, Path]) -> N
     assert stats.points == summary["points"] > 100 and stats.observations > stats.points
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["outputs"]) == {
-        "sparse", "images.parquet", "sparse.ply", "dense.ply", "stats.json"
+        "sparse", "images.parquet", "sparse.ply", "dense.ply", "stats.json", "images",
+        "transforms.json",
     }  # fmt: skip
 
     # the model is what the rest of the project finds as the workspace's cameras
@@ -119,7 +120,8 @@ def test_budget_formats_and_options(workspace: tuple[Path, Path]) -> None:
     assert stats.cameras == 1  # the BA shared its intrinsics
     assert len(read_ply(w / "export" / "dense.ply")["xyz"]) == stats.dense_points
 
-    argv = ("--model-format", "text", "--no-dense", "--no-sparse-ply", "--voxel-size", "0.1")
+    argv = ("--model-format", "text", "--no-dense", "--no-sparse-ply", "--voxel-size", "0.1",
+            "--images", "none", "--no-transforms-json")  # fmt: skip
     assert cli(PIPE, "export", w, *argv) == 0
     stats = read_json(w / "export" / "stats.json", ExportStats)
     assert stats.dense_ply is None and stats.dense_points == 0 and stats.voxel_size is None
@@ -156,7 +158,7 @@ def test_missing_inputs_are_clear_errors(
         err = capsys.readouterr().err
         assert f"{moved}: image file is gone" in err and "--no-dense-colours" in err
         assert not (w / "export" / "manifest.json").exists()
-        assert cli(PIPE, "export", w, "--no-dense-colours") == 0
+        assert cli(PIPE, "export", w, "--no-dense-colours", "--images", "none") == 0
         grey = read_ply(w / "export" / "dense.ply")["rgb"]
         assert np.all(grey == 128)
     finally:

@@ -4,7 +4,8 @@ For every scene, in this one script (so the numbers are ratios from one run on o
 
 - ``ours``: the true defaults, ``merg3r run IMAGES -w W`` with no ``--set`` (on a CPU: SIFT
   local features extracted once by embed, ``local-vlad`` global descriptors, partition
-  ``interleave`` with the default ``subset_size = 100`` and overlap 5, infer-subset with the
+  ``auto`` (``sliding`` for the colmap backend) with the default ``subset_size = 100`` and
+  overlap 5, infer-subset with the
   ``colmap`` backend, align, match, track, bundle-adjust, export). Scenes of at most 100 images
   are therefore one subset. Per-stage time and peak
   memory come from the stages' manifests (``W/<stage>/manifest.json``); the total is the wall

@@ -26,7 +26,7 @@ Writes: the artifacts of ``SPEC.outputs``; what they hold:
   stage that lost it (embed, order, partition, infer-subset, align, bundle-adjust, export) and
   why, in words taken from that stage's artifact. See :mod:`merg3r_flow.export.fates`.
 - ``export/stats.json`` (:class:`~merg3r_flow.schemas.bundle.ExportStats`).
-- ``export/images/`` (``--images link|copy|none``, default ``link``): every image of the model
+- ``export/images/`` (``--image-files link|copy|none``, default ``link``): every image of the model
   under the model's image name (its catalogue path, sub-folders kept; extracted video frames
   included), so that nerfstudio's COLMAP dataparser and gsplat's COLMAP parser find them beside
   ``sparse/0``. Symbolic links: relative to targets inside the workspace (video frames under
@@ -141,7 +141,7 @@ class ExportParams(BaseModel):
     )
     dense_colours: bool = Field(True, description="colour dense points from the images")
     cache_images: int = Field(2, ge=1, description="depth maps kept in memory")
-    images: Literal["link", "copy", "none"] = Field(
+    image_files: Literal["link", "copy", "none"] = Field(
         "link",
         description="images/ beside the model, under the model's names: symbolic links "
         "(copies where links are not possible), copies, or none",
@@ -273,16 +273,16 @@ def _write_handoff(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[s
     from merg3r_flow.store import atomic_path
 
     params: ExportParams = ctx.params
-    summary: dict[str, Any] = {"images_mode": params.images}
+    summary: dict[str, Any] = {"images_mode": params.image_files}
     folder = IMAGE_FILES.at(ctx.out_dir)
-    if params.images == "none":
+    if params.image_files == "none":
         if folder.is_symlink() or folder.exists():  # no stale folder of an earlier run
             with atomic_path(folder) as tmp:  # moved aside and removed, never half-deleted
                 tmp.mkdir()
             shutil.rmtree(folder)
     else:
         sources = image_sources(rec, image_paths(ctx.inputs["embed"]), names)
-        counts = write_images(folder, sources, params.images, ctx.workspace.root)
+        counts = write_images(folder, sources, params.image_files, ctx.workspace.root)
         summary.update(
             images_linked=counts.linked, images_copied=counts.copied,
             images_oriented=counts.oriented, images_link_fallbacks=counts.link_fallbacks,

@@ -104,7 +104,7 @@ def write_images(
             if not source.is_file():
                 raise InputError(
                     f"{source}: image file is gone (needed for export/images); restore it or "
-                    "pass --images none"
+                    "pass --image-files none"
                 )
             dest = tmp / rel
             dest.parent.mkdir(parents=True, exist_ok=True)

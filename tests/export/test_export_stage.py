@@ -121,7 +121,7 @@ def test_budget_formats_and_options(workspace: tuple[Path, Path]) -> None:
     assert len(read_ply(w / "export" / "dense.ply")["xyz"]) == stats.dense_points
 
     argv = ("--model-format", "text", "--no-dense", "--no-sparse-ply", "--voxel-size", "0.1",
-            "--images", "none", "--no-transforms-json")  # fmt: skip
+            "--image-files", "none", "--no-transforms-json")  # fmt: skip
     assert cli(PIPE, "export", w, *argv) == 0
     stats = read_json(w / "export" / "stats.json", ExportStats)
     assert stats.dense_ply is None and stats.dense_points == 0 and stats.voxel_size is None
@@ -158,7 +158,7 @@ def test_missing_inputs_are_clear_errors(
         err = capsys.readouterr().err
         assert f"{moved}: image file is gone" in err and "--no-dense-colours" in err
         assert not (w / "export" / "manifest.json").exists()
-        assert cli(PIPE, "export", w, "--no-dense-colours", "--images", "none") == 0
+        assert cli(PIPE, "export", w, "--no-dense-colours", "--image-files", "none") == 0
         grey = read_ply(w / "export" / "dense.ply")["rgb"]
         assert np.all(grey == 128)
     finally:

@@ -135,7 +135,7 @@ def test_export_writes_images_and_transforms_json(workspace: tuple[Path, Path]) 
     assert all("fl_x" in f for f in meta["frames"]) and "fl_x" not in meta
 
     # copies instead of links; without the sparse PLY no ply_file_path
-    assert cli(PIPE, "export", w, "--no-dense", "--images", "copy", "--no-sparse-ply") == 0
+    assert cli(PIPE, "export", w, "--no-dense", "--image-files", "copy", "--no-sparse-ply") == 0
     assert _files(out / "images") == model_names
     for name in model_names:
         copy = out / "images" / name
@@ -144,7 +144,9 @@ def test_export_writes_images_and_transforms_json(workspace: tuple[Path, Path]) 
     assert "ply_file_path" not in meta
 
     # neither: no stale folder or json of the earlier run is left, nor recorded
-    assert cli(PIPE, "export", w, "--no-dense", "--images", "none", "--no-transforms-json") == 0
+    assert (
+        cli(PIPE, "export", w, "--no-dense", "--image-files", "none", "--no-transforms-json") == 0
+    )
     assert not (out / "images").exists() and not (out / "transforms.json").exists()
     outputs = json.loads((out / "manifest.json").read_text())["outputs"]
     assert "images" not in outputs and "transforms.json" not in outputs
@@ -183,12 +185,12 @@ def test_a_removed_source_image_is_a_clear_error(
         assert cli(PIPE, "status", w) == 0
         assert cli(PIPE, "export", w, "--no-dense", "--force") == 2
         err = capsys.readouterr().err
-        assert f"{moved}: image file is gone" in err and "--images none" in err
+        assert f"{moved}: image file is gone" in err and "--image-files none" in err
         # the earlier folder is left as it was, and no temporary is left beside it
         after = {p: os.readlink(p) for p in (w / "export" / "images").rglob("*") if p.is_symlink()}
         assert after == before
         assert not list((w / "export").glob(".tmp.*"))
-        assert cli(PIPE, "export", w, "--no-dense", "--images", "none", "--force") == 0
+        assert cli(PIPE, "export", w, "--no-dense", "--image-files", "none", "--force") == 0
     finally:
         backup.rename(moved)
 

@@ -162,14 +162,6 @@ def check_relpath(relpath: str) -> str:
     return relpath
 
 
-def _inside(path: Path, root: Path) -> bool:
-    try:
-        path.relative_to(root)
-    except ValueError:
-        return False
-    return True
-
-
 def _walk(root: Path) -> tuple[list[tuple[str, Path]], list[str]]:
     """(relpath, absolute path) of files with an image extension, and the other files."""
     found: list[tuple[str, Path]] = []
@@ -207,7 +199,7 @@ def _check_file(
         return facts, "file name is not valid UTF-8"
     if full.is_symlink():
         target = Path(os.path.realpath(full))
-        if not _inside(target, root_real):
+        if not target.is_relative_to(root_real):
             return facts, "symlink points outside the input folder"
     if not full.is_file():
         return facts, "not a regular file (broken symlink or special file)"

@@ -51,20 +51,12 @@ class ImageCounts:
     notes: list[str] = field(default_factory=list)
 
 
-def _inside(path: Path, root: Path) -> bool:
-    try:
-        path.relative_to(root)
-    except ValueError:
-        return False
-    return True
-
-
 def link_target(source: Path, link: Path, workspace_root: Path) -> str:
     """What the link ``link`` (its final place) stores to reach ``source``: a path relative to
     the link's folder when ``source`` is inside ``workspace_root``, else ``source`` absolute."""
     source = Path(os.path.abspath(source))
     root = Path(os.path.abspath(workspace_root))
-    if _inside(source, root):
+    if source.is_relative_to(root):
         return os.path.relpath(source, start=os.path.abspath(link.parent))
     return str(source)
 

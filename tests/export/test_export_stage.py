@@ -7,7 +7,6 @@ the track points) unless the real stage is registered, for the test that says so
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -33,14 +32,6 @@ DROPPED = 3
 
 def _summary(w: Path, stage: str) -> dict:
     return json.loads((w / stage / "manifest.json").read_text())["summary"]
-
-
-@pytest.fixture()
-def workspace(export_scene: tuple[Path, Path], tmp_path: Path) -> tuple[Path, Path]:
-    data, src = export_scene
-    w = tmp_path / "w"
-    shutil.copytree(src, w)
-    return data, w
 
 
 def _centres(pose: np.ndarray) -> np.ndarray:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -24,14 +23,6 @@ from tests.export.scene import cli, pipeline
 PIPE = pipeline()
 DROPPED = 3
 OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
-
-
-@pytest.fixture()
-def workspace(export_scene: tuple[Path, Path], tmp_path: Path) -> tuple[Path, Path]:
-    data, src = export_scene
-    w = tmp_path / "w"
-    shutil.copytree(src, w)
-    return data, w
 
 
 def _files(folder: Path) -> set[str]:

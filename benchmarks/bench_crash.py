@@ -126,9 +126,19 @@ def start(images: Path, ws: Path, crash_at: str | None = None) -> subprocess.Pop
     return start_argv(run_argv(images, ws), crash_at)
 
 
+def default_signals() -> None:
+    """In the child before exec: SIGINT and SIGTERM back to their default actions. A job that
+    a non-interactive shell starts in the background (``cmd &``, some CI runners) inherits
+    SIGINT ignored, and a program rightly keeps an ignored SIGINT; the command under test must
+    still see the Ctrl-C that the harness sends."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def start_argv(argv: list[str], crash_at: str | None = None) -> subprocess.Popen[str]:
     """Start a command in its own process group (so a kill reaches every child), with
-    ``$MERG3R_CRASH_AT`` set to ``crash_at`` (or unset)."""
+    ``$MERG3R_CRASH_AT`` set to ``crash_at`` (or unset) and default signal actions
+    (:func:`default_signals`)."""
     return subprocess.Popen(
         argv,
         stdout=subprocess.PIPE,
@@ -137,6 +147,7 @@ def start_argv(argv: list[str], crash_at: str | None = None) -> subprocess.Popen
         env=_env(crash_at),
         start_new_session=True,
         cwd=REPO,
+        preexec_fn=default_signals,
     )
 
 

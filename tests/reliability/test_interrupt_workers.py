@@ -21,6 +21,13 @@ pytest.importorskip("pycolmap")
 EXE = Path(sys.executable).with_name("merg3r")
 
 
+def _default_signals() -> None:
+    """SIGINT and SIGTERM at their default actions in the child (a test run started as a
+    background job inherits SIGINT ignored, which the command would rightly keep)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def _processes_tagged(tag: str) -> list[int]:
     """Pids of live processes whose environment holds ``MERG3R_TEST_TAG=tag``."""
     found = []
@@ -63,7 +70,7 @@ def test_interrupting_parallel_extraction(
     ]  # fmt: skip
     proc = subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-        start_new_session=True,
+        start_new_session=True, preexec_fn=_default_signals,
     )  # fmt: skip
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(_processes_tagged(tag)) < 3:

@@ -106,6 +106,18 @@ def atomic_path(final: Path) -> Iterator[Path]:
         raise
 
 
+def remove_path(path: Path) -> None:
+    """Remove the file, link or directory ``path`` (nothing when absent) without ever leaving it
+    half-deleted: it is first renamed to a temporary sibling (swept by
+    :func:`clean_temporaries` if the removal is interrupted), then removed."""
+    path = Path(path)
+    if not (path.exists() or path.is_symlink()):
+        return
+    old = _sibling(path, _OLD_PREFIX)
+    os.replace(path, old)
+    _remove(old)
+
+
 def clean_temporaries(directory: Path) -> list[Path]:
     """Remove every temporary (``.tmp.*`` / ``.old.*``) left directly in ``directory``.
 

@@ -61,7 +61,6 @@ Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.
 from __future__ import annotations
 
 import logging
-import shutil
 from pathlib import Path
 from typing import Any, Literal
 
@@ -93,7 +92,7 @@ DENSE_PLY = ArtifactSpec(
 STATS = ArtifactSpec("stats", "stats.json", "json", ExportStats, help="model and cloud counts")
 IMAGE_FILES = ArtifactSpec(
     "image_files", "images", "file", optional=True,
-    help="the registered images under the model's names: links, or copies (--images)",
+    help="the registered images under the model's names: links, or copies (--image-files)",
 )  # fmt: skip
 TRANSFORMS = ArtifactSpec(
     "transforms", "transforms.json", "file", optional=True,
@@ -270,16 +269,13 @@ def _write_handoff(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[s
     removal of an earlier run's where not wanted; returns the summary entries."""
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.export.handoff import image_sources, write_images, write_transforms
-    from merg3r_flow.store import atomic_path
+    from merg3r_flow.store import remove_path
 
     params: ExportParams = ctx.params
     summary: dict[str, Any] = {"images_mode": params.image_files}
     folder = IMAGE_FILES.at(ctx.out_dir)
     if params.image_files == "none":
-        if folder.is_symlink() or folder.exists():  # no stale folder of an earlier run
-            with atomic_path(folder) as tmp:  # moved aside and removed, never half-deleted
-                tmp.mkdir()
-            shutil.rmtree(folder)
+        remove_path(folder)  # no stale folder of an earlier run
     else:
         sources = image_sources(rec, image_paths(ctx.inputs["embed"]), names)
         counts = write_images(folder, sources, params.image_files, ctx.workspace.root)

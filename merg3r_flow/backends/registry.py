@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel
 
@@ -32,7 +32,7 @@ class BackendEntry:
 
     module: str
     help: str
-    subsets: str = "interleave"
+    subsets: Literal["interleave", "sliding", "graph"] = "interleave"
 
     def load(self) -> tuple[type[BaseModel], Callable[[Any], GeometryBackend]]:
         mod = importlib.import_module(self.module)

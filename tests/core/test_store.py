@@ -272,3 +272,33 @@ def test_table_writer_streams_row_groups_atomically(tmp_path: Path) -> None:
         table_writer(tmp_path / "v.parquet", SumRow) as out,
     ):
         out.write({"index": [0]})
+
+
+def test_remove_path_removes_files_links_and_folders_and_survives_an_interrupted_removal(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from merg3r_flow import store
+    from merg3r_flow.store import clean_temporaries, remove_path
+
+    folder = tmp_path / "images"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "sub" / "a.png").write_bytes(b"x")
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "missing")
+    remove_path(folder)
+    remove_path(link)
+    remove_path(tmp_path / "absent")  # nothing to do
+    assert not folder.exists() and not link.is_symlink()
+    # killed during the removal: the name is already gone, the leftover is a swept temporary
+    folder.mkdir()
+    (folder / "b.png").write_bytes(b"y")
+
+    def killed(_path: Path) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store, "_remove", killed)
+    with pytest.raises(KeyboardInterrupt):
+        remove_path(folder)
+    assert not folder.exists()
+    monkeypatch.undo()
+    assert len(clean_temporaries(tmp_path)) == 1 and list(tmp_path.iterdir()) == []

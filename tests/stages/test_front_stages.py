@@ -350,3 +350,17 @@ def test_partition_strategy_follows_the_backend(
     assert (
         json.loads((w / "partition" / "manifest.json").read_text())["params"]["strategy"] == "graph"
     )
+
+
+def test_partition_refuses_an_unresolved_auto_strategy(tmp_path: Path) -> None:
+    """The stage's run is given resolved parameters; an 'auto' that reached it is a bug of the
+    caller, named as such, not a silent choice."""
+    from merg3r_flow.errors import ConfigError
+    from merg3r_flow.pipeline import StageContext
+    from merg3r_flow.stages.partition import PartitionParams
+    from merg3r_flow.stages.partition import run as run_partition
+    from merg3r_flow.workspace import Workspace
+
+    ctx = StageContext(Workspace(tmp_path / "w"), PartitionParams(), tmp_path, {})
+    with pytest.raises(ConfigError, match=r"partition\.strategy is 'auto'"):
+        run_partition(ctx)

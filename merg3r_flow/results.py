@@ -54,9 +54,11 @@ def read_aligned(align_dir: Path) -> AlignedImages:
 
 def read_registered(align_dir: Path, track_dir: Path) -> AlignedImages:
     """The cameras bundle adjustment starts from: the registered cameras of
-    ``align/cameras.parquet`` and those ``track`` registered against the tracks
-    (``track/cameras.parquet``; ``primary_subset`` -1: no subset depth), by ascending image id.
-    A workspace whose ``track`` wrote no cameras file gives align's cameras alone."""
+    ``align/cameras.parquet`` with ``track``'s changes applied (``track/cameras.parquet``): the
+    images it registered against the tracks are added, the aligned cameras it re-localised take
+    their new pose, those it dropped leave (``primary_subset`` -1: no subset depth), by
+    ascending image id. A workspace whose ``track`` wrote no cameras file gives align's cameras
+    alone."""
     from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.matching import LocalisedCameraRow
     from merg3r_flow.store import read_table
@@ -65,30 +67,31 @@ def read_registered(align_dir: Path, track_dir: Path) -> AlignedImages:
     path = artifact_path(track_dir, "track", "cameras")
     if not path.is_file():
         return aligned
-    have = set(aligned.image_ids.tolist())
-    extra = [
-        r
-        for r in read_table(path, LocalisedCameraRow).to_pylist()
-        if r["registered"] and r["image_id"] not in have
-    ]
-    if not extra:
+    changes = {int(r["image_id"]): r for r in read_table(path, LocalisedCameraRow).to_pylist()}
+    if not any(r["registered"] or r["aligned"] for r in changes.values()):
         return aligned
-    ids = np.concatenate([aligned.image_ids, [r["image_id"] for r in extra]]).astype(np.int64)
-    order = np.argsort(ids, kind="stable")
-
-    def join(a: np.ndarray, key: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
-        b = np.array([r[key] for r in extra], dtype).reshape(-1, *shape)
-        return np.concatenate([a.reshape(-1, *shape), b]).astype(dtype)[order]
-
+    cams: dict[int, tuple[np.ndarray, np.ndarray, int, int, int]] = {
+        int(i): (aligned.cam_from_world[n], aligned.K[n], int(aligned.width[n]),
+                 int(aligned.height[n]), int(aligned.primary_subset[n]))
+        for n, i in enumerate(aligned.image_ids)
+    }  # fmt: skip
+    for image_id, r in changes.items():
+        if r["registered"]:
+            cams[image_id] = (
+                np.asarray(r["cam_from_world"], np.float64).reshape(3, 4),
+                np.asarray(r["K"], np.float64).reshape(3, 3),
+                int(r["width"]), int(r["height"]), -1,
+            )  # fmt: skip
+        elif r["aligned"]:
+            cams.pop(image_id, None)
+    ids = sorted(cams)
     return AlignedImages(
-        image_ids=ids[order],
-        cam_from_world=join(aligned.cam_from_world, "cam_from_world", (3, 4), np.float64),
-        K=join(aligned.K, "K", (3, 3), np.float64),
-        width=join(aligned.width, "width", (), np.int64),
-        height=join(aligned.height, "height", (), np.int64),
-        primary_subset=np.concatenate(
-            [aligned.primary_subset, np.full(len(extra), -1, np.int64)]
-        ).astype(np.int64)[order],
+        image_ids=np.array(ids, np.int64),
+        cam_from_world=np.array([cams[i][0] for i in ids], np.float64).reshape(-1, 3, 4),
+        K=np.array([cams[i][1] for i in ids], np.float64).reshape(-1, 3, 3),
+        width=np.array([cams[i][2] for i in ids], np.int64),
+        height=np.array([cams[i][3] for i in ids], np.int64),
+        primary_subset=np.array([cams[i][4] for i in ids], np.int64),
     )
 
 

@@ -147,7 +147,7 @@ class ExportStats(JsonSchema):
 
 #: A stage at which an image can be lost (``ImageFateRow.stage``).
 FateStage = Literal[
-    "embed", "order", "partition", "infer-subset", "align", "bundle-adjust", "export"
+    "embed", "order", "partition", "infer-subset", "align", "track", "bundle-adjust", "export"
 ]
 #: The values of :data:`FateStage`, in pipeline order.
 FATE_STAGES: tuple[str, ...] = get_args(FateStage)
@@ -162,14 +162,14 @@ class ImageFateRow(TableSchema):
     """
 
     SCHEMA_NAME: ClassVar[str] = "image_fates"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     image_id: int = Field(description="catalogue image id (row of embed/catalog.parquet)")
     relpath: str = Field(description="catalogue path relative to the image root (POSIX)")
     registered: bool = Field(description="has a camera in the exported COLMAP model")
     stage: FateStage | None = Field(
         description="first stage that lost the image: embed, order, partition, infer-subset, "
-        "align, bundle-adjust or export (null: registered)"
+        "align, track, bundle-adjust or export (null: registered)"
     )
     reason: str | None = Field(
         description="one line: why that stage lost it, from its artifact (null: registered)"

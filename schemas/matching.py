@@ -184,21 +184,35 @@ class TrackRow(TableSchema):
 
 class LocalisedCameraRow(TableSchema):
     """``track/cameras.parquet``: every image ``align`` left without a camera, and whether
-    ``track`` registered it against the tracks (absolute pose; world frame of ``align``)."""
+    ``track`` registered it against the tracks (absolute pose; world frame of ``align``); and
+    every aligned image whose pose ``track`` re-localised or dropped because it disagreed with
+    the other images' tracks (``aligned`` true; see :mod:`merg3r_flow.tracks.recheck`)."""
 
     SCHEMA_NAME: ClassVar[str] = "localised_cameras"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     image_id: int
-    registered: bool = Field(description="an absolute pose was accepted")
+    aligned: bool = Field(
+        description="align gave it a camera, which track re-checked (false: align left it out)"
+    )
+    agreed: int | None = Field(
+        description="correspondences that agreed with the aligned pose (null: not aligned)"
+    )
+    registered: bool = Field(
+        description="it has a camera after track (an accepted absolute pose); false for an "
+        "aligned image: its camera was dropped"
+    )
     cam_from_world: list[float] | None = Field(description="3x4 row-major, world frame")
     K: list[float] | None = Field(description="3x3 row-major, pixels of the original image")
     width: int
     height: int
     correspondences: int = Field(description="2D-3D correspondences with located tracks")
     inliers: int = Field(description="RANSAC inliers of the accepted pose (0 when none)")
-    round: int | None = Field(description="the localisation pass that registered it (1, 2, ...)")
-    reason: str | None = Field(description="why it was not registered (null when it was)")
+    round: int | None = Field(
+        description="the localisation pass that registered it (1, 2, ...; null for an "
+        "aligned image)"
+    )
+    reason: str | None = Field(description="why it has no camera (null when it has one)")
 
 
 ALL = [

@@ -17,6 +17,8 @@ them, or the subset could not be aligned) get features too, and are paired with 
 ``lost_k`` most similar registered images and ``lost_k`` most similar lost images (global
 descriptors); with no camera to verify by, those pairs are verified by a RANSAC fundamental
 matrix (``fundamental_px``), so that ``track`` can register the images against the tracks.
+So is a pair of registered images whose cameras reject its matches (``fundamental_fallback``):
+a camera its subset misplaced keeps its matches, and ``track`` re-checks it against the tracks.
 
 Reads: ``embed/features.zarr`` (the local features, extracted once by ``embed``),
 ``embed/descriptors.zarr``, ``order/order.parquet``, ``order/similarity.zarr``,
@@ -98,6 +100,12 @@ class MatchParams(BaseModel):
     )
     min_fundamental_inliers: int = Field(
         15, ge=8, description="pairs with an unregistered image: fewest RANSAC inliers kept"
+    )
+    fundamental_fallback: bool = Field(
+        True,
+        description="verify a pair of registered images by a fundamental matrix when their "
+        "cameras keep fewer than min_fundamental_inliers of its matches (a misplaced camera's "
+        "matches then reach track, which re-checks it)",
     )
     depth_interpolation: Literal["nearest", "bilinear"] = Field(
         "bilinear", description="depth lookup at keypoints"
@@ -195,6 +203,7 @@ def run(ctx: StageContext) -> StageResult:
         fundamental_px=params.fundamental_px,
         min_fundamental_inliers=params.min_fundamental_inliers,
         out_path=MATCHES.at(ctx.out_dir),
+        fundamental_fallback=params.fundamental_fallback,
     )
     write_table(PAIRS.at(ctx.out_dir), MatchPairRow, pair_cols)
     raw = int(sum(pair_cols["raw_matches"]))
@@ -209,6 +218,7 @@ def run(ctx: StageContext) -> StageResult:
             "raw_matches": raw, "verified_matches": verified,
             "verified_fraction": round(verified / raw, 4) if raw else 0.0,
             "epipolar_verified": int(sum(pair_cols["epipolar"])),
+            "fundamental_verified": int(sum(pair_cols["fundamental"])),
             "pairs_without_verified": int(sum(v == 0 for v in pair_cols["verified_matches"])),
         },
         device=device,

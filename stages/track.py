@@ -18,6 +18,9 @@ registered image of its size gives intrinsics, then refined) is accepted with en
 (:mod:`merg3r_flow.tracks.localise`); its inlier observations join the tracks, its outliers
 leave them. Up to ``localise.rounds`` passes run, each on the tracks that the images registered
 in the earlier passes extend. Observations of images that stay unregistered are dropped.
+Before that, every aligned camera is re-checked against the tracks that the other images'
+depth locates (leave one out, :mod:`merg3r_flow.tracks.recheck`): a pose that disagrees with
+them is re-localised against them, or dropped with its reason (``localise.recheck``).
 
 Reads: ``match/matches.parquet``, ``embed/features.zarr``, ``align/cameras.parquet``,
 ``align/subsets.parquet``, ``infer-subset/subset_KKKK/prediction.zarr``, ``embed`` (images).
@@ -47,7 +50,8 @@ TRACKS = ArtifactSpec(
 )  # fmt: skip
 CAMERAS = ArtifactSpec(
     "cameras", "cameras.parquet", "table", LocalisedCameraRow,
-    help="every image align left out: registered here against the tracks, or why not",
+    help="every image align left out (registered here against the tracks, or why not) and "
+    "every aligned camera re-localised or dropped here",
 )  # fmt: skip
 
 
@@ -84,6 +88,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.tracks.localise import localise_lost_images
     from merg3r_flow.tracks.observations import sample_observations
     from merg3r_flow.tracks.positions import FROM_DEPTH
+    from merg3r_flow.tracks.recheck import recheck_aligned
 
     params: TrackParams = ctx.params
     matches = read_table(ctx.input_path("match", "matches"), MatchRow)
@@ -106,13 +111,14 @@ def run(ctx: StageContext) -> StageResult:
     paths = image_paths(ctx.inputs["embed"]) if params.colours else None
     n_obs = graph.track.size
     xy, z, conf, rgb = sample_observations(graph, feats, depth, params.depth_interpolation, paths)
+    checked = recheck_aligned(graph, xy, z, conf, images, params.localise)
+    z = checked.z
     localised, cams, Ks, active = localise_lost_images(
-        graph, xy, z, conf, images, lost, params.localise, params.triangulation
-    )
-    write_rows(
-        CAMERAS.at(ctx.out_dir), LocalisedCameraRow,
-        [localised[i] for i in sorted(localised)],
+        graph, xy, z, conf, checked.images, lost, params.localise, params.triangulation,
+        checked.excluded,
     )  # fmt: skip
+    rows = {**localised, **checked.rows}
+    write_rows(CAMERAS.at(ctx.out_dir), LocalisedCameraRow, [rows[i] for i in sorted(rows)])
     points = locate_tracks(
         graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
         z[active], conf[active], rgb[active] if params.colours else None, params.triangulation,
@@ -164,6 +170,9 @@ def run(ctx: StageContext) -> StageResult:
             "mean_length": round(float(lengths.mean()), 3) if kept.size else 0.0,
             "unregistered_images": len(localised), "localisation_tried": len(tried),
             "localised_images": sum(bool(r["registered"]) for r in localised.values()),
+            "rechecked_images": checked.checked,
+            "relocalised_images": sum(bool(r["registered"]) for r in checked.rows.values()),
+            "dropped_images": sum(not r["registered"] for r in checked.rows.values()),
         },
     )  # fmt: skip
 

@@ -13,6 +13,8 @@ stage that lost it is named, with a one-line reason taken from that stage's arti
 - ``align``: only subsets outside the largest aligned component registered it (``subset 4
   (component 1) is not in the largest aligned component``), or align gave it no camera, and
   ``track`` could not register it (reason appended as above);
+- ``track``: the aligned camera disagreed with the other images' tracks and could not be
+  re-localised (``aligned camera dropped: ...``, from ``track/cameras.parquet``);
 - ``bundle-adjust``: align's camera was not kept by the BA (with its kept / total track
   observations);
 - ``export``: the BA kept its camera but the model does not hold it.
@@ -52,7 +54,8 @@ class FateInputs:
         aligned_cameras: ``align/cameras.parquet`` (:class:`AlignedCameraRow`).
         ba_cameras: ``bundle-adjust/cameras.parquet`` (:class:`BACameraRow`).
         localised: image id -> row of ``track/cameras.parquet`` (:class:`LocalisedCameraRow`):
-            the images align left without a camera, and whether ``track`` registered them.
+            the images align left without a camera, and whether ``track`` registered them, and
+            the aligned cameras ``track`` re-localised or dropped.
         track_observations: image id -> (rows, kept rows) of
             ``bundle-adjust/observations.parquet``; images without a row may be left out.
         exported: image ids that have an image (a camera) in the exported COLMAP model.
@@ -182,6 +185,9 @@ def image_fates(inputs: FateInputs) -> list[dict[str, Any]]:
                 "no camera in align/cameras.parquet (registered by "
                 f"{_plural('subset', registered_in)})"
             )
+        elif lrow is not None and lrow["aligned"] and not localised:
+            stage = "track"
+            reason = f"aligned camera dropped: {lrow['reason'] or 'no reason recorded'}"
         elif bcam is None:
             stage, reason = "bundle-adjust", "not in bundle-adjust/cameras.parquet"
         elif not ba_ok:

@@ -4,7 +4,8 @@ For each pair, the matches a subset's backend already verified are reused when g
 (:mod:`merg3r_flow.matching.reuse`), else the local features are matched; the matches are then
 verified with the aligned cameras and the depth of both images
 (:func:`~merg3r_flow.matching.verify.verify_with_depth_views`), or, for a pair with an image
-that ``align`` left without a camera, by a RANSAC fundamental matrix
+that ``align`` left without a camera (and, with ``fundamental_fallback``, a pair whose cameras
+reject its matches), by a RANSAC fundamental matrix
 (:func:`~merg3r_flow.matching.verify.verify_fundamental`). Features and depth maps come through
 LRU caches and verified matches leave in row groups of :data:`MATCH_ROW_GROUP`, so memory does
 not grow with the number of pairs.
@@ -52,6 +53,7 @@ def match_and_verify(
     fundamental_px: float,
     min_fundamental_inliers: int,
     out_path: Path,
+    fundamental_fallback: bool = False,
 ) -> dict[str, list[Any]]:
     """Match and verify every pair; write the verified matches to ``out_path``.
 
@@ -68,6 +70,10 @@ def match_and_verify(
         fundamental_px, min_fundamental_inliers: RANSAC fundamental matrix of pairs with an
             image that has no camera (threshold in original pixels, fewest inliers kept).
         out_path: the ``matches.parquet`` written (:class:`MatchRow`).
+        fundamental_fallback: a pair of two registered images whose cameras keep fewer than
+            ``min_fundamental_inliers`` of its matches is verified by a fundamental matrix
+            instead, when that keeps more: the matches of a camera its subset misplaced then
+            still reach the tracks, where ``track`` re-checks the camera.
 
     Returns:
         The columns of ``pairs.parquet`` (:class:`MatchPairRow`), one entry per pair, in order.
@@ -110,6 +116,9 @@ def match_and_verify(
                     images.cam_from_world[ib], images.K[ib],
                     depth.view(a), depth.view(b), verify,
                 )  # fmt: skip
+                if fundamental_fallback and v.verified < min_fundamental_inliers <= v.raw:
+                    f = verify_fundamental(xa, xb, fundamental_px, min_fundamental_inliers)
+                    v = f if f.verified > v.verified else v
             else:  # an image align left out: no camera to verify with yet
                 v = verify_fundamental(xa, xb, fundamental_px, min_fundamental_inliers)
             keep = v.mask

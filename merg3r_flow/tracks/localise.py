@@ -59,6 +59,24 @@ class LocaliseOptions(BaseModel):
         ge=1,
         description="passes: images registered in one pass add tracks for the next",
     )
+    recheck: bool = Field(
+        True,
+        description="re-check each aligned camera against the other images' tracks: "
+        "re-localise it, or drop it, when its pose disagrees with them",
+    )
+    recheck_ratio: float = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="an aligned camera is re-localised when fewer than this fraction of its "
+        "correspondences agree with its pose",
+    )
+    min_gain: float = Field(
+        1.2,
+        ge=1.0,
+        description="a re-localised pose replaces the aligned one when it has this many times "
+        "the agreeing correspondences",
+    )
 
 
 @dataclass(frozen=True)
@@ -176,6 +194,7 @@ def localise_lost_images(
     lost: dict[int, tuple[int, int]],
     options: LocaliseOptions,
     triangulation: TriangulationOptions,
+    excluded: np.ndarray | None = None,
 ) -> tuple[dict[int, dict[str, Any]], np.ndarray, np.ndarray, np.ndarray]:
     """Register the images of ``lost`` (image id -> (width, height)) against the tracks.
 
@@ -191,6 +210,8 @@ def localise_lost_images(
         lost: the images ``align`` left out, with their sizes.
         options: acceptance of a pose (``enabled``, ``rounds``, inlier thresholds).
         triangulation: DLT acceptance for tracks without depth.
+        excluded: optional [O] bool observations of registered images that stay out of the
+            tracks (a re-localised image's outliers, :mod:`merg3r_flow.tracks.recheck`).
 
     Returns:
         (rows of ``track/cameras.parquet`` by image id, cam_from_world [O, 3, 4] and K [O, 3, 3]
@@ -206,7 +227,7 @@ def localise_lost_images(
     rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, max(n_cams - 1, 0))
     reg = (images.image_ids[rows_of] == graph.image) if n_cams else np.zeros(n_obs, bool)
     cams[reg], Ks[reg] = images.cam_from_world[rows_of[reg]], images.K[rows_of[reg]]
-    active = reg.copy()
+    active = reg & ~excluded if excluded is not None else reg.copy()
     sizes = np.stack([images.width, images.height], axis=1)
     obs_of: dict[int, np.ndarray] = {}
     if n_obs:  # observations are sorted by (image, keypoint): one block per image
@@ -217,9 +238,9 @@ def localise_lost_images(
     out: dict[int, dict[str, Any]] = {}
     for image_id, (w, h) in lost.items():
         out[image_id] = {
-            "image_id": image_id, "registered": False, "cam_from_world": None, "K": None,
-            "width": int(w), "height": int(h), "correspondences": 0, "inliers": 0,
-            "round": None,
+            "image_id": image_id, "aligned": False, "agreed": None, "registered": False,
+            "cam_from_world": None, "K": None, "width": int(w), "height": int(h),
+            "correspondences": 0, "inliers": 0, "round": None,
             "reason": "no verified match with a registered image"
             if len(obs_of.get(image_id, ())) == 0 else None,
         }  # fmt: skip

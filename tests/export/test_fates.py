@@ -211,6 +211,25 @@ def test_several_reasons_of_one_stage_are_joined() -> None:
     )
 
 
+def test_an_aligned_camera_that_track_dropped_is_lost_at_track() -> None:
+    scene = _scene()
+    why = "its aligned pose (subset 0) agrees with 3 of 40 correspondences ..."
+    localised = {
+        BA_DROP: {"image_id": BA_DROP, "aligned": True, "agreed": 3, "registered": False,
+                  "cam_from_world": None, "K": None, "width": 64, "height": 48,
+                  "correspondences": 40, "inliers": 0, "round": None, "reason": why},
+        # a re-localised aligned camera stays registered (the BA kept it)
+        OK: {"image_id": OK, "aligned": True, "agreed": 20, "registered": True,
+             "cam_from_world": np.eye(3, 4).ravel().tolist(), "K": [50.0] * 9, "width": 64,
+             "height": 48, "correspondences": 40, "inliers": 38, "round": None, "reason": None},
+    }  # fmt: skip
+    rows = _by_id(image_fates(replace(scene, localised=localised)))
+    assert rows[BA_DROP]["stage"] == "track"
+    assert rows[BA_DROP]["reason"] == f"aligned camera dropped: {why}"
+    assert rows[OK]["registered"] and rows[OK]["stage"] is None
+    assert fate_counts(list(rows.values()))["unregistered_by_stage"]["track"] == 1
+
+
 def _write_scene(root: Path, scene: FateInputs) -> dict[str, Path]:
     """The hand-made scene as artifacts (through the store, with the real schemas)."""
     dirs = {s: root / s for s in ("embed", "order", "partition", "infer-subset", "align",

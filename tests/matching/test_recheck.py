@@ -1,0 +1,246 @@
+"""Re-checking the aligned cameras against the other images' tracks (leave one out):
+:func:`merg3r_flow.tracks.recheck.recheck_aligned` on a hand-made orbit with exact geometry, and
+the whole path through ``track`` -> ``bundle-adjust`` -> ``export`` on a workspace whose align
+misplaced one camera.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from merg3r_flow.geometry.rotations import so3_exp
+from merg3r_flow.results import AlignedImages
+from merg3r_flow.tracks import LocaliseOptions, build_tracks
+from merg3r_flow.tracks.recheck import agreeing, recheck_aligned
+
+K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 119.5], [0.0, 0.0, 1.0]])
+W, H = 320, 240
+
+
+def _look_at(centre: np.ndarray) -> np.ndarray:
+    """[3, 4] cam_from_world of a camera at ``centre`` looking at the origin (OpenCV axes)."""
+    z = -centre / np.linalg.norm(centre)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return np.concatenate([R, (-R @ centre)[:, None]], axis=1)
+
+
+def _orbit(n: int = 8, m: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` cameras on a circle of radius 4 around ``m`` points in a unit ball: cam_from_world
+    [n, 3, 4] and points [m, 3] (every point seen by every camera)."""
+    rng = np.random.default_rng(seed)
+    ang = np.linspace(0.0, 1.2, n)
+    cams = np.stack([_look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5])) for a in ang])
+    return cams, rng.uniform(-1.0, 1.0, (m, 3))
+
+
+def _observations(cams: np.ndarray, X: np.ndarray):
+    """Tracks over all images (keypoint k of every image is point k) with their pixels, exact
+    z-depth and unit confidence, in the graph's observation order."""
+    n, m = len(cams), len(X)
+    a, b = np.triu_indices(n, 1)
+    kp = np.arange(m)
+    graph = build_tracks(
+        np.repeat(a, m), np.tile(kp, len(a)), np.repeat(b, m), np.tile(kp, len(a)),
+        np.ones(len(a) * m),
+    )  # fmt: skip
+    x_cam = np.einsum("nij,mj->nmi", cams[:, :, :3], X) + cams[:, None, :, 3]
+    uv = x_cam @ K.T
+    xy = (uv[..., :2] / uv[..., 2:])[graph.image, graph.keypoint]
+    z = x_cam[..., 2][graph.image, graph.keypoint]
+    return graph, xy, z, np.ones_like(z)
+
+
+def _images(cams: np.ndarray) -> AlignedImages:
+    n = len(cams)
+    return AlignedImages(
+        image_ids=np.arange(n, dtype=np.int64), cam_from_world=cams.copy(),
+        K=np.repeat(K[None], n, 0), width=np.full(n, W), height=np.full(n, H),
+        primary_subset=np.zeros(n, np.int64),
+    )  # fmt: skip
+
+
+def _rotated_about_origin(cam: np.ndarray, deg: float) -> np.ndarray:
+    """The camera moved rigidly by ``deg`` degrees about the world's vertical through the
+    origin (what a subset's mapping does to a view it seats on the wrong part of an orbit)."""
+    world_from_moved = so3_exp(np.array([0.0, 0.0, np.radians(deg)]))
+    out = cam.copy()
+    out[:, :3] = cam[:, :3] @ world_from_moved.T
+    return out
+
+
+def test_agreeing_counts_the_correspondences_in_front_within_the_threshold() -> None:
+    cams, X = _orbit(1, 50)
+    x_cam = X @ cams[0, :, :3].T + cams[0, :, 3]
+    uv = x_cam @ K.T
+    xy = uv[:, :2] / uv[:, 2:]
+    xy[:10] += 20.0  # 10 far off
+    assert agreeing(cams[0], K, xy, X, 8.0).sum() == 40
+    behind = cams[0].copy()
+    behind[:, :3] *= -1  # every point behind the camera
+    assert agreeing(behind, K, xy, X, 8.0).sum() == 0
+
+
+def test_recheck_keeps_good_cameras_relocalises_a_misplaced_one_and_drops_a_wrong_one() -> None:
+    cams, X = _orbit()
+    graph, xy, z, conf = _observations(cams, X)
+    images = _images(cams)
+    images.cam_from_world[2] = _rotated_about_origin(cams[2], 40.0)  # seated 40 deg off
+    # image 5: its subset placed it 60 deg off and its keypoints match nothing the others see
+    images.cam_from_world[5] = _rotated_about_origin(cams[5], 60.0)
+    rng = np.random.default_rng(1)
+    on5 = graph.image == 5
+    xy[on5] = rng.uniform([0, 0], [W, H], (int(on5.sum()), 2))
+
+    out = recheck_aligned(graph, xy, z, conf, images, LocaliseOptions())
+    assert out.checked == 8
+    assert set(out.rows) == {2, 5}
+    moved = out.rows[2]
+    assert moved["registered"] and moved["aligned"] and moved["reason"] is None
+    assert moved["agreed"] < 0.5 * moved["correspondences"] <= moved["inliers"]
+    k2 = int(np.flatnonzero(out.images.image_ids == 2)[0])
+    pose = out.images.cam_from_world[k2]
+    np.testing.assert_allclose(pose, cams[2], atol=1e-4)
+    assert out.images.primary_subset[k2] == -1  # its subset's depth no longer used
+    dropped = out.rows[5]
+    assert not dropped["registered"] and dropped["cam_from_world"] is None
+    assert "agrees with" in dropped["reason"] and "min_inlier_ratio" in dropped["reason"]
+    assert 5 not in out.images.image_ids.tolist() and len(out.images.image_ids) == 7
+    # the good cameras are untouched, and the changed images' depth is gone
+    keep = [i for i in range(8) if i not in (2, 5)]
+    for i in keep:
+        k = int(np.flatnonzero(out.images.image_ids == i)[0])
+        np.testing.assert_array_equal(out.images.cam_from_world[k], cams[i])
+    assert np.all(out.z[(graph.image == 2) | on5] == 0) and np.all(out.z[graph.image == 0] > 0)
+    assert not out.excluded[graph.image == 2].any()  # exact pixels: every one an inlier
+
+
+def test_recheck_leaves_cameras_alone_when_off_or_without_evidence() -> None:
+    cams, X = _orbit()
+    graph, xy, z, conf = _observations(cams, X)
+    images = _images(cams)
+    images.cam_from_world[2] = _rotated_about_origin(cams[2], 40.0)
+    off = recheck_aligned(graph, xy, z, conf, images, LocaliseOptions(recheck=False))
+    assert off.rows == {} and off.checked == 0 and off.images is images
+    # without depth no track is located by another image: nothing is judged
+    none = recheck_aligned(graph, xy, np.zeros_like(z), conf, images, LocaliseOptions())
+    assert none.rows == {} and none.checked == 0
+    # a small disagreement under the re-check ratio is left as it is
+    images.cam_from_world[2] = _rotated_about_origin(cams[2], 0.05)
+    assert recheck_aligned(graph, xy, z, conf, images, LocaliseOptions()).rows == {}
+
+
+def _cli(*argv: object) -> int:
+    from merg3r_flow.cli.app import build_app, run_cli
+    from merg3r_flow.pipeline import Pipeline
+    from merg3r_flow.stages import STAGES
+
+    return run_cli(build_app(lambda: Pipeline(STAGES)), [str(a) for a in argv])
+
+
+def _auc30(w: Path, data: Path) -> float:
+    assert _cli("eval", w, "--reference", data) == 0
+    metrics = json.loads((w / "eval" / "metrics.json").read_text())
+    return float(metrics["cameras"]["auc"]["AUC@30"])
+
+
+@pytest.fixture(scope="module")
+def misplaced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A room orbit whose subsets seat about one view in five at a random pose (the simulated
+    backend's ``outlier_rate``), among them views that only that subset holds."""
+    from merg3r_flow.synth import SynthOptions, generate
+
+    root = tmp_path_factory.mktemp("recheck")
+    data = root / "data"
+    generate(
+        SynthOptions(scene="room", num_frames=30, width=160, height=120, texture_size=128, seed=5),
+        data,
+    )
+    w = root / "w"
+    w.mkdir()
+    (w / "merg3r.yaml").write_text(json.dumps({
+        "infer-subset": {"backend": "simulated",
+                         "backend_options": {"outlier_rate": 0.2, "seed": 2}},
+        "embed": {"features": "sift"}, "export": {"dense": False},
+        "partition": {"subset_size": 16},
+    }))  # fmt: skip
+    assert _cli("run", data / "images", "-w", w) == 0
+    return data, w
+
+
+def _outlier_ids(w: Path) -> set[int]:
+    """The images whose aligned camera came from a subset that seated them at a random pose."""
+    import pyarrow.parquet as pq
+
+    from merg3r_flow.artifacts import unit_dirs
+    from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
+    from merg3r_flow.store import open_zarr
+
+    wrong: set[tuple[int, int]] = set()
+    for unit in unit_dirs(w / "infer-subset", "infer-subset"):
+        _group, attrs = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
+        wrong |= {(attrs.subset_id, i) for i in json.loads(attrs.info["outlier_image_ids"])}
+    rows = pq.read_table(w / "align" / "cameras.parquet").to_pylist()
+    return {r["image_id"] for r in rows if (r["primary_subset"], r["image_id"]) in wrong}
+
+
+def test_track_relocalises_the_cameras_their_subsets_misplaced(
+    misplaced: tuple[Path, Path], tmp_path: Path
+) -> None:
+    import pyarrow.parquet as pq
+    import yaml
+
+    data, w = misplaced
+    outliers = _outlier_ids(w)
+    assert len(outliers) >= 2, outliers
+    rows = pq.read_table(w / "track" / "cameras.parquet").to_pylist()
+    checked = {r["image_id"]: r for r in rows if r["aligned"]}
+    assert set(checked) == outliers
+    for r in checked.values():
+        assert r["registered"] and r["reason"] is None and r["round"] is None
+        n = r["correspondences"]
+        assert r["agreed"] < 0.5 * n and r["inliers"] > 0.8 * n
+    summary = json.loads((w / "track" / "manifest.json").read_text())["summary"]
+    assert summary["relocalised_images"] == len(outliers) and summary["dropped_images"] == 0
+    # their matches reached the tracks through the fundamental-matrix fallback of match
+    pairs = pq.read_table(w / "match" / "pairs.parquet").to_pylist()
+    assert all(
+        any(p["fundamental"] > 0 for p in pairs if i in (p["image_a"], p["image_b"]))
+        for i in outliers
+    )
+    fates = {r["image_id"]: r for r in pq.read_table(w / "export" / "images.parquet").to_pylist()}
+    assert all(fates[i]["registered"] for i in outliers)
+    auc = _auc30(w, data)
+    assert auc > 99.0, auc
+
+    # without the re-check the misplaced cameras stay where their subsets put them
+    off = tmp_path / "w"
+    shutil.copytree(w, off)
+    config = yaml.safe_load((off / "merg3r.yaml").read_text())
+    config["track"] = {"localise": {"recheck": False}}
+    (off / "merg3r.yaml").write_text(yaml.safe_dump(config))
+    for stage in ("track", "bundle-adjust", "export"):
+        assert _cli(stage, off) == 0, stage
+    assert not any(r["aligned"] for r in pq.read_table(off / "track" / "cameras.parquet")
+                   .to_pylist())  # fmt: skip
+    assert _auc30(off, data) < auc - 5.0
+
+
+def test_leave_one_out_median_leaves_the_observation_out() -> None:
+    from merg3r_flow.tracks.recheck import leave_one_out_median
+
+    # track 0: points 1, 2, 3, 100 (x); track 1: one point and one observation without
+    track = np.array([0, 0, 0, 0, 1, 1])
+    X = np.zeros((6, 3))
+    X[:, 0] = [1.0, 2.0, 3.0, 100.0, 7.0, 0.0]
+    has = np.array([True, True, True, True, True, False])
+    med, support = leave_one_out_median(track, 2, X, has)
+    np.testing.assert_array_equal(support, [3, 3, 3, 3, 0, 1])
+    np.testing.assert_allclose(med[:4, 0], [3.0, 3.0, 2.0, 2.0])
+    assert np.isnan(med[4]).all() and med[5, 0] == 7.0

@@ -77,6 +77,14 @@ class LocaliseOptions(BaseModel):
         description="a re-localised pose replaces the aligned one when it has this many times "
         "the agreeing correspondences",
     )
+    recheck_min_ratio: float = Field(
+        0.3,
+        gt=0.0,
+        le=1.0,
+        description="fewest inliers, as a fraction of the correspondences, of a pose that "
+        "replaces an aligned camera's (it competes with the aligned pose, so it may be lower "
+        "than min_inlier_ratio)",
+    )
 
 
 @dataclass(frozen=True)
@@ -113,6 +121,7 @@ def localise_image(
     height: int,
     K_guess: np.ndarray | None,
     options: LocaliseOptions,
+    min_ratio: float | None = None,
 ) -> Localisation:
     """The pose of one image from its 2D-3D correspondences.
 
@@ -124,6 +133,9 @@ def localise_image(
             size), or None: the focal length is then estimated (P4Pf) with the principal point
             at the image centre.
         options: acceptance thresholds.
+        min_ratio: fewest inliers as a fraction of the correspondences, instead of
+            ``options.min_inlier_ratio`` (a re-check of an aligned camera passes
+            ``options.recheck_min_ratio``).
     """
     import pycolmap
 
@@ -156,11 +168,15 @@ def localise_image(
         return _failed(n, f"no absolute pose from {n} 2D-3D correspondences (RANSAC failed)")
     inliers = np.asarray(result["inlier_mask"], bool).reshape(-1)
     k = int(inliers.sum())
-    if k < options.min_inliers or k < options.min_inlier_ratio * n:
+    ratio, ratio_name = (
+        (options.min_inlier_ratio, "min_inlier_ratio") if min_ratio is None
+        else (min_ratio, "recheck_min_ratio")
+    )  # fmt: skip
+    if k < options.min_inliers or k < ratio * n:
         return _failed(
             n, f"{k} of {n} 2D-3D correspondences agree on a pose, fewer than "
-            f"max({options.min_inliers}, {options.min_inlier_ratio:g} x {n}) "
-            "(track.localise.min_inliers / min_inlier_ratio)",
+            f"max({options.min_inliers}, {ratio:g} x {n}) "
+            f"(track.localise.min_inliers / {ratio_name})",
         )  # fmt: skip
     f = float(np.asarray(camera.params, np.float64)[0])
     if not (np.isfinite(f) and f > 0):

@@ -13,8 +13,10 @@ camera. Then:
 - at least ``recheck_ratio`` of the correspondences agree: the camera is kept as aligned;
 - else an absolute pose is estimated from the same 2D-3D correspondences
   (:func:`~merg3r_flow.tracks.localise.localise_image`, from the aligned intrinsics); when it is
-  accepted and has at least ``min_gain`` times as many inliers as the aligned pose has agreeing
-  correspondences, it replaces the aligned pose (*re-localised*);
+  accepted (at least ``min_inliers`` inliers making up ``recheck_min_ratio`` of the
+  correspondences: it competes with the aligned pose, so the floor is lower than for an image
+  align left out) and has at least ``min_gain`` times as many inliers as the aligned pose has
+  agreeing correspondences, it replaces the aligned pose (*re-localised*);
 - else, when fewer than ``min_inlier_ratio`` of the correspondences agree (the acceptance rule
   of an image ``align`` left out), the camera is *dropped*, with the reason;
 - an image with fewer than ``min_inliers`` correspondences is kept: too little evidence to
@@ -176,7 +178,7 @@ def recheck_aligned(
         if agree >= options.recheck_ratio * n:
             continue
         w_img, h_img = int(images.width[k]), int(images.height[k])
-        result = localise_image(xy[o], P, w_img, h_img, Ks[k], options)
+        result = localise_image(xy[o], P, w_img, h_img, Ks[k], options, options.recheck_min_ratio)
         found = int(result.inliers.sum())
         row: dict[str, Any] = {
             "image_id": int(image_id), "aligned": True, "agreed": agree, "width": w_img,

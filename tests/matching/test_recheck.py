@@ -244,3 +244,28 @@ def test_leave_one_out_median_leaves_the_observation_out() -> None:
     np.testing.assert_array_equal(support, [3, 3, 3, 3, 0, 1])
     np.testing.assert_allclose(med[:4, 0], [3.0, 3.0, 2.0, 2.0])
     assert np.isnan(med[4]).all() and med[5, 0] == 7.0
+
+
+@pytest.mark.parametrize("floor", [0.3, 0.5])
+def test_a_replacing_pose_needs_recheck_min_ratio_not_min_inlier_ratio(floor: float) -> None:
+    """Image 2 is misplaced and 60% of its matches are wrong: the pose found from the rest
+    (about 40% inliers) replaces the aligned one above ``recheck_min_ratio``, else the camera
+    is dropped."""
+    cams, X = _orbit()
+    graph, xy, z, conf = _observations(cams, X)
+    images = _images(cams)
+    images.cam_from_world[2] = _rotated_about_origin(cams[2], 40.0)
+    on2 = np.flatnonzero(graph.image == 2)
+    rng = np.random.default_rng(4)
+    wrong = rng.choice(on2, int(0.6 * len(on2)), replace=False)
+    xy[wrong] = rng.uniform([0, 0], [W, H], (len(wrong), 2))
+    out = recheck_aligned(graph, xy, z, conf, images, LocaliseOptions(recheck_min_ratio=floor))
+    row = out.rows[2]
+    if floor == 0.3:
+        assert row["registered"] and 0.3 < row["inliers"] / row["correspondences"] < 0.5
+        k2 = int(np.flatnonzero(out.images.image_ids == 2)[0])
+        np.testing.assert_allclose(out.images.cam_from_world[k2], cams[2], atol=1e-3)
+        assert out.excluded[wrong].all()  # the wrong matches leave the tracks
+    else:
+        assert not row["registered"] and "recheck_min_ratio" in row["reason"]
+        assert 2 not in out.images.image_ids.tolist()

@@ -12,7 +12,8 @@ camera. Then:
 
 - at least ``recheck_ratio`` of the correspondences agree: the camera is kept as aligned;
 - else an absolute pose is estimated from the same 2D-3D correspondences
-  (:func:`~merg3r_flow.tracks.localise.localise_image`, from the aligned intrinsics); when it is
+  (:func:`~merg3r_flow.tracks.localise.localise_image`, from the aligned intrinsics and with the
+  focal length estimated afresh, P4Pf, whichever has more inliers); when it is
   accepted (at least ``min_inliers`` inliers making up ``recheck_min_ratio`` of the
   correspondences: it competes with the aligned pose, so the floor is lower than for an image
   align left out) and has at least ``min_gain`` times as many inliers as the aligned pose has
@@ -178,7 +179,15 @@ def recheck_aligned(
         if agree >= options.recheck_ratio * n:
             continue
         w_img, h_img = int(images.width[k]), int(images.height[k])
-        result = localise_image(xy[o], P, w_img, h_img, Ks[k], options, options.recheck_min_ratio)
+        # the subset that misplaced the camera also estimated its intrinsics: the focal length
+        # is estimated afresh too (P4Pf), and the pose with more inliers is kept
+        result = max(
+            (
+                localise_image(xy[o], P, w_img, h_img, guess, options, options.recheck_min_ratio)
+                for guess in (Ks[k], None)
+            ),
+            key=lambda r: int(r.inliers.sum()),
+        )
         found = int(result.inliers.sum())
         row: dict[str, Any] = {
             "image_id": int(image_id), "aligned": True, "agreed": agree, "width": w_img,

@@ -18,8 +18,10 @@ camera. Then:
   correspondences: it competes with the aligned pose, so the floor is lower than for an image
   align left out) and has at least ``min_gain`` times as many inliers as the aligned pose has
   agreeing correspondences, it replaces the aligned pose (*re-localised*);
-- else, when fewer than ``min_inlier_ratio`` of the correspondences agree (the acceptance rule
-  of an image ``align`` left out), the camera is *dropped*, with the reason;
+- else the camera is kept when at least ``recheck_min_ratio`` of its correspondences agree with
+  its pose (no pose explains them clearly better: on a symmetric or repetitive scene, a good
+  camera's correspondences include many wrong matches), and *dropped*, with the reason, when
+  fewer do (no pose explains its correspondences);
 - an image with fewer than ``min_inliers`` correspondences is kept: too little evidence to
   overrule its subset.
 
@@ -203,7 +205,7 @@ def recheck_aligned(
                 registered=True, cam_from_world=_flat(result.cam_from_world), K=_flat(result.K),
                 inliers=found, reason=None,
             )  # fmt: skip
-        elif agree < options.min_inlier_ratio * n:
+        elif agree < options.recheck_min_ratio * n:
             dropped[k] = True
             z[lo:hi] = 0.0
             why = result.reason if not result.ok else (
@@ -213,7 +215,7 @@ def recheck_aligned(
                 registered=False, cam_from_world=None, K=None, inliers=0,
                 reason=f"its aligned pose (subset {int(images.primary_subset[k])}) agrees with "
                 f"{agree} of {n} correspondences with the other images' tracks, fewer than "
-                f"{options.min_inlier_ratio:g} x {n} (track.localise.min_inlier_ratio), and "
+                f"{options.recheck_min_ratio:g} x {n} (track.localise.recheck_min_ratio), and "
                 f"re-localising it failed: {why}",
             )  # fmt: skip
         else:

@@ -110,7 +110,7 @@ def test_recheck_keeps_good_cameras_relocalises_a_misplaced_one_and_drops_a_wron
     assert out.images.primary_subset[k2] == -1  # its subset's depth no longer used
     dropped = out.rows[5]
     assert not dropped["registered"] and dropped["cam_from_world"] is None
-    assert "agrees with" in dropped["reason"] and "min_inlier_ratio" in dropped["reason"]
+    assert "agrees with" in dropped["reason"] and "recheck_min_ratio" in dropped["reason"]
     assert 5 not in out.images.image_ids.tolist() and len(out.images.image_ids) == 7
     # the good cameras are untouched, and the changed images' depth is gone
     keep = [i for i in range(8) if i not in (2, 5)]
@@ -269,3 +269,19 @@ def test_a_replacing_pose_needs_recheck_min_ratio_not_min_inlier_ratio(floor: fl
     else:
         assert not row["registered"] and "recheck_min_ratio" in row["reason"]
         assert 2 not in out.images.image_ids.tolist()
+
+
+def test_a_well_placed_camera_with_many_wrong_matches_is_kept() -> None:
+    """Image 3 is where it should be but 55% of its matches are wrong (a symmetric scene):
+    its pose agrees with under half of its correspondences, no pose does clearly better, and it
+    stays as aligned."""
+    cams, X = _orbit()
+    graph, xy, z, conf = _observations(cams, X)
+    images = _images(cams)
+    on3 = np.flatnonzero(graph.image == 3)
+    rng = np.random.default_rng(7)
+    wrong = rng.choice(on3, int(0.55 * len(on3)), replace=False)
+    xy[wrong] = rng.uniform([0, 0], [W, H], (len(wrong), 2))
+    out = recheck_aligned(graph, xy, z, conf, images, LocaliseOptions())
+    assert out.rows == {} and out.checked == 8
+    np.testing.assert_array_equal(out.images.cam_from_world, cams)

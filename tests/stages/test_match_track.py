@@ -166,12 +166,21 @@ def test_match_tables_follow_the_pair_rule(scene: tuple[Path, Path]) -> None:
     for p in pairs:
         assert {p["image_a"], p["image_b"]} <= subset_of[p["subset"]] & registered
         assert 0 <= p["verified_matches"] <= p["raw_matches"]
-        assert p["verified_matches"] == p["bidirectional"] + p["one_way"] + p["epipolar"]
+        by_cameras = p["bidirectional"] + p["one_way"] + p["epipolar"]
+        assert p["verified_matches"] == by_cameras + p["fundamental"]
+        # the fundamental-matrix fallback replaces a camera verification that kept too few
+        assert p["fundamental"] == 0 or (by_cameras == 0 and p["fundamental"] >= 15)
 
     matches = read_table(w / "match" / "matches.parquet", MatchRow)
     assert matches.num_rows == sum(p["verified_matches"] for p in pairs) > 0
     m = {k: matches.column(k).to_numpy() for k in matches.column_names}
-    assert np.all(m["error"] < 8.0) and np.all(m["method"] == 2)  # dense depth: two-way
+    by_f = {(p["image_a"], p["image_b"]) for p in pairs if p["fundamental"] > 0}
+    from_f = np.array(
+        [(a, b) in by_f for a, b in zip(m["image_a"], m["image_b"], strict=True)], dtype=bool
+    )
+    # dense depth: two-way; a pair the cameras rejected is verified by F instead (method 3)
+    assert np.all(m["method"][~from_f] == 2) and np.all(m["method"][from_f] == 3)
+    assert np.all(m["error"][~from_f] < 8.0)
     assert set(zip(m["image_a"].tolist(), m["image_b"].tolist(), strict=True)) <= set(keys)
     for a, b, ka, kb in zip(m["image_a"], m["image_b"], m["kp_a"], m["kp_b"], strict=True):
         assert 0 <= ka < len(kps[a]) and 0 <= kb < len(kps[b])

@@ -35,6 +35,7 @@ from merg3r_flow.lock import stage_lock
 from merg3r_flow.manifests import (
     RunOutcome,
     build_manifest,
+    check_declared,
     hash_outputs,
     incomplete_manifest,
     now,
@@ -299,6 +300,7 @@ def run_fanned(
                         summary[key] = summary.get(key, 0) + value
         if spec.combine_units is not None:
             summary.update(spec.combine_units(unit_summaries))
+        check_declared(spec, list(outputs))
         inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
         inputs.update(external)
         manifest = build_manifest(

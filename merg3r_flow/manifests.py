@@ -15,6 +15,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from merg3r_flow import __version__
+from merg3r_flow.artifacts import Declares, output_problems
 from merg3r_flow.config import params_dict
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.pipeline import StageResult
@@ -36,6 +37,25 @@ class RunOutcome:
 def now() -> datetime:
     """The current time, as manifests record it (timezone-aware UTC)."""
     return datetime.now(UTC)
+
+
+def check_declared(spec: Declares, relpaths: list[str]) -> None:
+    """Refuse to record outputs that disagree with the stage's ``StageSpec.outputs`` (an
+    undeclared file, or a declared one not written): a bug of the stage, not of the input, so
+    the manifest is not written and the stage stays unfinished. Stages that declare no outputs
+    (test pipelines) are not checked.
+
+    Raises:
+        RuntimeError: the disagreements, one per line.
+    """
+    if not spec.outputs:
+        return
+    problems = output_problems(spec, relpaths)
+    if problems:
+        raise RuntimeError(
+            "a stage recorded outputs that its StageSpec does not declare (a bug):\n"
+            + "\n".join(problems)
+        )
 
 
 def hash_outputs(directory: Path, outputs: list[str], what: str) -> dict[str, OutputRecord]:

@@ -17,7 +17,7 @@ from merg3r_flow.fanout import run_fanned, unit_state
 from merg3r_flow.hashing import canonical_json, hash_json
 from merg3r_flow.linked_defaults import defaults_lines
 from merg3r_flow.lock import stage_lock
-from merg3r_flow.manifests import RunOutcome, build_manifest, hash_outputs, now
+from merg3r_flow.manifests import RunOutcome, build_manifest, check_declared, hash_outputs, now
 from merg3r_flow.params import resolve_stage_params, resolve_with_defaults
 from merg3r_flow.pipeline import Pipeline, StageContext, Unit
 from merg3r_flow.resources import ResourceMonitor
@@ -119,6 +119,7 @@ def run_stage(
         assert spec.run is not None
         with ResourceMonitor() as monitor:
             result = spec.run(context)
+        check_declared(spec, list(result.outputs))
         inputs = {up: upstream[up].manifest.output_hash for up in spec.upstream}  # type: ignore[union-attr]
         inputs.update(external)
         manifest = build_manifest(

@@ -346,3 +346,22 @@ def test_path_or_keyword_fields_resolve_from_the_config_folder(tmp_path: Path) -
     assert got.source == "EXIF"
     got = resolve_params(P, "s", {}, {"source": "rel/cams"}, base_dir=base)
     assert got.source == "rel/cams"
+
+
+def test_outputs_must_be_the_declared_ones(ws: Workspace) -> None:
+    """A stage that records an output its StageSpec does not declare (or misses a declared
+    one) fails and writes no manifest; declaring it makes the same run pass."""
+    import dataclasses
+
+    from merg3r_flow.artifacts import ArtifactSpec
+    from merg3r_flow.pipeline import Pipeline
+
+    pipe = toy.toy_pipeline()
+    a = pipe.get("a")
+    wrong = dataclasses.replace(a, outputs=(ArtifactSpec("other", "other.zarr", "file"),))
+    with pytest.raises(RuntimeError, match=r"values\.zarr matches 0 declared") as info:
+        run_stage(ws, Pipeline((wrong, *pipe.stages[1:])), "a")
+    assert "declared other.zarr was not written" in str(info.value)
+    assert not ws.manifest_path("a").exists()
+    right = dataclasses.replace(a, outputs=(ArtifactSpec("values", "values.zarr", "file"),))
+    assert run_stage(ws, Pipeline((right, *pipe.stages[1:])), "a").ran

@@ -49,7 +49,7 @@ from merg3r_flow.pipeline import default_pipeline
 STAGES = list(default_pipeline().names)
 REPO = Path(__file__).resolve().parents[1]
 FAST = [
-    "--model", "simulated",
+    "--backend", "simulated",
     "--set", "embed.backend=histogram",
     "--set", "partition.subset_size=6",
     "--set", "partition.overlap=2",

@@ -18,7 +18,7 @@ from typing import Any
 
 from merg3r_flow.errors import InputError
 from merg3r_flow.pipeline import Pipeline
-from merg3r_flow.workflow import Log, StageReport, merge_overrides, run_pipeline
+from merg3r_flow.run_pipeline import Log, StageReport, merge_overrides, run_pipeline
 from merg3r_flow.workspace import Workspace
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from pydantic import BaseModel
 
@@ -18,21 +18,24 @@ from merg3r_flow.devices import DeviceDefault
 from merg3r_flow.linked_defaults import LinkedDefault
 from merg3r_flow.workspace import Workspace
 
+#: the params model of a stage (``StageContext[P].params``)
+P = TypeVar("P", bound=BaseModel)
+
 
 @dataclass
-class StageContext:
-    """What a stage's ``run`` function receives.
+class StageContext(Generic[P]):
+    """What a stage's ``run`` function receives (``StageContext[TrackParams]``: typed params).
 
     Attributes:
         workspace: the scene workspace.
-        params: the resolved parameters (the stage's params model).
+        params: the resolved parameters (an instance of the stage's params model).
         out_dir: the directory the stage writes its artifacts into (``W/<stage>``).
         inputs: the upstream stages' directories by stage name.
         device: the requested torch device ('cpu', 'cuda:0', ...), or None for the default.
     """
 
     workspace: Workspace
-    params: Any
+    params: P
     out_dir: Path
     inputs: dict[str, Path]
     device: str | None = None

@@ -88,7 +88,7 @@ def no_frame_message(infer_dir: Path, views: dict[int, Any], workspace: Path) ->
     )
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[AlignParams]) -> StageResult:
     import numpy as np
 
     from merg3r_flow.align.fuse import CameraEstimates, fuse_cameras, subset_cameras_to_world
@@ -106,7 +106,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.schemas.artifacts import CatalogRow, SubsetPredictionGroup
     from merg3r_flow.store import open_zarr, read_table, write_rows
 
-    params: AlignParams = ctx.params
+    params = ctx.params
     views: dict[int, SubsetView] = {}
     for unit_dir in unit_dirs(ctx.inputs["infer-subset"], "infer-subset"):
         prediction = artifact_path(unit_dir, "infer-subset", "prediction")

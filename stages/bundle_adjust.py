@@ -121,7 +121,9 @@ def _mean_by(index: np.ndarray, values: np.ndarray, size: int) -> tuple[np.ndarr
         return counts, sums / counts
 
 
-def _known_intrinsics(ctx: StageContext, params: BundleAdjustParams, images: Any) -> Any:
+def _known_intrinsics(
+    ctx: StageContext[BundleAdjustParams], params: BundleAdjustParams, images: Any
+) -> Any:
     from merg3r_flow.bundle import intrinsics_from_colmap, intrinsics_from_exif
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.schemas.artifacts import CatalogRow
@@ -142,7 +144,7 @@ def _known_intrinsics(ctx: StageContext, params: BundleAdjustParams, images: Any
     )  # fmt: skip
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
     from merg3r_flow.bundle import BAProblem, bundle_adjust, error_stats
     from merg3r_flow.errors import InputError
     from merg3r_flow.features.base import resolve_torch_device
@@ -152,7 +154,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.schemas.matching import ObservationRow, TrackRow
     from merg3r_flow.store import read_table, write_json, write_rows, write_table
 
-    params: BundleAdjustParams = ctx.params
+    params = ctx.params
     obs_path = ctx.input_path("track", "observations")
     obs = read_table(obs_path, ObservationRow)
     tracks = read_table(ctx.input_path("track", "tracks"), TrackRow)

@@ -170,7 +170,7 @@ def feature_options(params: EmbedParams, device: str | None) -> Any:
     )
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[EmbedParams]) -> StageResult:
     """Catalogue, then describe the usable images in batches into a Zarr array."""
     import numpy as np
 
@@ -182,7 +182,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.store import write_table, zarr_writer
 
-    params: EmbedParams = ctx.params
+    params = ctx.params
     source = _require_images(params)
     local = BACKENDS[params.backend].from_local_features
     resolved_options = backend_options(params.backend, params.backend_options)

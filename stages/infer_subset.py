@@ -65,7 +65,7 @@ class InferSubsetParams(BaseModel):
         return self
 
 
-def list_units(ctx: StageContext) -> list[Unit]:
+def list_units(ctx: StageContext[InferSubsetParams]) -> list[Unit]:
     """One unit per subset, fingerprinted by its images' ids and content hashes."""
     from merg3r_flow.backends.base import SubsetInput
     from merg3r_flow.backends.registry import backend_options
@@ -77,7 +77,7 @@ def list_units(ctx: StageContext) -> list[Unit]:
     from merg3r_flow.store import open_zarr, read_table
 
     embed = ctx.inputs["embed"]
-    params: InferSubsetParams = ctx.params
+    params = ctx.params
     options = backend_options(params.backend, params.backend_options)
     # a backend that reconstructs from embed's local features depends on how they were
     # extracted: the extractor and its options join every unit's fingerprint (the features of
@@ -150,13 +150,13 @@ def sanitize(pred: Any) -> int:
     return dropped
 
 
-def run_unit(ctx: StageContext, unit: Unit, out_dir: Path) -> StageResult:
+def run_unit(ctx: StageContext[InferSubsetParams], unit: Unit, out_dir: Path) -> StageResult:
     """Reconstruct one subset and write its prediction group."""
     from merg3r_flow.backends.base import intrinsics_to_original
     from merg3r_flow.backends.registry import backend_options, create_backend
     from merg3r_flow.store import write_zarr
 
-    params: InferSubsetParams = ctx.params
+    params = ctx.params
     options = backend_options(params.backend, params.backend_options)
     backend = create_backend(params.backend, options)
     # scratch named like a temporary of the unit folder: removed below, or swept under the

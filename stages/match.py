@@ -138,7 +138,7 @@ def weights_fingerprint(params: MatchParams) -> Mapping[str, str]:
     return out
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[MatchParams]) -> StageResult:
     from merg3r_flow.errors import InputError
     from merg3r_flow.features.base import resolve_torch_device
     from merg3r_flow.matching import VerifyOptions, make_matcher
@@ -147,7 +147,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.matching.selection import lost_images, select_lost_pairs, select_pairs
     from merg3r_flow.store import write_table
 
-    params: MatchParams = ctx.params
+    params = ctx.params
     feats = FeatureStore(features_path(ctx.inputs["embed"]), params.cache_images)
     features = feats.attrs.extractor
     # sift runs on the CPU in numpy and OpenCV: no torch import for it

@@ -43,7 +43,9 @@ class OrderParams(OrderOptions):
     mnn_candidates: int = Field(30, ge=2, description="candidate partners per image for 'mnn'")
 
 
-def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray) -> TopKGraph:
+def mnn_graph(
+    ctx: StageContext[OrderParams], descriptors: np.ndarray, image_ids: np.ndarray
+) -> TopKGraph:
     """Top candidates by cosine, rescored with the backend's mutual-NN patch score.
 
     Rows are re-sorted by the blended score; pairs outside the candidates count as unrelated.
@@ -58,7 +60,7 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
     from merg3r_flow.schemas.artifacts import CatalogRow, DescriptorsGroup
     from merg3r_flow.store import open_zarr, read_table
 
-    params: OrderParams = ctx.params
+    params = ctx.params
     _group, attrs = open_zarr(ctx.input_path("embed", "descriptors"), DescriptorsGroup)
     backend = create_backend(attrs.backend, attrs.backend_options)
     if not isinstance(backend, PairRescorer):
@@ -88,13 +90,13 @@ def mnn_graph(ctx: StageContext, descriptors: np.ndarray, image_ids: np.ndarray)
     return TopKGraph(graph.indices[rows, order], scores[rows, order])
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[OrderParams]) -> StageResult:
     from merg3r_flow.ordering.order import order_from_similarity, order_images
     from merg3r_flow.ordering.similarity import similarity_matrix, topk_graph
     from merg3r_flow.schemas.artifacts import DescriptorsGroup
     from merg3r_flow.store import open_zarr, write_table, write_zarr
 
-    params: OrderParams = ctx.params
+    params = ctx.params
     group, _attrs = open_zarr(ctx.input_path("embed", "descriptors"), DescriptorsGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
     descriptors = np.asarray(group["descriptors"][:], np.float32)

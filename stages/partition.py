@@ -57,7 +57,7 @@ def _why(strategy: str) -> str:
     return f"{strategy} subsets for this backend; --set partition.strategy=sliding to force"
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[PartitionParams]) -> StageResult:
     import numpy as np
 
     from merg3r_flow.ordering.similarity import TopKGraph
@@ -65,7 +65,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.schemas.artifacts import OrderRow, SimilarityGroup, SubsetRow
     from merg3r_flow.store import open_zarr, read_table, write_table
 
-    params: PartitionParams = ctx.params
+    params = ctx.params
     if params.strategy == "auto":
         raise ConfigError(
             "partition.strategy is 'auto': resolve it with the stage's linked defaults"

@@ -76,7 +76,7 @@ class TrackParams(BaseModel):
     )
 
 
-def run(ctx: StageContext) -> StageResult:
+def run(ctx: StageContext[TrackParams]) -> StageResult:
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.features.store import FeatureStore, features_path
     from merg3r_flow.matching.depth_source import DepthSource
@@ -90,7 +90,7 @@ def run(ctx: StageContext) -> StageResult:
     from merg3r_flow.tracks.positions import FROM_DEPTH
     from merg3r_flow.tracks.recheck import recheck_aligned
 
-    params: TrackParams = ctx.params
+    params = ctx.params
     matches = read_table(ctx.input_path("match", "matches"), MatchRow)
     col = {k: matches.column(k).to_numpy() for k in ("image_a", "kp_a", "image_b", "kp_b")}
     graph = build_tracks(

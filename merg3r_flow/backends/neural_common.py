@@ -1,5 +1,6 @@
 """What the neural backends (``vggt``, ``pi3``) share: finding and loading weights offline,
-choosing the device and precision, and building the model's image batch.
+choosing the device and precision, building the model's image batch, and the backend skeleton
+(:class:`NeuralBackend`: one model load per process, then per subset one forward pass).
 
 Weights are never downloaded. They come from ``weights`` (a file: ``.safetensors`` preferred,
 ``.pt``/``.pth`` loaded with ``torch.load(weights_only=True)``, never an arbitrary pickle; or a
@@ -19,7 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from merg3r_flow.backends.base import SubsetInput
+from merg3r_flow.backends.base import SubsetInput, SubsetPrediction
 from merg3r_flow.backends.convert import FrameLayout
 from merg3r_flow.errors import ConfigError, InputError
 from merg3r_flow.imageio import load_rgb
@@ -268,3 +269,113 @@ def run_model(model: Any, images: np.ndarray, device: str, precision: Precision)
     return {
         k: v.detach().float().cpu().numpy() if torch.is_tensor(v) else v for k, v in raw.items()
     }
+
+
+class NeuralBackend:
+    """The skeleton of a feed-forward geometry backend (``vggt``, ``pi3``): one model load per
+    process, then per subset: layouts, image batch, one forward pass, conversion.
+
+    A subclass sets ``name`` (the backend), ``package`` (the distribution whose version is
+    recorded), ``resample`` and ``fill`` (how frames are resized and padded), and implements
+    :meth:`layouts` (each frame's preprocessing geometry), :meth:`build_model` (the official
+    network, before its weights), :meth:`convert_outputs` (the contract prediction from the
+    network's outputs) and, where they differ from the defaults, :attr:`hub_repo`,
+    :meth:`how_to_get` and ``allow_unexpected_weights``.
+
+    Args:
+        options: the backend's options (``weights``, ``cache_dir``, ``precision`` at least).
+        model: an already built model to use instead of the official package and weights (for
+            tests and callers holding a model).
+    """
+
+    name: str = ""
+    package: str = ""
+    resample: Literal["bicubic", "lanczos"] = "bicubic"
+    fill: float = 1.0
+    #: weights may hold tensors the network built here does not (e.g. a branch left out)
+    allow_unexpected_weights: bool = False
+
+    def __init__(self, options: Any, model: Any | None = None) -> None:
+        self.options = options
+        self._model = model
+        self._device: str | None = None
+        self._injected = model is not None
+        self._weights_path: Path | None = None
+        self._weights_hash = ""
+
+    @property
+    def hub_repo(self) -> str:
+        """The Hugging Face repository looked up in the local cache when ``weights`` is None."""
+        return str(self.options.hub_repo)
+
+    def how_to_get(self) -> str:
+        """How a user gets the weights, for the error when they are missing."""
+        repo = self.hub_repo
+        return (
+            f"run `hf download {repo} model.safetensors` on a machine with network (fills the "
+            f"Hugging Face cache) or download https://huggingface.co/{repo}/resolve/main/"
+            "model.safetensors and set weights=PATH"
+        )
+
+    def build_model(self) -> Any:
+        """The official network without its weights (imports the optional package)."""
+        raise NotImplementedError
+
+    def layouts(self, subset: SubsetInput) -> list[FrameLayout]:
+        """Each frame's preprocessing geometry."""
+        raise NotImplementedError
+
+    def convert_outputs(
+        self, out: dict[str, Any], layouts: list[FrameLayout], version: str
+    ) -> SubsetPrediction:
+        """The contract prediction from the network's outputs (numpy, batch axis first)."""
+        raise NotImplementedError
+
+    def load_model(self, device: str) -> Any:
+        """The model on ``device``: the injected one, or the official one with its weights
+        (loaded once per process, moved only when the device changes)."""
+        from merg3r_flow.hashing import hash_file
+
+        if self._model is None:
+            o = self.options
+            path = resolve_weights(o.weights, self.hub_repo, self.name, self.how_to_get(),
+                                   o.cache_dir)  # fmt: skip
+            import_torch()
+            model = self.build_model()
+            apply_state_dict(
+                model, load_state_dict(path, self.name), path, self.name,
+                allow_unexpected=self.allow_unexpected_weights,
+            )  # fmt: skip
+            self._model = model.eval()
+            self._weights_path = path
+            self._weights_hash = hash_file(path)
+        if self._device != device and hasattr(self._model, "to"):
+            self._model = self._model.to(device)
+        self._device = device
+        return self._model
+
+    def predict(self, subset: SubsetInput, device: str | None = None) -> SubsetPrediction:
+        """Reconstruct one subset: layouts, the image batch, one forward pass, conversion."""
+        from merg3r_flow.backends.base import empty_prediction
+
+        version = package_version(self.package) if not self._injected else "injected"
+        if len(subset) == 0:
+            return empty_prediction(0, 0, 0, self.name, version)
+        dev = resolve_device(device)
+        layouts = self.layouts(subset)
+        model = self.load_model(dev)
+        images = load_frames(subset, layouts, self.resample, fill=self.fill)
+        out = run_model(model, images, dev, self.options.precision)
+        return self.convert_outputs(out, layouts, version)
+
+    def run_info(self, canvas: tuple[int, int], **extra: float | int | str) -> dict:
+        """``SubsetPrediction.info``: the model input size, ``extra``, the weights file and the
+        device."""
+        info: dict[str, float | int | str] = {
+            "image_width": canvas[0], "image_height": canvas[1], **extra,
+        }  # fmt: skip
+        if self._weights_path is not None:
+            info["weights"] = str(self._weights_path)
+        if self._device is not None:
+            info["device"] = self._device
+        return info

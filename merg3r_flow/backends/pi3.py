@@ -35,8 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.backends import convert
 from merg3r_flow.backends import neural_common as nc
-from merg3r_flow.backends.base import SubsetInput, SubsetPrediction, empty_prediction
-from merg3r_flow.hashing import hash_file
+from merg3r_flow.backends.base import SubsetInput, SubsetPrediction
 
 INSTALL_HINT = "git+https://github.com/yyfz/Pi3 (or clone it and pip install -e .)"
 """``pip install`` argument of the official package."""
@@ -91,15 +90,7 @@ class Options(BaseModel):
     )
 
 
-def _how_to_get(repo: str) -> str:
-    return (
-        f"run `hf download {repo} model.safetensors` on a machine with network (fills the "
-        f"Hugging Face cache) or download https://huggingface.co/{repo}/resolve/main/"
-        "model.safetensors and set weights=PATH"
-    )
-
-
-class Backend:
+class Backend(nc.NeuralBackend):
     """Pi3 / Pi3X geometry backend (see the module docstring).
 
     Args:
@@ -112,48 +103,25 @@ class Backend:
     """
 
     name = "pi3"
+    package = "pi3"
+    resample = "lanczos"
 
     def __init__(self, options: Options | None = None, model: Any | None = None) -> None:
-        self.options = options or Options()
-        self._model = model
-        self._device: str | None = None
-        self._injected = model is not None
-        self._weights_path: Path | None = None
-        self._weights_hash = ""
+        super().__init__(options or Options(), model)
+        # Pi3X's weights hold its multimodal branch, which is not built here
+        self.allow_unexpected_weights = self.options.variant == "pi3x"
 
     @property
     def hub_repo(self) -> str:
         """The hub repository looked up in the cache."""
         return self.options.hub_repo or HUB_REPOS[self.options.variant]
 
-    def _load_model(self, device: str) -> Any:
-        """The model on ``device``: the injected one, or the official one with its weights."""
-        if self._model is None:
-            o = self.options
-            path = nc.resolve_weights(
-                o.weights, self.hub_repo, self.name, _how_to_get(self.hub_repo), o.cache_dir
-            )
-            nc.import_torch()
-            if o.variant == "pi3x":
-                module = nc.import_optional("pi3.models.pi3x", self.name, INSTALL_HINT)
-                model = module.Pi3X(use_multimodal=False)
-            else:
-                module = nc.import_optional("pi3.models.pi3", self.name, INSTALL_HINT)
-                model = module.Pi3()
-            nc.apply_state_dict(
-                model,
-                nc.load_state_dict(path, self.name),
-                path,
-                self.name,
-                allow_unexpected=o.variant == "pi3x",
-            )
-            self._model = model.eval()
-            self._weights_path = path
-            self._weights_hash = hash_file(path)
-        if self._device != device and hasattr(self._model, "to"):
-            self._model = self._model.to(device)
-        self._device = device
-        return self._model
+    def build_model(self) -> Any:
+        """The official Pi3X (without its multimodal branch) or Pi3 (without weights)."""
+        if self.options.variant == "pi3x":
+            module = nc.import_optional("pi3.models.pi3x", self.name, INSTALL_HINT)
+            return module.Pi3X(use_multimodal=False)
+        return nc.import_optional("pi3.models.pi3", self.name, INSTALL_HINT).Pi3()
 
     def layouts(self, subset: SubsetInput) -> list[convert.FrameLayout]:
         """Each frame's preprocessing geometry (one size for the batch, from the first image)."""
@@ -162,18 +130,6 @@ class Backend:
             int(sizes[0, 0]), int(sizes[0, 1]), self.options.pixel_limit
         )
         return [convert.pi3_frame_layout(int(w), int(h), target) for w, h in sizes]
-
-    def predict(self, subset: SubsetInput, device: str | None = None) -> SubsetPrediction:
-        """Reconstruct one subset (see the module docstring)."""
-        version = nc.package_version("pi3") if not self._injected else "injected"
-        if len(subset) == 0:
-            return empty_prediction(0, 0, 0, self.name, version)
-        dev = nc.resolve_device(device)
-        layouts = self.layouts(subset)
-        model = self._load_model(dev)
-        images = nc.load_frames(subset, layouts, "lanczos")
-        out = nc.run_model(model, images, dev, self.options.precision)
-        return self.convert_outputs(out, layouts, version)
 
     def convert_outputs(
         self, out: dict[str, Any], layouts: list[convert.FrameLayout], version: str
@@ -208,16 +164,7 @@ class Backend:
             None,
             o.min_confidence,
         )
-        info: dict[str, float | int | str] = {
-            "image_width": W,
-            "image_height": H,
-            "variant": o.variant,
-            "hub_repo": self.hub_repo,
-        }
-        if self._weights_path is not None:
-            info["weights"] = str(self._weights_path)
-        if self._device is not None:
-            info["device"] = self._device
+        info = self.run_info((W, H), variant=o.variant, hub_repo=self.hub_repo)
         return SubsetPrediction(
             cam_from_world=P,
             K=Kc,

@@ -34,9 +34,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.backends import convert
 from merg3r_flow.backends import neural_common as nc
-from merg3r_flow.backends.base import SubsetInput, SubsetPrediction, empty_prediction
+from merg3r_flow.backends.base import SubsetInput, SubsetPrediction
 from merg3r_flow.errors import ConfigError
-from merg3r_flow.hashing import hash_file
 
 INSTALL_HINT = "git+https://github.com/facebookresearch/vggt"
 """``pip install`` argument of the official package."""
@@ -88,15 +87,7 @@ class Options(BaseModel):
     )
 
 
-_HOW_TO_GET = (
-    "run `hf download facebook/VGGT-1B model.safetensors` on a machine with network (fills the "
-    "Hugging Face cache) or download "
-    "https://huggingface.co/facebook/VGGT-1B/resolve/main/model.safetensors and set "
-    "weights=PATH"
-)
-
-
-class Backend:
+class Backend(nc.NeuralBackend):
     """VGGT geometry backend (see the module docstring).
 
     Args:
@@ -109,41 +100,21 @@ class Backend:
     """
 
     name = "vggt"
+    package = "vggt"
+    resample = "bicubic"
+    fill = 1.0  # VGGT pads with white
 
     def __init__(self, options: Options | None = None, model: Any | None = None) -> None:
-        self.options = options or Options()
+        super().__init__(options or Options(), model)
         if self.options.image_size % convert.PATCH_SIZE:
             raise ConfigError(
                 f"vggt option image_size={self.options.image_size} must be a multiple of "
                 f"{convert.PATCH_SIZE} (518 is what the model was trained at)"
             )
-        self._model = model
-        self._device: str | None = None
-        self._injected = model is not None
-        self._weights_path: Path | None = None
-        self._weights_hash = ""
 
-    def _load_model(self, device: str) -> Any:
-        """The model on ``device``: the injected one, or the official one with its weights."""
-        if self._model is None:
-            path = nc.resolve_weights(
-                self.options.weights,
-                self.options.hub_repo,
-                self.name,
-                _HOW_TO_GET,
-                self.options.cache_dir,
-            )
-            nc.import_torch()
-            module = nc.import_optional("vggt.models.vggt", self.name, INSTALL_HINT)
-            model = module.VGGT()
-            nc.apply_state_dict(model, nc.load_state_dict(path, self.name), path, self.name)
-            self._model = model.eval()
-            self._weights_path = path
-            self._weights_hash = hash_file(path)
-        if self._device != device and hasattr(self._model, "to"):
-            self._model = self._model.to(device)
-        self._device = device
-        return self._model
+    def build_model(self) -> Any:
+        """The official ``vggt.models.vggt.VGGT`` (without weights)."""
+        return nc.import_optional("vggt.models.vggt", self.name, INSTALL_HINT).VGGT()
 
     def layouts(self, subset: SubsetInput) -> list[convert.FrameLayout]:
         """Each frame's preprocessing geometry (centred on a common canvas)."""
@@ -154,20 +125,6 @@ class Backend:
                 for w, h in np.asarray(subset.sizes)
             ]
         )
-
-    def predict(self, subset: SubsetInput, device: str | None = None) -> SubsetPrediction:
-        """Reconstruct one subset (see the module docstring)."""
-        o = self.options
-        version = nc.package_version("vggt") if not self._injected else "injected"
-        t = len(subset)
-        if t == 0:
-            return empty_prediction(0, 0, 0, self.name, version)
-        dev = nc.resolve_device(device)
-        layouts = self.layouts(subset)
-        model = self._load_model(dev)
-        images = nc.load_frames(subset, layouts, "bicubic", fill=1.0)
-        out = nc.run_model(model, images, dev, o.precision)
-        return self.convert_outputs(out, layouts, version)
 
     def convert_outputs(
         self, out: dict[str, Any], layouts: list[convert.FrameLayout], version: str
@@ -197,16 +154,7 @@ class Backend:
             valid,
             self.options.min_confidence,
         )
-        info: dict[str, float | int | str] = {
-            "image_width": W,
-            "image_height": H,
-            "mode": self.options.mode,
-            "hub_repo": self.options.hub_repo,
-        }
-        if self._weights_path is not None:
-            info["weights"] = str(self._weights_path)
-        if self._device is not None:
-            info["device"] = self._device
+        info = self.run_info((W, H), mode=self.options.mode, hub_repo=self.hub_repo)
         return SubsetPrediction(
             cam_from_world=P,
             K=Kc,

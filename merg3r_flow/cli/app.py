@@ -15,7 +15,6 @@ import signal
 import sys
 import traceback
 from collections.abc import Callable
-from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -25,11 +24,12 @@ from merg3r_flow import __version__
 from merg3r_flow.cli.console import console, err_console, print_outcome
 from merg3r_flow.cli.eval import eval_command
 from merg3r_flow.cli.inspect_cmds import register as register_inspect_commands
+from merg3r_flow.cli.run_cmds import register as register_run_commands
 from merg3r_flow.cli.schemas_cmd import schemas_command
 from merg3r_flow.cli.slurm import build_slurm_app
 from merg3r_flow.cli.stage_commands import make_stage_command
 from merg3r_flow.cli.synth import synth_command
-from merg3r_flow.cli.workflow_cmds import register as register_workflow_commands
+from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, workspace_of
 from merg3r_flow.errors import UserError, os_error_message, set_hint_style
 from merg3r_flow.pipeline import Pipeline, default_pipeline
 
@@ -44,7 +44,8 @@ def _print_version(value: bool) -> None:
 
 def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
     def status(
-        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        workspace: WorkspaceArgument = None,
+        workspace_opt: WorkspaceOption = None,
         as_json: Annotated[bool, typer.Option("--json", help="print JSON for scripts")] = False,
         verify: Annotated[
             bool, typer.Option("--verify", help="also rehash every output (slower)")
@@ -53,6 +54,8 @@ def _status_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         """Show each stage as fresh, stale (with the reason) or missing."""
         from merg3r_flow.staleness import pipeline_status
         from merg3r_flow.workspace import Workspace
+
+        workspace = workspace_of("status", workspace, workspace_opt)
 
         ws = Workspace(workspace)
         if not ws.root.is_dir():
@@ -112,7 +115,7 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
     for spec in pipeline().stages:
         app.command(spec.name, help=spec.help)(make_stage_command(spec, pipeline, print_outcome))
     app.command("status")(_status_command(pipeline))
-    register_workflow_commands(app, pipeline)
+    register_run_commands(app, pipeline)
     _register_tools(app, pipeline)
     app.add_typer(build_slurm_app(pipeline), name="slurm", help="Run a workspace on SLURM.")
     return app

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, workspace_of
 from merg3r_flow.errors import InputError, UserError
 
 if TYPE_CHECKING:
@@ -58,7 +59,9 @@ def print_result_table(result: EvalResult) -> None:
 
 
 def eval_command(
-    workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+    workspace: WorkspaceArgument = None,
+    workspace_opt: WorkspaceOption = None,
+    *,
     reference: Annotated[
         Path,
         typer.Option(
@@ -111,7 +114,7 @@ def eval_command(
     from merg3r_flow.io.ply import read_ply
     from merg3r_flow.io.reference import find_colmap_model, load_reference
 
-    workspace = Path(workspace)
+    workspace = workspace_of("eval", workspace, workspace_opt)
     if not workspace.is_dir():
         raise UserError(f"{workspace}: no such workspace directory")
     try:

@@ -11,6 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, workspace_of
 from merg3r_flow.inspect.text import format_value
 from merg3r_flow.pipeline import Pipeline
 
@@ -104,10 +105,11 @@ def register(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
 
     @app.command("inspect")
     def inspect_command(
-        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        workspace: WorkspaceArgument = None,
         stage: Annotated[
             str | None, typer.Argument(help="only this stage (default: every stage)")
         ] = None,
+        workspace_opt: WorkspaceOption = None,
         as_json: Annotated[
             bool, typer.Option("--json", help="print one JSON document for scripts")
         ] = False,
@@ -115,6 +117,10 @@ def register(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
         """Artifacts (schema, sizes, shapes, value ranges), manifests and stage summaries."""
         from merg3r_flow.inspect.collect import inspect_workspace
         from merg3r_flow.workspace import Workspace
+
+        if workspace_opt is not None and workspace is not None and stage is None:
+            workspace, stage = None, str(workspace)  # `inspect -w W STAGE`
+        workspace = workspace_of("inspect", workspace, workspace_opt)
 
         doc = inspect_workspace(Workspace(workspace), pipeline(), stage)
         if as_json:
@@ -133,7 +139,8 @@ def register(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
 
     @app.command("report")
     def report_command(
-        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        workspace: WorkspaceArgument = None,
+        workspace_opt: WorkspaceOption = None,
         out: Annotated[
             Path | None,
             typer.Option("--out", help="HTML file to write (default: W/report/index.html)"),
@@ -143,13 +150,16 @@ def register(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
         from merg3r_flow.inspect.report import write_report
         from merg3r_flow.workspace import Workspace
 
+        workspace = workspace_of("report", workspace, workspace_opt)
+
         ws = Workspace(workspace)
         path = write_report(ws, pipeline(), out or ws.root / "report" / "index.html")
         typer.echo(f"report: {path}")
 
     @app.command("view")
     def view_command(
-        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        workspace: WorkspaceArgument = None,
+        workspace_opt: WorkspaceOption = None,
         out: Annotated[
             Path | None,
             typer.Option("--out", help="HTML file to write (default: W/report/view.html)"),
@@ -164,6 +174,8 @@ def register(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
         """Write a self-contained 3D viewer page (cameras by subset, point clouds by stage)."""
         from merg3r_flow.inspect.viewer import write_viewer
         from merg3r_flow.workspace import Workspace
+
+        workspace = workspace_of("view", workspace, workspace_opt)
 
         ws = Workspace(workspace)
         path = write_viewer(ws, out or ws.root / "report" / "view.html", max_points=max_points)

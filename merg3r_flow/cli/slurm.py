@@ -12,6 +12,7 @@ import typer
 from rich.table import Table
 
 from merg3r_flow.cli.console import console
+from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, workspace_of
 from merg3r_flow.pipeline import Pipeline
 from merg3r_flow.workspace import Workspace
 
@@ -28,7 +29,8 @@ def build_slurm_app(pipeline: Callable[[], Pipeline]) -> typer.Typer:
 
     @app.command("submit")
     def submit_command(
-        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        workspace: WorkspaceArgument = None,
+        workspace_opt: WorkspaceOption = None,
         partition: Annotated[
             str | None, typer.Option(help="SLURM partition(s) of every job [cluster default]")
         ] = None,
@@ -78,6 +80,8 @@ def build_slurm_app(pipeline: Callable[[], Pipeline]) -> typer.Typer:
         from merg3r_flow.slurm.options import make_options
         from merg3r_flow.slurm.submit import submit
 
+        workspace = workspace_of("slurm submit", workspace, workspace_opt)
+
         options = make_options(
             partition=partition,
             time=time_limit,
@@ -101,11 +105,14 @@ def build_slurm_app(pipeline: Callable[[], Pipeline]) -> typer.Typer:
 
     @app.command("status")
     def status_command(
-        workspace: Annotated[Path, typer.Argument(help="scene workspace directory")],
+        workspace: WorkspaceArgument = None,
+        workspace_opt: WorkspaceOption = None,
         as_json: Annotated[bool, typer.Option("--json", help="print JSON for scripts")] = False,
     ) -> None:
         """Recorded jobs with their SLURM state, each stage fresh/stale, each subset's state."""
         from merg3r_flow.errors import InputError
+
+        workspace = workspace_of("slurm status", workspace, workspace_opt)
 
         ws = Workspace(workspace)
         if not ws.root.is_dir():

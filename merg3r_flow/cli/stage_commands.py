@@ -19,6 +19,7 @@ import typer
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
+from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, workspace_of
 from merg3r_flow.pipeline import Pipeline, StageSpec
 
 _SIMPLE = (int, float, str, Path)
@@ -103,7 +104,9 @@ def make_stage_command(
         from merg3r_flow.runner import run_stage, write_stamp, write_unit_stamp
         from merg3r_flow.workspace import Workspace
 
-        ws = Workspace(kwargs.pop("workspace"))
+        ws = Workspace(
+            workspace_of(spec.name, kwargs.pop("workspace"), kwargs.pop("workspace_opt"))
+        )
         force = kwargs.pop("force")
         device = kwargs.pop("device", None)
         stamp = kwargs.pop("write_stamp")
@@ -133,9 +136,13 @@ def make_stage_command(
 
     params = [
         inspect.Parameter(
-            "workspace",
+            "workspace", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=WorkspaceArgument
+        ),
+        inspect.Parameter(
+            "workspace_opt",
             inspect.Parameter.KEYWORD_ONLY,
-            annotation=Annotated[Path, typer.Argument(help="scene workspace directory")],
+            default=None,
+            annotation=WorkspaceOption,
         ),
         inspect.Parameter(
             "force",

@@ -120,3 +120,30 @@ def test_status_verify_detects_same_size_corruption(
     assert cli(["status", str(w), "--json", "--verify"]) == 0  # only rehashing sees it
     row = json.loads(capsys.readouterr().out)[0]
     assert (row["state"], row["reason"]) == ("stale", "output values.zarr was modified")
+
+
+def test_every_workspace_command_takes_the_workspace_either_way(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """One grammar: ``CMD W`` and ``CMD -w W`` (``--workspace W``) are the same command."""
+    w = str(tmp_path / "w")
+    assert cli(["a", "-w", w, "--n", "3"]) == 0
+    assert "a: done in" in capsys.readouterr().out
+    assert cli(["a", w, "--n", "3"]) == 0  # the same workspace: fresh
+    assert "a: fresh, nothing to do" in capsys.readouterr().out
+    assert cli(["a", "--workspace", w, "--n", "3", "--force"]) == 0
+    assert "a: done in" in capsys.readouterr().out
+    assert cli(["status", "-w", w, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)[0]["state"] == "fresh"
+    assert cli(["inspect", "-w", w, "a", "--json"]) == 0  # the stage stays the argument
+    assert [s["stage"] for s in json.loads(capsys.readouterr().out)["stages"]] == ["a"]
+    for argv in (["a"], ["status"], ["inspect"], ["report"], ["view"], ["eval", "-r", w]):
+        assert cli(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "no workspace given" in err and "-w W" in err, (argv, err)
+    assert cli(["a", w, "-w", str(tmp_path / "other")]) == 2
+    assert "two workspaces given" in capsys.readouterr().err
+    # every command that works on a workspace offers -w in its help
+    for command in ("a", "status", "inspect", "report", "view", "eval", "run"):
+        assert cli([command, "--help"]) == 0
+        assert "--workspace" in capsys.readouterr().out, command

@@ -12,9 +12,9 @@ from merg3r_flow import devices
 from merg3r_flow.devices import DeviceDefault, device_kind, device_line, resolve_device_defaults
 from merg3r_flow.errors import ConfigError
 from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec
+from merg3r_flow.run_pipeline import run_pipeline
 from merg3r_flow.runner import run_stage
 from merg3r_flow.staleness import pipeline_status
-from merg3r_flow.workflow import run_pipeline
 from merg3r_flow.workspace import Workspace
 
 

@@ -35,13 +35,13 @@ CORE = {
     "merg3r_flow.pipeline",
     "merg3r_flow.config",
     "merg3r_flow.workspace",
-    "merg3r_flow.workflow",
+    "merg3r_flow.run_pipeline",
     "merg3r_flow.lock",
     "merg3r_flow.cli.app",
     "merg3r_flow.cli.console",
     "merg3r_flow.cli.slurm",
     "merg3r_flow.cli.stage_commands",
-    "merg3r_flow.cli.workflow_cmds",
+    "merg3r_flow.cli.run_cmds",
 }
 
 

@@ -11,9 +11,9 @@ from pydantic import BaseModel, ConfigDict
 
 from merg3r_flow.linked_defaults import LinkedDefault, linked_line, resolve_linked_defaults
 from merg3r_flow.pipeline import Pipeline, StageContext, StageResult, StageSpec
+from merg3r_flow.run_pipeline import run_pipeline
 from merg3r_flow.runner import run_stage
 from merg3r_flow.staleness import pipeline_status
-from merg3r_flow.workflow import run_pipeline
 from merg3r_flow.workspace import Workspace
 
 

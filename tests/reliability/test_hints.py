@@ -11,7 +11,7 @@ import typer
 from merg3r_flow.cli.app import build_app, run_cli
 from merg3r_flow.errors import option_hint, set_hint_style
 from merg3r_flow.pipeline import default_pipeline
-from merg3r_flow.workflow import parse_settings
+from merg3r_flow.run_pipeline import parse_settings
 
 
 def command_options(name: str) -> set[str]:

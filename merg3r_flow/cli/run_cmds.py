@@ -24,7 +24,7 @@ def _reports_table(reports: list, title: str, workspace: Path | None = None) -> 
     from rich.console import Console
     from rich.table import Table
 
-    from merg3r_flow.workflow import key_counts
+    from merg3r_flow.run_pipeline import key_counts
 
     table = Table(title=title)
     for column, justify in (
@@ -123,9 +123,13 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         workspace: Annotated[
             Path, typer.Option("--workspace", "-w", help="scene workspace directory")
         ] = Path("work/scene"),
+        backend: Annotated[
+            str | None,
+            typer.Option("--backend", help="infer-subset backend (colmap, vggt, pi3, simulated)"),
+        ] = None,
         model: Annotated[
             str | None,
-            typer.Option("--model", help="infer-subset backend (colmap, vggt, pi3, simulated)"),
+            typer.Option("--model", hidden=True, help="deprecated spelling of --backend"),
         ] = None,
         settings: SetOption = None,
         upto: Annotated[
@@ -168,7 +172,7 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         """
         from merg3r_flow.cli.stage_commands import parse_devices
         from merg3r_flow.errors import set_hint_style
-        from merg3r_flow.workflow import (
+        from merg3r_flow.run_pipeline import (
             merge_overrides,
             parse_settings,
             plan_lines,
@@ -185,7 +189,12 @@ def build_run_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
                 raise UserError(f"{images}: no such image folder or video file")
             layers["embed"] = {"images": str(Path(images).resolve())}
         if model is not None:
-            layers["infer-subset"] = {"backend": model}
+            typer.echo("merg3r run: --model is deprecated; use --backend", err=True)
+            if backend is not None and backend != model:
+                raise UserError(f"merg3r run: --backend {backend} and --model {model}; give one")
+            backend = backend or model
+        if backend is not None:
+            layers["infer-subset"] = {"backend": backend}
         overrides = merge_overrides(layers, parse_settings(settings or [], pipe))
         ws = Workspace(workspace)
         # before anything runs: which stages will, and why (a parameter that differs from the
@@ -244,7 +253,7 @@ def build_demo_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         from merg3r_flow.cli.eval import print_result_table
         from merg3r_flow.demo import run_demo
         from merg3r_flow.errors import set_hint_style
-        from merg3r_flow.workflow import parse_settings
+        from merg3r_flow.run_pipeline import parse_settings
 
         set_hint_style("run")
         pipe = pipeline()

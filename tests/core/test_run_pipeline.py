@@ -10,7 +10,7 @@ import pytest
 from merg3r_flow.cli.app import build_app, run_cli
 from merg3r_flow.errors import ConfigError
 from merg3r_flow.pipeline import default_pipeline
-from merg3r_flow.workflow import merge_overrides, parse_settings
+from merg3r_flow.run_pipeline import merge_overrides, parse_settings
 
 FAST = [
     "--set", "embed.backend=histogram",
@@ -89,7 +89,7 @@ def test_run_every_stage_then_noop(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     w = tmp_path / "w"
-    code = cli("run", dataset / "images", "-w", w, "--model", "simulated", *FAST)
+    code = cli("run", dataset / "images", "-w", w, "--backend", "simulated", *FAST)
     out = capsys.readouterr()
     assert code == 0, out.err
     names = default_pipeline().names
@@ -111,14 +111,14 @@ def test_run_every_stage_then_noop(
     assert {s["state"] for s in states} == {"fresh"}
 
     # a second run is a no-op
-    code = cli("run", dataset / "images", "-w", w, "--model", "simulated", *FAST)
+    code = cli("run", dataset / "images", "-w", w, "--backend", "simulated", *FAST)
     out = capsys.readouterr()
     assert code == 0, out.err
     assert f"0 of {len(names)} stages ran" in out.out
 
     # one changed option reruns that stage and what follows, nothing before it
     code = cli(
-        "run", dataset / "images", "-w", w, "--model", "simulated", *FAST,
+        "run", dataset / "images", "-w", w, "--backend", "simulated", *FAST,
         "--set", "track.min_length=3", "--upto", "track",
     )  # fmt: skip
     out = capsys.readouterr()
@@ -132,7 +132,7 @@ def test_run_shows_its_plan_first_and_dry_run_runs_nothing(
     """A later run without an earlier --set says, before anything runs, which finished stage
     it would redo with which reverted parameter; --dry-run stops there."""
     w = tmp_path / "w"
-    argv = ["run", dataset / "images", "-w", w, "--model", "simulated"]
+    argv = ["run", dataset / "images", "-w", w, "--backend", "simulated"]
     assert cli(*argv, *FAST, "--upto", "partition") == 0
     before = (w / "partition" / "manifest.json").stat().st_mtime_ns
     capsys.readouterr()

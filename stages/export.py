@@ -40,6 +40,11 @@ Writes: the artifacts of ``SPEC.outputs``; what they hold:
   world frame, principal point in COLMAP pixel centres, intrinsics at the top level where all
   frames agree, ``file_path`` into ``images/``, ``ply_file_path`` the sparse PLY when written.
   See :func:`merg3r_flow.io.transforms_json.write_transforms_json`.
+- ``export/database.db`` (``--database``, default off): a COLMAP database of every image's
+  keypoints (SIFT descriptors too), the verified matches and their two-view geometries, under
+  the model's image names, so that ``colmap mapper`` / ``glomap mapper`` /
+  ``pycolmap.incremental_mapping`` reconstruct from our matches; written to a temporary file
+  renamed into place. See :mod:`merg3r_flow.export.database`.
 
 Summary: ``unregistered`` counts the usable images without a camera (as before);
 ``unregistered_by_stage`` (stage -> count, only stages that lost an image) counts every
@@ -51,7 +56,8 @@ Automatic voxel edge: ``max(D / sqrt(budget), spacing)``, D the diagonal of the 
 samples (``--dense-stride`` included), so that voxels merge overlapping views.
 
 Reads: ``bundle-adjust/{cameras,points,observations}.parquet``, ``embed/catalog.parquet``
-(names, image files, bad and duplicate files), ``embed/features.zarr`` (``--keypoints all``),
+(names, image files, bad and duplicate files), ``embed/features.zarr`` (``--keypoints all``,
+``--database``), ``match/matches.parquet`` (``--database``),
 ``align/cameras.parquet`` and ``align/subsets.parquet`` (primary subset and scale, components),
 ``infer-subset/*/prediction.zarr`` (depth, registered frames), ``order/order.parquet``
 (outliers), ``partition/subsets.parquet`` (subset membership) and ``track/cameras.parquet``
@@ -97,6 +103,12 @@ IMAGE_FILES = ArtifactSpec(
 TRANSFORMS = ArtifactSpec(
     "transforms", "transforms.json", "file", optional=True,
     help="nerfstudio transforms.json of the model's cameras (--transforms-json)",
+)  # fmt: skip
+
+DATABASE = ArtifactSpec(
+    "database", "database.db", "file", optional=True,
+    help="a COLMAP database of every image's keypoints and the verified matches, for "
+    "colmap/glomap mappers (--database)",
 )  # fmt: skip
 
 MODEL_DIR = f"{MODEL.path}/0"
@@ -148,6 +160,11 @@ class ExportParams(BaseModel):
     transforms_json: bool = Field(
         True, description="also write a nerfstudio transforms.json (file paths into images/)"
     )
+    database: bool = Field(
+        False,
+        description="also write database.db: a COLMAP database of every image's keypoints and "
+        "the verified matches with their two-view geometries, for colmap/glomap mappers",
+    )
 
 
 def _keypoint_reader(embed_dir: Path) -> Any:
@@ -196,7 +213,7 @@ def _origin(bundle: Any) -> np.ndarray:
     return np.median(centres, axis=0) if len(centres) else np.zeros(3)
 
 
-def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
+def _dense(ctx: StageContext[ExportParams], bundle: Any) -> tuple[Any, float]:
     """(DenseResult, voxel edge used at the start) of the registered frames."""
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.errors import InputError, option_hint
@@ -207,7 +224,7 @@ def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.results import read_aligned
 
-    params: ExportParams = ctx.params
+    params = ctx.params
     options = DenseOptions(
         stride=params.dense_stride,
         confidence_percentile=params.dense_confidence_percentile,
@@ -253,7 +270,9 @@ def _dense(ctx: StageContext, bundle: Any) -> tuple[Any, float]:
     return result, voxel
 
 
-def _write_fates(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str, Any]:
+def _write_fates(
+    ctx: StageContext[ExportParams], rec: Any, names: dict[int, str]
+) -> dict[str, Any]:
     """Write ``images.parquet`` for the model ``rec``; returns :func:`fate_counts`."""
     from merg3r_flow.export.fates import fate_counts, image_fates, read_fate_inputs, write_fates
 
@@ -264,14 +283,16 @@ def _write_fates(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str
     return fate_counts(rows)
 
 
-def _write_handoff(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[str, Any]:
+def _write_handoff(
+    ctx: StageContext[ExportParams], rec: Any, names: dict[int, str]
+) -> dict[str, Any]:
     """``images/`` and ``transforms.json`` (see :mod:`merg3r_flow.export.handoff`), or the
     removal of an earlier run's where not wanted; returns the summary entries."""
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.export.handoff import image_sources, write_images, write_transforms
     from merg3r_flow.store import remove_path
 
-    params: ExportParams = ctx.params
+    params = ctx.params
     summary: dict[str, Any] = {"images_mode": params.image_files}
     folder = IMAGE_FILES.at(ctx.out_dir)
     if params.image_files == "none":
@@ -297,13 +318,50 @@ def _write_handoff(ctx: StageContext, rec: Any, names: dict[int, str]) -> dict[s
     return summary
 
 
-def run(ctx: StageContext) -> StageResult:
+def _write_database(
+    ctx: StageContext[ExportParams], rec: Any, catalogue: dict[int, tuple[str, int, int]]
+) -> dict[str, Any]:
+    """``database.db`` (see :mod:`merg3r_flow.export.database`), written atomically, or the
+    removal of an earlier run's where not wanted; returns the summary entries."""
+    from merg3r_flow.export.database import write_database
+    from merg3r_flow.features.store import FeatureStore, features_path
+    from merg3r_flow.schemas.matching import MatchRow
+    from merg3r_flow.store import atomic_path, read_table, remove_path
+
+    params = ctx.params
+    final = DATABASE.at(ctx.out_dir)
+    if not params.database:
+        remove_path(final)
+        return {}
+    feats = FeatureStore(features_path(ctx.inputs["embed"]), cache=4)
+    table = read_table(
+        ctx.input_path("match", "matches"), MatchRow, columns=("image_a", "kp_a", "image_b", "kp_b")
+    )
+    matches = {k: table.column(k).to_numpy() for k in table.column_names}
+    with atomic_path(final) as tmp:
+        counts = write_database(
+            tmp, rec,
+            names={i: c[0] for i, c in catalogue.items()},
+            sizes={i: (c[1], c[2]) for i, c in catalogue.items()},
+            keypoints_of=feats.keypoints,
+            descriptors_of=feats.descriptors if feats.attrs.extractor == "sift" else None,
+            image_ids=feats.image_ids[np.isin(feats.image_ids, list(catalogue))],
+            matches=matches,
+        )  # fmt: skip
+    return {
+        "database_images": counts.images, "database_cameras": counts.cameras,
+        "database_pairs": counts.pairs, "database_matches": counts.matches,
+        "database_calibrated_pairs": counts.calibrated_pairs,
+    }  # fmt: skip
+
+
+def run(ctx: StageContext[ExportParams]) -> StageResult:
     from merg3r_flow.export.colmap_model import build_model, write_model
     from merg3r_flow.export.inputs import check_sizes, read_bundle, read_catalogue
     from merg3r_flow.io.ply import write_ply
     from merg3r_flow.store import write_json
 
-    params: ExportParams = ctx.params
+    params = ctx.params
     bundle = read_bundle(ctx.inputs["bundle-adjust"])
     catalogue = read_catalogue(ctx.inputs["embed"])
     check_sizes(bundle.cameras, catalogue)
@@ -352,7 +410,8 @@ def run(ctx: StageContext) -> StageResult:
             dense_start_voxel=round(float(start_voxel), 9),
         )
     summary.update(_write_handoff(ctx, rec, names))
-    outputs += [a.path for a in (IMAGE_FILES, TRANSFORMS) if a.at(ctx.out_dir).exists()]
+    summary.update(_write_database(ctx, rec, catalogue))
+    outputs += [a.path for a in (IMAGE_FILES, TRANSFORMS, DATABASE) if a.at(ctx.out_dir).exists()]
     stats = ExportStats(
         model_dir=MODEL_DIR,
         model_format=params.model_format,
@@ -398,5 +457,5 @@ SPEC = StageSpec(
         "bundle-adjust",
     ),
     run=run,
-    outputs=(MODEL, FATES, SPARSE_PLY, DENSE_PLY, STATS, IMAGE_FILES, TRANSFORMS),
+    outputs=(MODEL, FATES, SPARSE_PLY, DENSE_PLY, STATS, IMAGE_FILES, TRANSFORMS, DATABASE),
 )

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,43 @@ def sift_to_colmap(descriptors: np.ndarray) -> np.ndarray:
     """
     d = np.asarray(descriptors, np.float32)
     return np.clip(np.round(d * 512.0), 0, 255).astype(np.uint8)
+
+
+def add_camera(pycolmap: ModuleType, db: Any, camera: Any) -> tuple[int, int]:
+    """Write ``camera`` and a trivial rig holding it (COLMAP 4's data model) into the open
+    database ``db``; returns (camera id, rig id)."""
+    camera_id = int(db.write_camera(camera))
+    rig = pycolmap.Rig()
+    rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id))
+    return camera_id, int(db.write_rig(rig))
+
+
+def add_image(
+    pycolmap: ModuleType,
+    db: Any,
+    name: str,
+    camera_id: int,
+    rig_id: int,
+    keypoints: np.ndarray,
+    sift_descriptors: np.ndarray | None = None,
+) -> int:
+    """Write an image of camera ``camera_id`` (in rig ``rig_id``), its frame and its
+    ``keypoints`` [K, 2] (OpenCV pixels; written in COLMAP's centres) and, when given, its SIFT
+    descriptors [K, 128] (unit-norm floats, written in COLMAP's uint8 form); returns its id."""
+    image_id = int(db.write_image(pycolmap.Image(name=name, camera_id=camera_id)))
+    frame = pycolmap.Frame()
+    frame.rig_id = rig_id
+    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+    frame.add_data_id(pycolmap.data_t(sensor, image_id))
+    db.write_frame(frame)
+    kp = np.asarray(keypoints, np.float32).reshape(-1, 2)
+    db.write_keypoints(image_id, colmap_from_opencv_pixels(kp))
+    if sift_descriptors is not None:
+        data = sift_to_colmap(sift_descriptors)
+        db.write_descriptors(
+            image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, data)
+        )
+    return image_id
 
 
 @dataclass(frozen=True)
@@ -84,26 +122,13 @@ def write_feature_database(
                 camera = pycolmap.Camera.create_from_model_name(
                     0, camera_model, 1.2 * max(w, h), w, h
                 )
-                camera_id = int(db.write_camera(camera))
-                rig = pycolmap.Rig()
-                rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id))
-                rig_id = int(db.write_rig(rig))
-                shared = camera_id
+                shared, rig_id = add_camera(pycolmap, db, camera)
             camera_id = shared
             name = f"{i:06d}.png"
-            image_id = int(db.write_image(pycolmap.Image(name=name, camera_id=camera_id)))
-            frame = pycolmap.Frame()
-            frame.rig_id = rig_id
-            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-            frame.add_data_id(pycolmap.data_t(sensor, image_id))
-            db.write_frame(frame)
-            db.write_keypoints(
-                image_id, colmap_from_opencv_pixels(np.asarray(feats.keypoints, np.float32))
-            )
-            if with_descriptors:
-                data = sift_to_colmap(feats.descriptors)
-                descriptors = pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, data)
-                db.write_descriptors(image_id, descriptors)
+            image_id = add_image(
+                pycolmap, db, name, camera_id, rig_id, feats.keypoints,
+                feats.descriptors if with_descriptors else None,
+            )  # fmt: skip
             names.append(name)
             image_ids.append(image_id)
             camera_ids.append(camera_id)

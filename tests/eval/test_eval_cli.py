@@ -71,10 +71,10 @@ def test_missing_export_and_bad_options(tmp_path: Path) -> None:
     empty = tmp_path / "empty_ws"
     empty.mkdir()
     with pytest.raises(UserError, match=r"no cameras yet .* run the pipeline up to `merg3r align`"):
-        eval_command(empty, data)
+        eval_command(empty, reference=data)
     with pytest.raises(UserError, match="thresholds"):
-        eval_command(ws, data, thresholds="5,abc")
+        eval_command(ws, reference=data, thresholds="5,abc")
     with pytest.raises(UserError, match="no COLMAP model"):
-        eval_command(ws, data, prediction=tmp_path / "nowhere")
-    eval_command(ws, data, prediction=ws / "export" / "sparse", icp=True)
+        eval_command(ws, reference=data, prediction=tmp_path / "nowhere")
+    eval_command(ws, reference=data, prediction=ws / "export" / "sparse", icp=True)
     assert json.loads((ws / "eval" / "metrics.json").read_text())["icp_used"] is False

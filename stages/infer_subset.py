@@ -153,12 +153,12 @@ def sanitize(pred: Any) -> int:
 def run_unit(ctx: StageContext[InferSubsetParams], unit: Unit, out_dir: Path) -> StageResult:
     """Reconstruct one subset and write its prediction group."""
     from merg3r_flow.backends.base import intrinsics_to_original
-    from merg3r_flow.backends.registry import backend_options, create_backend
+    from merg3r_flow.backends.registry import backend_options, shared_backend
     from merg3r_flow.store import write_zarr
 
     params = ctx.params
     options = backend_options(params.backend, params.backend_options)
-    backend = create_backend(params.backend, options)
+    backend = shared_backend(params.backend, options)  # a neural model loads once per worker
     # scratch named like a temporary of the unit folder: removed below, or swept under the
     # unit's lock by the next run when this one is killed
     scratch = out_dir / f".tmp.scratch.{os.getpid()}.0"

@@ -183,9 +183,22 @@ def resolve_device(device: str | None) -> str:
     return device
 
 
+BF16_MIN_CAPABILITY = (8, 0)
+"""CUDA compute capability from which ``precision: auto`` uses bfloat16 (Ampere and newer);
+older GPUs (V100 7.0, T4 7.5) emulate it slowly, so they get float16."""
+
+
+def cuda_capability(device: str) -> tuple[int, int]:
+    """(major, minor) compute capability of the CUDA device ``device`` ("cuda" is the current
+    one, "cuda:N" device N), asked of that device, not of the current one."""
+    torch = import_torch()
+    return tuple(torch.cuda.get_device_capability(torch.device(device)))  # type: ignore[return-value]
+
+
 def autocast_dtype(device: str, precision: Precision) -> Any:
-    """The autocast dtype for ``device`` (None: plain float32). "auto" is bfloat16 on CUDA
-    (float16 on GPUs without bf16) and float32 elsewhere."""
+    """The autocast dtype for ``device`` (None: plain float32). "auto" is bfloat16 on a CUDA
+    device of compute capability >= 8.0 (:data:`BF16_MIN_CAPABILITY`), float16 on older CUDA
+    devices, and float32 elsewhere (CPU, MPS)."""
     torch = import_torch()
     if precision == "float32":
         return None
@@ -193,9 +206,26 @@ def autocast_dtype(device: str, precision: Precision) -> Any:
         if precision == "auto":
             return None
         raise ConfigError(f"precision={precision!r} needs a CUDA device; use 'float32' or 'auto'")
-    if precision == "bfloat16" or (precision == "auto" and torch.cuda.is_bf16_supported()):
+    if precision == "bfloat16":
+        return torch.bfloat16
+    if precision == "auto" and cuda_capability(device) >= BF16_MIN_CAPABILITY:
         return torch.bfloat16
     return torch.float16
+
+
+_WEIGHT_HASHES: dict[tuple[str, int, int], str] = {}
+
+
+def weights_hash(path: Path) -> str:
+    """Content hash of a weights file, computed once per process for a given file (cached by
+    resolved path, size and modification time: a replaced file is hashed again)."""
+    from merg3r_flow.hashing import hash_file
+
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _WEIGHT_HASHES:
+        _WEIGHT_HASHES[key] = hash_file(path)
+    return _WEIGHT_HASHES[key]
 
 
 @dataclass(frozen=True)
@@ -252,9 +282,16 @@ def load_frames(
     return np.stack(out)
 
 
-def run_model(model: Any, images: np.ndarray, device: str, precision: Precision) -> dict:
+def run_model(
+    model: Any,
+    images: np.ndarray,
+    device: str,
+    precision: Precision,
+    keep: Sequence[str] | None = None,
+) -> dict:
     """Call ``model`` on the batch [1, T, 3, H, W] without gradients (autocast per
-    :func:`autocast_dtype`); returns its outputs with every tensor as float32 numpy."""
+    :func:`autocast_dtype`); returns the outputs named in ``keep`` (all when None), every tensor
+    as float32 numpy. Outputs not kept never leave the device."""
     torch = import_torch()
     x = torch.from_numpy(np.ascontiguousarray(images))[None].to(device)
     dtype = autocast_dtype(device, precision)
@@ -266,9 +303,11 @@ def run_model(model: Any, images: np.ndarray, device: str, precision: Precision)
                 raw = model(x)
     if not isinstance(raw, dict):
         raise TypeError(f"the model returned {type(raw).__name__}, expected a dict of tensors")
-    return {
-        k: v.detach().float().cpu().numpy() if torch.is_tensor(v) else v for k, v in raw.items()
-    }
+    wanted = raw.keys() if keep is None else [k for k in keep if k in raw]
+    out = {k: raw[k].detach().float().cpu().numpy() if torch.is_tensor(raw[k]) else raw[k]
+           for k in wanted}  # fmt: skip
+    del raw, x
+    return out
 
 
 class NeuralBackend:
@@ -294,6 +333,11 @@ class NeuralBackend:
     fill: float = 1.0
     #: weights may hold tensors the network built here does not (e.g. a branch left out)
     allow_unexpected_weights: bool = False
+    #: the network outputs :meth:`convert_outputs` reads; the others stay on the device
+    output_keys: tuple[str, ...] = ()
+    #: kept by :func:`merg3r_flow.backends.registry.shared_backend` across the subsets of a
+    #: worker process, so that the model is loaded once per worker
+    keep_loaded: bool = True
 
     def __init__(self, options: Any, model: Any | None = None) -> None:
         self.options = options
@@ -333,14 +377,17 @@ class NeuralBackend:
 
     def load_model(self, device: str) -> Any:
         """The model on ``device``: the injected one, or the official one with its weights
-        (loaded once per process, moved only when the device changes)."""
-        from merg3r_flow.hashing import hash_file
+        (loaded once per process, moved only when the device changes). Says on stderr when
+        it loads weights, with the time taken."""
+        import sys
+        import time
 
         if self._model is None:
             o = self.options
             path = resolve_weights(o.weights, self.hub_repo, self.name, self.how_to_get(),
                                    o.cache_dir)  # fmt: skip
             import_torch()
+            start = time.monotonic()
             model = self.build_model()
             apply_state_dict(
                 model, load_state_dict(path, self.name), path, self.name,
@@ -348,7 +395,12 @@ class NeuralBackend:
             )  # fmt: skip
             self._model = model.eval()
             self._weights_path = path
-            self._weights_hash = hash_file(path)
+            self._weights_hash = weights_hash(path)
+            print(
+                f"  {self.name}: loaded weights {path} ({path.stat().st_size / 2**20:.0f} MiB) "
+                f"in {time.monotonic() - start:.1f} s",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
         if self._device != device and hasattr(self._model, "to"):
             self._model = self._model.to(device)
         self._device = device
@@ -365,7 +417,7 @@ class NeuralBackend:
         layouts = self.layouts(subset)
         model = self.load_model(dev)
         images = load_frames(subset, layouts, self.resample, fill=self.fill)
-        out = run_model(model, images, dev, self.options.precision)
+        out = run_model(model, images, dev, self.options.precision, self.output_keys or None)
         return self.convert_outputs(out, layouts, version)
 
     def run_info(self, canvas: tuple[int, int], **extra: float | int | str) -> dict:

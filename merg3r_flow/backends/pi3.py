@@ -14,7 +14,8 @@ What ``predict`` does:
    size for the whole batch (aspect kept, at most ``pixel_limit`` pixels, both sides multiples
    of 14), every image is resized to it (Lanczos), nothing is cropped or padded. Each frame's
    ``pred_from_orig`` is its exact resize.
-2. Runs the model once on the subset (no gradients; bfloat16 autocast on CUDA, float32 on the
+2. Runs the model once on the subset (no gradients; bfloat16 autocast on
+   CUDA of compute capability >= 8.0, float16 on older GPUs, float32 on the
    CPU). Pi3X is built without its multimodal (conditioning) branch.
 3. Converts its outputs (:mod:`merg3r_flow.backends.convert`): ``camera_poses`` are
    camera-to-world (OpenCV) 4x4 and are inverted to ``cam_from_world``; intrinsics are
@@ -85,8 +86,8 @@ class Options(BaseModel):
     )
     precision: nc.Precision = Field(
         default="auto",
-        description="'auto' (bfloat16 autocast on CUDA, float32 on CPU), 'float32', 'bfloat16' "
-        "or 'float16'",
+        description="'auto' (bfloat16 autocast on CUDA compute capability >= 8.0, float16 on "
+        "older GPUs, float32 on CPU), 'float32', 'bfloat16' or 'float16'",
     )
 
 
@@ -105,6 +106,7 @@ class Backend(nc.NeuralBackend):
     name = "pi3"
     package = "pi3"
     resample = "lanczos"
+    output_keys = ("camera_poses", "local_points", "conf")
 
     def __init__(self, options: Options | None = None, model: Any | None = None) -> None:
         super().__init__(options or Options(), model)

@@ -87,3 +87,35 @@ def create_backend(
     """Build backend ``name`` with validated ``options``."""
     _model, factory = _entry(name).load()
     return factory(backend_options(name, options))
+
+
+_SHARED: dict[str, tuple[str, GeometryBackend]] = {}
+
+
+def shared_backend(
+    name: str, options: Mapping[str, Any] | BaseModel | None = None
+) -> GeometryBackend:
+    """Backend ``name`` with ``options``, kept for the life of the process when the backend
+    says so (``keep_loaded``: the neural backends, whose model then loads once per worker
+    process, not once per subset). A call with other options for the same backend replaces
+    (and frees) the kept one; backends that keep no state are built anew each call."""
+    from merg3r_flow.hashing import canonical_json
+
+    validated = backend_options(name, options)
+    key = canonical_json(validated.model_dump(mode="json"))
+    kept = _SHARED.get(name)
+    if kept is not None and kept[0] == key:
+        return kept[1]
+    _SHARED.pop(name, None)
+    backend = create_backend(name, validated)
+    if getattr(backend, "keep_loaded", False):
+        _SHARED[name] = (key, backend)
+    return backend
+
+
+def release_shared(name: str | None = None) -> None:
+    """Drop the kept backend ``name`` (all when None), freeing its model and device memory."""
+    if name is None:
+        _SHARED.clear()
+    else:
+        _SHARED.pop(name, None)

@@ -14,7 +14,8 @@ What ``predict`` does:
    does (``mode`` "crop": width 518, height rounded to a multiple of 14 and centre-cropped to
    518; "pad": longest side 518, padded with white to a 518 square; bicubic resampling; frames
    of unequal size centred on the largest canvas). ``pred_from_orig`` is the exact affine map.
-2. Runs the model once on the whole subset (no gradients; bfloat16 autocast on CUDA, float32 on
+2. Runs the model once on the whole subset (no gradients; bfloat16 autocast on
+   CUDA of compute capability >= 8.0, float16 on older GPUs, float32 on
    the CPU).
 3. Converts its outputs (:mod:`merg3r_flow.backends.convert`): ``pose_enc`` (absolute
    translation, xyzw quaternion, fields of view) -> ``cam_from_world`` (VGGT's extrinsics are
@@ -82,8 +83,8 @@ class Options(BaseModel):
     )
     precision: nc.Precision = Field(
         default="auto",
-        description="'auto' (bfloat16 autocast on CUDA, float32 on CPU), 'float32', 'bfloat16' "
-        "or 'float16'",
+        description="'auto' (bfloat16 autocast on CUDA compute capability >= 8.0, float16 on "
+        "older GPUs, float32 on CPU), 'float32', 'bfloat16' or 'float16'",
     )
 
 
@@ -102,6 +103,7 @@ class Backend(nc.NeuralBackend):
     name = "vggt"
     package = "vggt"
     resample = "bicubic"
+    output_keys = ("pose_enc", "depth", "depth_conf")
     fill = 1.0  # VGGT pads with white
 
     def __init__(self, options: Options | None = None, model: Any | None = None) -> None:

@@ -300,3 +300,63 @@ def test_registry_and_options() -> None:
     with pytest.raises(ConfigError, match="CUDA"):
         nc.autocast_dtype("cpu", "bfloat16")
     assert nc.autocast_dtype("cpu", "auto") is None
+
+
+@pytest.mark.parametrize(
+    ("capability", "expected"),
+    [((7, 0), "float16"), ((7, 5), "float16"), ((8, 0), "bfloat16"), ((9, 0), "bfloat16")],
+)
+def test_auto_precision_follows_the_requested_devices_capability(
+    monkeypatch: pytest.MonkeyPatch, capability: tuple[int, int], expected: str
+) -> None:
+    """`auto` asks the requested device (not the current one) for its compute capability:
+    bfloat16 from 8.0 (Ampere), float16 below (V100, T4, where bf16 is emulated) even though
+    torch.cuda.is_bf16_supported() says True there; explicit choices are kept."""
+    asked: list[object] = []
+
+    def capability_of(device: object) -> tuple[int, int]:
+        asked.append(device)
+        return capability if str(device) == "cuda:1" else (9, 0)
+
+    monkeypatch.setattr(torch.cuda, "get_device_capability", capability_of)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    assert nc.autocast_dtype("cuda:1", "auto") == getattr(torch, expected)
+    assert [str(d) for d in asked] == ["cuda:1"]
+    assert nc.autocast_dtype("cuda:1", "float16") == torch.float16
+    assert nc.autocast_dtype("cuda:1", "bfloat16") == torch.bfloat16
+    assert nc.autocast_dtype("cuda:1", "float32") is None
+
+
+def test_only_the_outputs_the_contract_reads_leave_the_device() -> None:
+    class Net(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+            return {
+                "a": x.sum(dim=2),
+                "b": x[:, :, :1].to(torch.float64),
+                "big": x.repeat(1, 4, 1, 1, 1),
+            }
+
+    images = np.random.default_rng(0).random((2, 3, 8, 6), dtype=np.float32)
+    out = nc.run_model(Net(), images, "cpu", "auto", keep=("b", "a", "absent"))
+    assert list(out) == ["b", "a"]
+    assert out["b"].dtype == np.float32 and out["b"].shape == (1, 2, 1, 8, 6)
+    assert set(nc.run_model(Net(), images, "cpu", "auto")) == {"a", "b", "big"}
+    assert pi3.Backend.output_keys == ("camera_poses", "local_points", "conf")
+    assert vggt.Backend.output_keys == ("pose_enc", "depth", "depth_conf")
+
+
+def test_weights_are_hashed_once_per_file_version(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from merg3r_flow import hashing
+
+    calls: list[Path] = []
+    real = hashing.hash_file
+    monkeypatch.setattr(hashing, "hash_file", lambda p: calls.append(p) or real(p))
+    monkeypatch.setattr(nc, "_WEIGHT_HASHES", {})
+    f = tmp_path / "w.safetensors"
+    f.write_bytes(b"one")
+    first = nc.weights_hash(f)
+    assert nc.weights_hash(tmp_path / "." / "w.safetensors") == first and len(calls) == 1
+    f.write_bytes(b"other content")  # replaced: new size and mtime
+    assert nc.weights_hash(f) != first and len(calls) == 2

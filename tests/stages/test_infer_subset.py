@@ -150,3 +150,86 @@ def test_unknown_backend_and_options(
     )
     assert cli("infer-subset", w) == 2
     assert "invalid option 'colour' for geometry backend 'fake'" in capsys.readouterr().err
+
+
+class _TinyPi3:
+    """A Pi3-format network with one parameter (the depth of a fronto-parallel plane)."""
+
+    @staticmethod
+    def build() -> object:
+        import torch
+
+        class Net(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.plane = torch.nn.Parameter(torch.tensor(1.0))
+
+            def forward(self, imgs: torch.Tensor) -> dict[str, torch.Tensor]:
+                _, t, _, h, w = imgs.shape
+                f = 0.9 * w
+                v, u = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+                z = 2.0 * self.plane * torch.ones(h, w)
+                pts = torch.stack([(u - (w - 1) / 2) / f * z, (v - (h - 1) / 2) / f * z, z], -1)
+                poses = torch.eye(4).repeat(1, t, 1, 1)
+                poses[0, :, 0, 3] = 0.1 * torch.arange(t)
+                return {
+                    "camera_poses": poses,
+                    "local_points": pts.expand(1, t, h, w, 3),
+                    "conf": torch.full((1, t, h, w, 1), 3.0),
+                    "points": torch.zeros(1, t, h, w, 3),  # not read: never leaves the device
+                }
+
+        return Net()
+
+
+def test_a_neural_model_loads_once_per_worker(
+    partitioned: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """`infer-subset` over three subsets in one process builds the network and reads its
+    weights once, hashes the weights file once per process (also after an option change that
+    rebuilds the backend), and says so on stderr."""
+    pytest.importorskip("torch")
+    safetensors_torch = pytest.importorskip("safetensors.torch")
+    from merg3r_flow import hashing
+    from merg3r_flow.backends import neural_common, pi3
+
+    w = _copy(partitioned, tmp_path)
+    weights = tmp_path / "tiny.safetensors"
+    safetensors_torch.save_file(
+        {k: v.detach().clone() for k, v in _TinyPi3.build().state_dict().items()}, weights
+    )
+    builds: list[int] = []
+    hashed: list[Path] = []
+    real_hash = hashing.hash_file
+
+    def build(self: object) -> object:
+        builds.append(1)
+        return _TinyPi3.build()
+
+    def hash_file(path: Path) -> str:
+        hashed.append(Path(path))
+        return real_hash(path)
+
+    monkeypatch.setattr(pi3.Backend, "build_model", build)
+    monkeypatch.setattr(hashing, "hash_file", hash_file)
+    monkeypatch.setattr(registry, "_SHARED", {})
+    monkeypatch.setattr(neural_common, "_WEIGHT_HASHES", {})
+    config = "infer-subset:\n  backend: pi3\n  backend_options:\n    variant: pi3\n"
+    config += f"    weights: {weights}\n    pixel_limit: {{}}\n"
+    (w / "merg3r.yaml").write_text(config.format(3000))
+    capsys.readouterr()
+    assert cli("infer-subset", w) == 0
+    err = capsys.readouterr().err
+    assert len(builds) == 1 and err.count("pi3: loaded weights") == 1
+    group, attrs = open_zarr(
+        w / "infer-subset" / "subset_0002" / "prediction.zarr", SubsetPredictionGroup
+    )
+    assert group["registered"][:].all() and attrs.weights_hash == real_hash(weights)
+    assert attrs.info["weights"] == str(weights)
+    # another option: a new backend (one more build), the same file: not hashed again
+    (w / "merg3r.yaml").write_text(config.format(2000))
+    assert cli("infer-subset", w) == 0
+    assert len(builds) == 2 and sum(p == weights for p in hashed) == 1

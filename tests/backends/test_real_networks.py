@@ -1,0 +1,216 @@
+"""The ``pi3`` backend through the real upstream network (random weights), where the official
+package is installed; skipped otherwise (as in CI: it is not on PyPI).
+
+Exercised upstream: yyfz/Pi3 at commit 9fa3ddb3f8d53041f8b2738df404f62223bbaa7b (2026-05-18),
+installed from a local checkout with ``pip install --no-deps ./Pi3``. The official VGGT sources
+(facebookresearch/vggt) could not be brought onto the development machine (the repository
+snapshot is larger than the fetch limit), so the ``vggt`` adapter is tested only against
+modules that follow its conventions (``test_neural_backends.py``).
+
+What the tests check, with Pi3X (the default variant) built at its one size (about 1.0 B
+parameters without its multimodal branch, 1.36 B with it) and run on a few frames at a small
+``pixel_limit`` on the CPU:
+- the weights rule against the real keys: a checkpoint saved from the full Pi3X (the released
+  checkpoint holds the multimodal branch) loads into the network the adapter builds
+  (``use_multimodal=False``), and a checkpoint with a missing key is refused;
+- the conversion of the real outputs: ``cam_from_world`` is the inverse of ``camera_poses``,
+  depth is the z of ``local_points`` and confidence ``sigmoid(conf)``;
+- ``merg3r infer-subset --backend pi3`` end to end: the prediction contract (shapes, dtypes),
+  the weights hash and path, one model load for all subsets.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pi3x_module = pytest.importorskip(
+    "pi3.models.pi3x", reason="the official Pi3 package (yyfz/Pi3) is not installed"
+)
+safetensors_torch = pytest.importorskip("safetensors.torch")
+
+from merg3r_flow.backends import convert, pi3, registry  # noqa: E402
+from merg3r_flow.backends.base import SubsetInput  # noqa: E402
+from merg3r_flow.cli.app import build_app, run_cli  # noqa: E402
+from merg3r_flow.errors import InputError  # noqa: E402
+from merg3r_flow.hashing import hash_file  # noqa: E402
+from merg3r_flow.schemas.artifacts import SubsetPredictionGroup  # noqa: E402
+from merg3r_flow.store import open_zarr  # noqa: E402
+
+PIXEL_LIMIT = 14 * 14 * 24  # a 6 x 4 patch grid for 64 x 48 images: a fast CPU forward pass
+FOCAL = 70.0  # pixels of the model input
+
+
+def cli(*argv: object) -> int:
+    return run_cli(build_app(), [str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A random-weight checkpoint of the full Pi3X (multimodal branch included), as released."""
+    torch.manual_seed(0)
+    full = pi3x_module.Pi3X(use_multimodal=True)
+    path = tmp_path_factory.mktemp("pi3x") / "model.safetensors"
+    safetensors_torch.save_file({k: v.contiguous() for k, v in full.state_dict().items()}, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def partitioned(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from merg3r_flow.synth import SynthOptions, generate
+
+    root = tmp_path_factory.mktemp("real_pi3")
+    generate(
+        SynthOptions(scene="turntable", num_frames=10, width=64, height=48, texture_size=32,
+                     cloud_points=1000, seed=3),
+        root / "data",
+    )  # fmt: skip
+    w = root / "w"
+    assert cli("embed", w, "--images", root / "data" / "images", "--backend", "tiny") == 0
+    assert cli("order", w) == 0
+    assert cli("partition", w, "--subset-size", "5", "--overlap", "1") == 0
+    return w
+
+
+def test_the_released_layout_loads_and_a_missing_key_is_refused(
+    checkpoint: Path, tmp_path: Path
+) -> None:
+    from merg3r_flow.backends import neural_common as nc
+
+    state = nc.load_state_dict(checkpoint, "pi3")
+    backend = pi3.Backend(pi3.Options(weights=checkpoint))
+    model = backend.build_model()
+    built = set(model.state_dict())
+    assert built < set(state)  # the multimodal branch is in the file, not in the network
+    assert {k.split(".")[0] for k in set(state) - built} == {
+        "depth_emb", "depth_encoder", "pose_inject_blk", "ray_embed",
+    }  # fmt: skip
+    nc.apply_state_dict(model, state, checkpoint, "pi3", allow_unexpected=True)
+    state.pop(next(iter(sorted(built))))
+    with pytest.raises(InputError, match="1 missing keys"):
+        nc.apply_state_dict(model, state, checkpoint, "pi3", allow_unexpected=True)
+
+
+def test_real_outputs_are_converted_by_the_conventions(tmp_path: Path) -> None:
+    from PIL import Image
+
+    torch.manual_seed(1)
+    net = pi3x_module.Pi3X(use_multimodal=False).eval()
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(3):
+        p = tmp_path / f"{i}.png"
+        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(p)
+        paths.append(p)
+    subset = SubsetInput(
+        subset_id=0, image_ids=np.arange(3), paths=tuple(paths), sizes=np.array([[64, 48]] * 3),
+        names=tuple(p.name for p in paths), dataset_root=tmp_path,
+    )  # fmt: skip
+    seen: dict[str, np.ndarray] = {}
+
+    class Recorder(torch.nn.Module):
+        """The real network's outputs, with ``local_points`` x, y replaced by the pinhole
+        back-projection of its z at a known focal length (random weights predict no
+        consistent intrinsics): the known answer of the intrinsics fit."""
+
+        def forward(self, imgs: torch.Tensor) -> dict[str, torch.Tensor]:
+            out = net(imgs)
+            _, _, _, hh, ww = imgs.shape
+            v, u = torch.meshgrid(torch.arange(hh), torch.arange(ww), indexing="ij")
+            z = out["local_points"][..., 2]
+            x = (u - (ww - 1) / 2) / FOCAL * z
+            y = (v - (hh - 1) / 2) / FOCAL * z
+            out["local_points"] = torch.stack([x, y, z], -1)
+            seen.update({k: v.float().numpy() for k, v in out.items() if torch.is_tensor(v)})
+            return out
+
+    backend = pi3.Backend(pi3.Options(pixel_limit=PIXEL_LIMIT), model=Recorder())
+    pred = backend.predict(subset, device="cpu")
+    pred.validate(3)
+    w, h = convert.pi3_target_size(64, 48, PIXEL_LIMIT)
+    assert pred.depth.shape == (3, h, w) and seen["local_points"].shape == (1, 3, h, w, 3)
+    reg = pred.registered.astype(bool)
+    assert reg.all()
+    c2w = seen["camera_poses"][0].astype(np.float64)
+    for i in np.flatnonzero(reg):
+        cam_from_world = np.linalg.inv(c2w[i])[:3]
+        np.testing.assert_allclose(pred.cam_from_world[i], cam_from_world, atol=1e-4)
+        keep = pred.confidence[i] > 0
+        np.testing.assert_allclose(
+            pred.depth[i][keep], seen["local_points"][0, i, ..., 2][keep], rtol=1e-5
+        )
+        sigmoid = 1.0 / (1.0 + np.exp(-seen["conf"][0, i, ..., 0].astype(np.float64)))
+        np.testing.assert_allclose(pred.confidence[i][keep], sigmoid[keep], rtol=1e-4)
+        np.testing.assert_allclose(
+            pred.K[i], [[FOCAL, 0, (w - 1) / 2], [0, FOCAL, (h - 1) / 2], [0, 0, 1]], rtol=1e-3
+        )
+
+
+def test_infer_subset_runs_the_real_network_end_to_end(
+    partitioned: Path,
+    checkpoint: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import shutil
+
+    monkeypatch.setattr(registry, "_SHARED", {})  # the model is dropped after the test
+    w = tmp_path / "w"
+    shutil.copytree(partitioned, w)
+    (w / "merg3r.yaml").write_text(
+        "infer-subset:\n  backend: pi3\n  backend_options:\n"
+        f"    weights: {checkpoint}\n    pixel_limit: {PIXEL_LIMIT}\n"
+    )
+    capsys.readouterr()
+    assert cli("infer-subset", w, "--subset", "all") == 0
+    err = capsys.readouterr().err
+    assert err.count("pi3: loaded weights") == 1
+    units = sorted((w / "infer-subset").glob("subset_*"))
+    assert len(units) >= 2
+    w_px, h_px = convert.pi3_target_size(64, 48, PIXEL_LIMIT)
+    digest = hash_file(checkpoint)
+    for unit in units:
+        group, attrs = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
+        t = group["image_ids"].shape[0]
+        assert attrs.model == "pi3:pi3x" and attrs.weights_hash == digest
+        assert attrs.version == "0.1" and attrs.info["weights"] == str(checkpoint)
+        assert group["depth"].shape == (t, h_px, w_px) and group["depth"].dtype == np.float32
+        assert group["confidence"].dtype == np.float32 and group["registered"].dtype == bool
+        assert group["cam_from_world"].shape == (t, 3, 4)
+        reg = group["registered"][:]
+        R = group["cam_from_world"][:][reg][:, :, :3]
+        np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape),
+                                   atol=1e-4)  # fmt: skip
+        np.testing.assert_array_equal(group["original_size"][:], [[64, 48]] * t)
+
+
+def test_the_gpu_check_runs_at_tiny_size_on_the_cpu(tmp_path: Path) -> None:
+    """``benchmarks/gpu_check.py`` end to end on the CPU: two sizes through infer-subset, then
+    the probe for the largest T (stopped here by ``--probe-max``), one JSON with every row."""
+    import json
+
+    from benchmarks import gpu_check
+
+    out = tmp_path / "gpu_check.json"
+    code = gpu_check.main([
+        "--backends", "pi3", "vggt", "--device", "cpu", "--sizes", "2", "3",
+        "--pixel-limit", str(PIXEL_LIMIT), "--width", "64", "--height", "48",
+        "--probe", "--probe-max", "5", "--budget-s", "600",
+        "--work", str(tmp_path / "work"), "--out", str(out),
+    ])  # fmt: skip
+    assert code == 0
+    result = json.loads(out.read_text())
+    pi3_entry = result["backends"]["pi3"]
+    assert [r["T"] for r in pi3_entry["rows"]] == [2, 3]
+    assert all(r["ok"] and r["frames"] == r["T"] and r["peak_mib"] > 0 for r in pi3_entry["rows"])
+    assert pi3_entry["parameters"] > 9e8 and pi3_entry["build_and_load_s"] > 0
+    assert [p["T"] for p in pi3_entry["probe"]] == [4, 5]
+    assert all(p["fits"] for p in pi3_entry["probe"])
+    assert pi3_entry["largest_T_that_fits"] == 5
+    if "skipped" in result["backends"]["vggt"]:
+        assert "vggt" in result["backends"]["vggt"]["skipped"]
+    assert result["machine"]["device"] == "cpu" and result["wall_s"] > 0

@@ -151,10 +151,20 @@ def load_state_dict(path: Path, backend: str) -> dict[str, Any]:
 
 
 def apply_state_dict(
-    model: Any, state: dict[str, Any], path: Path, backend: str, allow_unexpected: bool = False
+    model: Any,
+    state: dict[str, Any],
+    path: Path,
+    backend: str,
+    unexpected_modules: Sequence[str] = (),
 ) -> None:
-    """Load ``state`` into ``model``; every parameter must be present (InputError otherwise).
-    ``allow_unexpected`` tolerates extra keys (modules the model was built without)."""
+    """Load ``state`` into ``model``; every parameter must be present, and a key the model
+    does not have is refused unless it is one of ``unexpected_modules`` or lies under one
+    (top-level modules or parameters of the released checkpoint that the model is built
+    without, e.g. ``"track_head"``).
+
+    Raises:
+        InputError: a shape mismatch, a missing key, or an unexpected key outside those modules.
+    """
     try:
         result = model.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # shape mismatches are raised even when not strict
@@ -162,8 +172,13 @@ def apply_state_dict(
             f"{backend} weights {path} do not match the model ({str(exc).splitlines()[-1]}); "
             "use the official checkpoint of this model variant"
         ) from exc
-    missing, unexpected = list(result.missing_keys), list(result.unexpected_keys)
-    if missing or (unexpected and not allow_unexpected):
+    missing = list(result.missing_keys)
+    skipped = tuple(unexpected_modules)
+    unexpected = [
+        k for k in result.unexpected_keys
+        if k not in skipped and not k.startswith(tuple(m + "." for m in skipped))
+    ]  # fmt: skip
+    if missing or unexpected:
         raise InputError(
             f"{backend} weights {path} do not match the model: {len(missing)} missing keys "
             f"{missing[:3]}, {len(unexpected)} unexpected keys {unexpected[:3]}; use the "
@@ -319,7 +334,7 @@ class NeuralBackend:
     :meth:`layouts` (each frame's preprocessing geometry), :meth:`build_model` (the official
     network, before its weights), :meth:`convert_outputs` (the contract prediction from the
     network's outputs) and, where they differ from the defaults, :attr:`hub_repo`,
-    :meth:`how_to_get` and ``allow_unexpected_weights``.
+    :meth:`how_to_get` and ``unexpected_weight_modules``.
 
     Args:
         options: the backend's options (``weights``, ``cache_dir``, ``precision`` at least).
@@ -331,8 +346,9 @@ class NeuralBackend:
     package: str = ""
     resample: Literal["bicubic", "lanczos"] = "bicubic"
     fill: float = 1.0
-    #: weights may hold tensors the network built here does not (e.g. a branch left out)
-    allow_unexpected_weights: bool = False
+    #: modules of the released checkpoint that the network is built without (a branch the
+    #: contract does not use): their tensors are skipped, any other unknown key is refused
+    unexpected_weight_modules: tuple[str, ...] = ()
     #: the network outputs :meth:`convert_outputs` reads; the others stay on the device
     output_keys: tuple[str, ...] = ()
     #: kept by :func:`merg3r_flow.backends.registry.shared_backend` across the subsets of a
@@ -391,7 +407,7 @@ class NeuralBackend:
             model = self.build_model()
             apply_state_dict(
                 model, load_state_dict(path, self.name), path, self.name,
-                allow_unexpected=self.allow_unexpected_weights,
+                unexpected_modules=self.unexpected_weight_modules,
             )  # fmt: skip
             self._model = model.eval()
             self._weights_path = path

@@ -44,6 +44,10 @@ INSTALL_HINT = "git+https://github.com/yyfz/Pi3 (or clone it and pip install -e 
 HUB_REPOS: dict[str, str] = {"pi3x": "yyfz233/Pi3X", "pi3": "yyfz233/Pi3"}
 """Default Hugging Face repository of each variant."""
 
+PI3X_MULTIMODAL = ("depth_emb", "depth_encoder", "pose_inject_blk", "ray_embed")
+"""Modules of Pi3X's multimodal (conditioning) branch, in its checkpoint but not built here
+(``Pi3X(use_multimodal=False)``; checked against upstream 9fa3ddb in the tests)."""
+
 
 class Options(BaseModel):
     """Options of the ``pi3`` backend."""
@@ -110,8 +114,8 @@ class Backend(nc.NeuralBackend):
 
     def __init__(self, options: Options | None = None, model: Any | None = None) -> None:
         super().__init__(options or Options(), model)
-        # Pi3X's weights hold its multimodal branch, which is not built here
-        self.allow_unexpected_weights = self.options.variant == "pi3x"
+        if self.options.variant == "pi3x":  # its weights hold the multimodal branch, not built
+            self.unexpected_weight_modules = PI3X_MULTIMODAL
 
     @property
     def hub_repo(self) -> str:

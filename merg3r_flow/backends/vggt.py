@@ -41,6 +41,10 @@ from merg3r_flow.errors import ConfigError
 INSTALL_HINT = "git+https://github.com/facebookresearch/vggt"
 """``pip install`` argument of the official package."""
 
+VGGT_UNUSED_HEADS = ("point_head", "track_head")
+"""Heads of the released VGGT-1B checkpoint that are not built (the contract reads the camera
+and depth heads only)."""
+
 
 class Options(BaseModel):
     """Options of the ``vggt`` backend."""
@@ -115,8 +119,17 @@ class Backend(nc.NeuralBackend):
             )
 
     def build_model(self) -> Any:
-        """The official ``vggt.models.vggt.VGGT`` (without weights)."""
-        return nc.import_optional("vggt.models.vggt", self.name, INSTALL_HINT).VGGT()
+        """The official ``vggt.models.vggt.VGGT`` (without weights), built without the point
+        and track heads that the contract does not read (no memory for their weights, no
+        dense point head pass over every frame), where the installed version allows it."""
+        module = nc.import_optional("vggt.models.vggt", self.name, INSTALL_HINT)
+        try:
+            model = module.VGGT(enable_point=False, enable_track=False)
+        except TypeError:  # a version before the enable_* switches: the full network
+            self.unexpected_weight_modules = ()
+            return module.VGGT()
+        self.unexpected_weight_modules = VGGT_UNUSED_HEADS
+        return model
 
     def layouts(self, subset: SubsetInput) -> list[convert.FrameLayout]:
         """Each frame's preprocessing geometry (centred on a common canvas)."""

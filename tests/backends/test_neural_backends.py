@@ -282,7 +282,9 @@ def test_state_dict_loading_is_safe_and_strict(tmp_path: Path) -> None:
         nc.apply_state_dict(torch.nn.Linear(2, 3), {"weight": state["weight"]}, pt, "pi3")
     with pytest.raises(InputError, match="do not match"):
         nc.apply_state_dict(torch.nn.Linear(2, 4), state, pt, "pi3")
-    nc.apply_state_dict(other, {**state, "extra": torch.zeros(1)}, pt, "pi3", allow_unexpected=True)
+    nc.apply_state_dict(other, {**state, "extra.w": torch.zeros(1)}, pt, "pi3", ("extra",))
+    with pytest.raises(InputError, match="1 unexpected keys"):  # outside the allowed modules
+        nc.apply_state_dict(other, {**state, "extras.w": torch.zeros(1)}, pt, "pi3", ("extra",))
     pickle = tmp_path / "bad.pt"
     torch.save({"model": object()}, pickle)  # not loadable with weights_only=True
     with pytest.raises(InputError, match="cannot be read"):

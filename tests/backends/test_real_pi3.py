@@ -33,19 +33,14 @@ pi3x_module = pytest.importorskip(
 safetensors_torch = pytest.importorskip("safetensors.torch")
 
 from merg3r_flow.backends import convert, pi3, registry  # noqa: E402
-from merg3r_flow.backends.base import SubsetInput  # noqa: E402
-from merg3r_flow.cli.app import build_app, run_cli  # noqa: E402
 from merg3r_flow.errors import InputError  # noqa: E402
 from merg3r_flow.hashing import hash_file  # noqa: E402
 from merg3r_flow.schemas.artifacts import SubsetPredictionGroup  # noqa: E402
 from merg3r_flow.store import open_zarr  # noqa: E402
+from tests.backends.tiny import cli, tiny_subset  # noqa: E402
 
 PIXEL_LIMIT = 14 * 14 * 24  # a 6 x 4 patch grid for 64 x 48 images: a fast CPU forward pass
 FOCAL = 70.0  # pixels of the model input
-
-
-def cli(*argv: object) -> int:
-    return run_cli(build_app(), [str(a) for a in argv])
 
 
 @pytest.fixture(scope="module")
@@ -58,23 +53,6 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def partitioned(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from merg3r_flow.synth import SynthOptions, generate
-
-    root = tmp_path_factory.mktemp("real_pi3")
-    generate(
-        SynthOptions(scene="turntable", num_frames=10, width=64, height=48, texture_size=32,
-                     cloud_points=1000, seed=3),
-        root / "data",
-    )  # fmt: skip
-    w = root / "w"
-    assert cli("embed", w, "--images", root / "data" / "images", "--backend", "tiny") == 0
-    assert cli("order", w) == 0
-    assert cli("partition", w, "--subset-size", "5", "--overlap", "1") == 0
-    return w
-
-
 def test_the_released_layout_loads_and_a_missing_key_is_refused(
     checkpoint: Path, tmp_path: Path
 ) -> None:
@@ -85,30 +63,17 @@ def test_the_released_layout_loads_and_a_missing_key_is_refused(
     model = backend.build_model()
     built = set(model.state_dict())
     assert built < set(state)  # the multimodal branch is in the file, not in the network
-    assert {k.split(".")[0] for k in set(state) - built} == {
-        "depth_emb", "depth_encoder", "pose_inject_blk", "ray_embed",
-    }  # fmt: skip
-    nc.apply_state_dict(model, state, checkpoint, "pi3", allow_unexpected=True)
+    assert {k.split(".")[0] for k in set(state) - built} == set(pi3.PI3X_MULTIMODAL)
+    nc.apply_state_dict(model, state, checkpoint, "pi3", pi3.PI3X_MULTIMODAL)
     state.pop(next(iter(sorted(built))))
     with pytest.raises(InputError, match="1 missing keys"):
-        nc.apply_state_dict(model, state, checkpoint, "pi3", allow_unexpected=True)
+        nc.apply_state_dict(model, state, checkpoint, "pi3", pi3.PI3X_MULTIMODAL)
 
 
 def test_real_outputs_are_converted_by_the_conventions(tmp_path: Path) -> None:
-    from PIL import Image
-
     torch.manual_seed(1)
     net = pi3x_module.Pi3X(use_multimodal=False).eval()
-    rng = np.random.default_rng(0)
-    paths = []
-    for i in range(3):
-        p = tmp_path / f"{i}.png"
-        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(p)
-        paths.append(p)
-    subset = SubsetInput(
-        subset_id=0, image_ids=np.arange(3), paths=tuple(paths), sizes=np.array([[64, 48]] * 3),
-        names=tuple(p.name for p in paths), dataset_root=tmp_path,
-    )  # fmt: skip
+    subset = tiny_subset(tmp_path, 3)
     seen: dict[str, np.ndarray] = {}
 
     class Recorder(torch.nn.Module):
@@ -150,7 +115,7 @@ def test_real_outputs_are_converted_by_the_conventions(tmp_path: Path) -> None:
 
 
 def test_infer_subset_runs_the_real_network_end_to_end(
-    partitioned: Path,
+    tiny_partitioned: Path,
     checkpoint: Path,
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
@@ -160,7 +125,7 @@ def test_infer_subset_runs_the_real_network_end_to_end(
 
     monkeypatch.setattr(registry, "_SHARED", {})  # the model is dropped after the test
     w = tmp_path / "w"
-    shutil.copytree(partitioned, w)
+    shutil.copytree(tiny_partitioned, w)
     (w / "merg3r.yaml").write_text(
         "infer-subset:\n  backend: pi3\n  backend_options:\n"
         f"    weights: {checkpoint}\n    pixel_limit: {PIXEL_LIMIT}\n"

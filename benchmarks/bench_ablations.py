@@ -182,7 +182,7 @@ def main() -> None:
             generate(SynthOptions(**opts), data, overwrite=True)
         stamp(f"rendered {frames} frames of {args.scene} at {width}x{height}")
         base_settings: dict[str, Any] = {
-            "embed.backend": args.embed,
+            "embed.descriptor": args.embed,
             "partition.subset_size": subset,
             "partition.overlap": args.overlap,
             "infer-subset.backend": "simulated",

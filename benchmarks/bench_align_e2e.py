@@ -116,7 +116,7 @@ def main() -> None:
             cli("synth", data, "--scene", "house", "--frames", n, "--width", args.width,
                 "--height", args.height, "--overwrite")  # fmt: skip
             base = root / f"w_{n}"
-            cli("embed", base, "--images", data / "images", "--backend", "histogram")
+            cli("embed", base, "--images", data / "images", "--descriptor", "histogram")
             cli("order", base)
             t_prep = time.perf_counter() - t0
             partitions = {

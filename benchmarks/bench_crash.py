@@ -50,7 +50,7 @@ STAGES = list(default_pipeline().names)
 REPO = Path(__file__).resolve().parents[1]
 FAST = [
     "--backend", "simulated",
-    "--set", "embed.backend=histogram",
+    "--set", "embed.descriptor=histogram",
     "--set", "partition.subset_size=6",
     "--set", "partition.overlap=2",
     "--set", "embed.features=sift",

@@ -1,7 +1,7 @@
 """Benchmark: peak memory of one ``infer-subset`` call does not grow with the dataset size N.
 
 For each N a synthetic room dataset (96x72 pixels, 64-texel textures, a small reference cloud)
-is rendered, then ``merg3r embed --backend tiny``, ``order`` and ``partition --subset-size T``
+is rendered, then ``merg3r embed --descriptor tiny``, ``order`` and ``partition --subset-size T``
 run in a scratch workspace, and ``merg3r infer-subset --subset 0 --backend simulated`` runs
 ``--repeats`` times, each in a fresh process (``--force``), so the process peak is that call's
 alone. Recorded per call: the unit manifest's ``peak_rss_bytes`` and ``wall_time_s``
@@ -82,7 +82,7 @@ def prepare(n: int, subset_size: int, root: Path) -> tuple[Path, dict[str, float
     generate(opts, data, overwrite=True)
     times["synth_s"] = round(time.perf_counter() - t0, 2)
     steps = {
-        "embed": ["embed", str(ws), "--images", str(data / "images"), "--backend", "tiny"],
+        "embed": ["embed", str(ws), "--images", str(data / "images"), "--descriptor", "tiny"],
         "order": ["order", str(ws)],
         "partition": [
             "partition",

@@ -8,7 +8,7 @@ random weights (``torch.manual_seed(0)``; the networks have one size: VGGT-1B, P
 multimodal branch), saves them as safetensors, and then for each T:
 
 1. a workspace whose images are the first T frames of one synthetic orbit (``merg3r synth``,
-   rendered once at ``--width x --height``), ``embed --backend tiny``, ``order``, and
+   rendered once at ``--width x --height``), ``embed --descriptor tiny``, ``order``, and
    ``partition --subset-size T`` (one subset: whole-scene inference);
 2. ``merg3r infer-subset`` with the backend on the random weights (in this process, so the model
    loads once for all T: load time reported apart), timed, with the device's peak memory
@@ -147,7 +147,7 @@ def run_size(
             shutil.copy2(src, folder / "images" / src.name)
     w = folder / "w"
     for argv in (
-        ("embed", w, "--images", folder / "images", "--backend", "tiny", "--device", "cpu"),
+        ("embed", w, "--images", folder / "images", "--descriptor", "tiny", "--device", "cpu"),
         ("order", w),
         ("partition", w, "--subset-size", t, "--overlap", 1),
     ):

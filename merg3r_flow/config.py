@@ -7,8 +7,9 @@ turned into one line that names the file or option, the key, and the valid keys.
 from __future__ import annotations
 
 import difflib
+import sys
 import typing
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -104,6 +105,41 @@ def _is_path_value(model: type[BaseModel], name: str, value: str) -> bool:
     return isinstance(keywords, list) and value.strip().lower() not in keywords
 
 
+_WARNED: set[str] = set()
+
+
+def forget_rename_warnings() -> None:
+    """Let :func:`rename_keys` warn again (at the start of each command)."""
+    _WARNED.clear()
+
+
+def rename_keys(
+    values: Mapping[str, Any],
+    renamed: Sequence[tuple[str, str]],
+    where: str | None = None,
+) -> dict[str, Any]:
+    """``values`` with each old parameter name of ``renamed`` ((old, new) pairs) replaced by
+    its new name. ``where`` (e.g. "merg3r.yaml: embed") prints a one-line warning on stderr
+    for each old name found, once per command; None renames silently (recorded manifests).
+
+    Raises:
+        ConfigError: both the old and the new name are given.
+    """
+    out = dict(values)
+    for old, new in renamed:
+        if old not in out:
+            continue
+        if new in out:
+            raise ConfigError(f"{where or 'parameters'}: both {old!r} and its new name {new!r} "
+                              f"are given; keep {new!r} only")  # fmt: skip
+        out[new] = out.pop(old)
+        if where is not None and f"{where}.{old}" not in _WARNED:
+            _WARNED.add(f"{where}.{old}")
+            print(f"warning: {where}.{old} is now {new} (the old name still works; rename it)",
+                  file=sys.stderr, flush=True)  # fmt: skip
+    return out
+
+
 def resolve_params(
     model: type[P],
     section: str,
@@ -112,13 +148,15 @@ def resolve_params(
     *,
     file_name: str = "configuration",
     base_dir: Path | None = None,
+    renamed: Sequence[tuple[str, str]] = (),
 ) -> P:
     """Merge defaults < file values < non-None overrides, validate once, return the model.
 
     Relative paths in the file are relative to ``base_dir`` (the file's folder). An error names
-    the command-line option when the failing key was given there, the file otherwise.
+    the command-line option when the failing key was given there, the file otherwise. Old
+    parameter names of ``renamed`` are accepted, with a warning (:func:`rename_keys`).
     """
-    values = dict(file_values or {})
+    values = rename_keys(file_values or {}, renamed, f"{file_name}: {section}")
     if base_dir is not None:
         for name, value in values.items():
             if isinstance(value, str) and value and _is_path_value(model, name, value):
@@ -126,6 +164,7 @@ def resolve_params(
                     str(Path(base_dir, value)) if not Path(value).is_absolute() else value
                 )
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    given = rename_keys(given, renamed, section)
     merged = deep_merge(values, given)  # a mapping given key by key keeps the file's others
     try:
         return model.model_validate(merged)

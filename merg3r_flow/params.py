@@ -56,7 +56,12 @@ def resolve_with_defaults(
     config = ws.read_config()
     path = ws.config_path()
 
-    def resolve(model: type[BaseModel], section: str, given: Mapping[str, Any] | None):
+    def resolve(
+        model: type[BaseModel],
+        section: str,
+        given: Mapping[str, Any] | None,
+        renamed: tuple[tuple[str, str], ...] = (),
+    ) -> BaseModel:
         return resolve_params(
             model,
             section,
@@ -64,12 +69,13 @@ def resolve_with_defaults(
             given,
             file_name=str(path) if path else "defaults",
             base_dir=path.parent if path else None,
+            renamed=renamed,
         )
 
     def source(d: LinkedDefault) -> BaseModel:
         return resolve(d.params, d.stage, (peer_overrides or {}).get(d.stage))
 
-    params = resolve(spec.params, spec.section, overrides)
+    params = resolve(spec.params, spec.section, overrides, spec.renamed_params)
     params, chosen = resolve_device_defaults(spec.device_defaults, params, device, recorded)
     params, linked = resolve_linked_defaults(spec.linked_defaults, params, source, recorded)
     return params, {**chosen, **linked}

@@ -100,6 +100,10 @@ class StageSpec:
             :mod:`merg3r_flow.devices`).
         linked_defaults: parameters whose ``auto`` default is decided by another stage's
             parameter (see :mod:`merg3r_flow.linked_defaults`).
+        renamed_params: (old name, new name) of each parameter that was renamed: the
+            old name still works in the configuration file, ``--set`` and as a (hidden)
+            command-line option, with a one-line warning, and a run recorded under the old name
+            stays fresh (see :func:`merg3r_flow.config.rename_keys`).
         outputs: every artifact the stage writes (see :mod:`merg3r_flow.artifacts`): the one
             declaration of its layout, read by inspect and by the stages and engine code that
             read its artifacts; ``StageResult.outputs`` lists the ones a run wrote.
@@ -118,6 +122,7 @@ class StageSpec:
     combine_units: Callable[[list[Mapping[str, Any]]], dict[str, Any]] | None = None
     device_defaults: tuple[DeviceDefault, ...] = ()
     linked_defaults: tuple[LinkedDefault, ...] = ()
+    renamed_params: tuple[tuple[str, str], ...] = ()
     outputs: tuple[ArtifactSpec, ...] = ()
 
     def __post_init__(self) -> None:

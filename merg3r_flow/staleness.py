@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from merg3r_flow.config import check_sections, params_dict
+from merg3r_flow.config import check_sections, params_dict, rename_keys
 from merg3r_flow.errors import ArtifactError, UserError
 from merg3r_flow.hashing import hash_json, hash_tree
 from merg3r_flow.params import resolve_stage_params
@@ -114,8 +114,10 @@ def stage_state(
         return StageState(spec.name, "missing", "never run (no manifest)")
     current = params_dict(params)
     if manifest.params_hash != hash_json(current):
-        change = describe_param_change(manifest.params, current)
-        return StageState(spec.name, "stale", f"parameters changed: {change}", manifest)
+        recorded = rename_keys(manifest.params, spec.renamed_params)  # a run before a rename
+        if hash_json(recorded) != hash_json(current):
+            change = describe_param_change(recorded, current)
+            return StageState(spec.name, "stale", f"parameters changed: {change}", manifest)
     for up in spec.upstream:
         up_state = upstream_states[up]
         if up_state.manifest is None:

@@ -88,11 +88,17 @@ class EmbedParams(BaseModel):
     superpoint_weights: Path | None = Field(
         None, description="official SuperPoint state dict (required by --features superpoint)"
     )
-    backend: str = Field(DEFAULT_BACKEND, description="global descriptor backend")
-    backend_options: dict[str, Any] = Field(
-        default_factory=dict, description="options of the backend (configuration file only)"
+    descriptor: str = Field(
+        DEFAULT_BACKEND,
+        description="global descriptor backend (local-vlad, aliked-vlad, histogram, tiny, dinov2)",
     )
-    batch_size: int | None = Field(None, ge=1, description="images per batch (backend default)")
+    descriptor_options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="options of the descriptor backend (configuration file only)",
+    )
+    batch_size: int | None = Field(
+        None, ge=1, description="images per batch (descriptor backend default)"
+    )
     skip_bad: bool = Field(False, description="skip unreadable files instead of failing")
     video_fps: float = Field(2.0, gt=0, description="frames per second extracted from a video")
     max_pixels: int = Field(
@@ -108,10 +114,10 @@ class EmbedParams(BaseModel):
         return None if value is None else Path(os.path.abspath(value))
 
     @model_validator(mode="after")
-    def _check_backend(self) -> EmbedParams:
+    def _check_descriptor(self) -> EmbedParams:
         from merg3r_flow.descriptors.registry import backend_options
 
-        backend_options(self.backend, self.backend_options)  # ConfigError when invalid
+        backend_options(self.descriptor, self.descriptor_options)  # ConfigError when invalid
         return self
 
 
@@ -184,15 +190,15 @@ def run(ctx: StageContext[EmbedParams]) -> StageResult:
 
     params = ctx.params
     source = _require_images(params)
-    local = BACKENDS[params.backend].from_local_features
-    resolved_options = backend_options(params.backend, params.backend_options)
+    local = BACKENDS[params.descriptor].from_local_features
+    resolved_options = backend_options(params.descriptor, params.descriptor_options)
     if ctx.device is not None and not local:
         if "device" in type(resolved_options).model_fields:
             resolve_device(ctx.device)  # ConfigError for an unknown or unavailable device
             resolved_options = resolved_options.model_copy(update={"device": ctx.device})
         elif ctx.device != "cpu":
             raise ConfigError(
-                f"descriptor backend '{params.backend}' runs on the CPU only; drop --device "
+                f"descriptor backend '{params.descriptor}' runs on the CPU only; drop --device "
                 f"{ctx.device}"
             )
     options = CatalogOptions(
@@ -242,11 +248,11 @@ def run(ctx: StageContext[EmbedParams]) -> StageResult:
             progress=update,
             workers=params.num_workers or min(usable_cpus(), MAX_AUTO_WORKERS),
         )
-    backend: Any = create_backend(params.backend, resolved_options)
+    backend: Any = create_backend(params.descriptor, resolved_options)
     store = FeatureStore(features_path(ctx.out_dir)) if local else None
     dim = backend.dimension(store.attrs.descriptor_dim) if store else int(backend.dimension)
     attrs = DescriptorsGroup(
-        backend=params.backend,
+        backend=params.descriptor,
         backend_options=resolved_options.model_dump(mode="json"),
         dimension=int(dim),
         image_root=str(scan.root),
@@ -295,5 +301,7 @@ SPEC = StageSpec(
             why="ALIKED+LightGlue is slow on a CPU; see BENCHMARKS.md",
         ),
     ),
+    # "backend" was embed's name for the descriptor (infer-subset's backend is the geometry one)
+    renamed_params=(("backend", "descriptor"), ("backend_options", "descriptor_options")),
     outputs=(CATALOG, FEATURES, DESCRIPTORS, FRAMES),
 )

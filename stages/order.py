@@ -66,7 +66,7 @@ def mnn_graph(
     if not isinstance(backend, PairRescorer):
         raise ConfigError(
             f"order.similarity=mnn needs patch tokens, which the '{attrs.backend}' descriptor "
-            f"backend does not have; embed with {option_hint('embed', 'backend', 'dinov2')} or "
+            f"backend does not have; embed with {option_hint('embed', 'descriptor', 'dinov2')} or "
             f"pass {option_hint('order', 'similarity', 'descriptor')}"
         )
     catalog = read_table(ctx.input_path("embed", "catalog"), CatalogRow)

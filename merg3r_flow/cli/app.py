@@ -30,6 +30,7 @@ from merg3r_flow.cli.slurm import build_slurm_app
 from merg3r_flow.cli.stage_commands import make_stage_command
 from merg3r_flow.cli.synth import synth_command
 from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, workspace_of
+from merg3r_flow.config import forget_rename_warnings
 from merg3r_flow.errors import UserError, os_error_message, set_hint_style
 from merg3r_flow.pipeline import Pipeline, default_pipeline
 
@@ -132,6 +133,7 @@ def _register_tools(app: typer.Typer, pipeline: Callable[[], Pipeline]) -> None:
 def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
     """Run ``app`` with the project's error policy; returns the exit code."""
     set_hint_style("stage")  # `run` and `demo` switch it for their own fixes
+    forget_rename_warnings()  # each command says once that an old parameter name was used
     try:
         return _run_cli(app, argv)
     finally:

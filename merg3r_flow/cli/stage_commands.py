@@ -23,6 +23,8 @@ from merg3r_flow.cli.workspace_arg import WorkspaceArgument, WorkspaceOption, wo
 from merg3r_flow.pipeline import Pipeline, StageSpec
 
 _SIMPLE = (int, float, str, Path)
+RENAMED = "renamed__"
+"""Prefix of the hidden command-line parameters that take a renamed parameter's old name."""
 
 
 def _unwrap(tp: Any) -> Any:
@@ -112,7 +114,9 @@ def make_stage_command(
         stamp = kwargs.pop("write_stamp")
         select = parse_selection(kwargs.pop("select", None), spec.unit_label)
         devices = parse_devices(kwargs.pop("devices", None))
-        overrides = {k: v for k, v in kwargs.items() if v is not None}
+        overrides = {
+            k.removeprefix(RENAMED): v for k, v in kwargs.items() if v is not None
+        }  # an old name stays old here: resolve_params renames it, with its warning
         if stamp is not None:
             if select is None:
                 write_stamp(ws, pipeline(), spec.name, overrides, stamp)
@@ -211,6 +215,12 @@ def make_stage_command(
         option = option_for_field(name, field)
         if option is not None:
             params.append(option)
+    for old, new in spec.renamed_params:  # the old spelling, hidden: resolve_params warns
+        field = spec.params.model_fields.get(new)
+        option = option_for_field(old, field) if field is not None else None
+        if option is not None:
+            typing.get_args(option.annotation)[1].hidden = True
+            params.append(option.replace(name=RENAMED + old))
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     command.__name__ = spec.name.replace("-", "_")
     command.__doc__ = spec.help

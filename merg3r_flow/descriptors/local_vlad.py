@@ -83,9 +83,9 @@ class LocalVladBackend:
         if len(samples) < o.clusters:
             raise ConfigError(
                 f"embed: only {len(samples)} local features to learn the {o.clusters} codewords "
-                "of local-vlad; lower embed.backend_options.clusters, pass "
+                "of local-vlad; lower embed.descriptor_options.clusters, pass "
                 f"{option_hint('embed', 'max_keypoints', 8192)}, or "
-                f"{option_hint('embed', 'backend', 'histogram')}"
+                f"{option_hint('embed', 'descriptor', 'histogram')}"
             )
         codebook = kmeans(samples, o.clusters, o.kmeans_iterations, o.seed)
         for row, image_id in enumerate(ids):

@@ -22,7 +22,7 @@ def tiny_partitioned(tmp_path_factory: pytest.TempPathFactory) -> Path:
         root / "data",
     )  # fmt: skip
     w = root / "w"
-    assert cli("embed", w, "--images", root / "data" / "images", "--backend", "tiny") == 0
+    assert cli("embed", w, "--images", root / "data" / "images", "--descriptor", "tiny") == 0
     assert cli("order", w) == 0
     assert cli("partition", w, "--subset-size", "5", "--overlap", "1") == 0
     return w

@@ -34,10 +34,7 @@ safetensors_torch = pytest.importorskip("safetensors.torch")
 
 from merg3r_flow.backends import convert, pi3, registry  # noqa: E402
 from merg3r_flow.errors import InputError  # noqa: E402
-from merg3r_flow.hashing import hash_file  # noqa: E402
-from merg3r_flow.schemas.artifacts import SubsetPredictionGroup  # noqa: E402
-from merg3r_flow.store import open_zarr  # noqa: E402
-from tests.backends.tiny import cli, tiny_subset  # noqa: E402
+from tests.backends.tiny import infer_subset_with, tiny_subset  # noqa: E402
 
 PIXEL_LIMIT = 14 * 14 * 24  # a 6 x 4 patch grid for 64 x 48 images: a fast CPU forward pass
 FOCAL = 70.0  # pixels of the model input
@@ -115,42 +112,14 @@ def test_real_outputs_are_converted_by_the_conventions(tmp_path: Path) -> None:
 
 
 def test_infer_subset_runs_the_real_network_end_to_end(
-    tiny_partitioned: Path,
-    checkpoint: Path,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
+    tiny_partitioned: Path, checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import shutil
-
     monkeypatch.setattr(registry, "_SHARED", {})  # the model is dropped after the test
-    w = tmp_path / "w"
-    shutil.copytree(tiny_partitioned, w)
-    (w / "merg3r.yaml").write_text(
-        "infer-subset:\n  backend: pi3\n  backend_options:\n"
-        f"    weights: {checkpoint}\n    pixel_limit: {PIXEL_LIMIT}\n"
-    )
-    capsys.readouterr()
-    assert cli("infer-subset", w, "--subset", "all") == 0
-    err = capsys.readouterr().err
-    assert err.count("pi3: loaded weights") == 1
-    units = sorted((w / "infer-subset").glob("subset_*"))
-    assert len(units) >= 2
+    options = {"pixel_limit": PIXEL_LIMIT}
     w_px, h_px = convert.pi3_target_size(64, 48, PIXEL_LIMIT)
-    digest = hash_file(checkpoint)
-    for unit in units:
-        group, attrs = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
-        t = group["image_ids"].shape[0]
-        assert attrs.model == "pi3:pi3x" and attrs.weights_hash == digest
-        assert attrs.version == "0.1" and attrs.info["weights"] == str(checkpoint)
-        assert group["depth"].shape == (t, h_px, w_px) and group["depth"].dtype == np.float32
-        assert group["confidence"].dtype == np.float32 and group["registered"].dtype == bool
-        assert group["cam_from_world"].shape == (t, 3, 4)
-        reg = group["registered"][:]
-        R = group["cam_from_world"][:][reg][:, :, :3]
-        np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape),
-                                   atol=1e-4)  # fmt: skip
-        np.testing.assert_array_equal(group["original_size"][:], [[64, 48]] * t)
+    for group, attrs in infer_subset_with(tiny_partitioned, tmp_path, "pi3", options, checkpoint):
+        assert attrs.model == "pi3:pi3x" and attrs.version == "0.1"
+        assert group["depth"].shape[1:] == (h_px, w_px)
 
 
 def test_the_gpu_check_runs_at_tiny_size_on_the_cpu(tmp_path: Path) -> None:

@@ -19,7 +19,6 @@ What the tests check, with VGGT-1B built at its one size and run on a few frames
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -34,10 +33,7 @@ safetensors_torch = pytest.importorskip("safetensors.torch")
 from merg3r_flow.backends import convert, registry, vggt  # noqa: E402
 from merg3r_flow.backends import neural_common as nc  # noqa: E402
 from merg3r_flow.errors import InputError  # noqa: E402
-from merg3r_flow.hashing import hash_file  # noqa: E402
-from merg3r_flow.schemas.artifacts import SubsetPredictionGroup  # noqa: E402
-from merg3r_flow.store import open_zarr  # noqa: E402
-from tests.backends.tiny import cli, tiny_subset  # noqa: E402
+from tests.backends.tiny import infer_subset_with, tiny_subset  # noqa: E402
 
 IMAGE_SIZE = 70  # input width 70 ('crop'): a 5 x 4 patch grid for 64 x 48 images
 
@@ -117,32 +113,11 @@ def test_real_outputs_decode_as_upstream_decodes_them(tmp_path: Path) -> None:
 
 
 def test_infer_subset_runs_the_real_network_end_to_end(
-    tiny_partitioned: Path,
-    checkpoint: Path,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
+    tiny_partitioned: Path, checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(registry, "_SHARED", {})  # the model is dropped after the test
-    w = tmp_path / "w"
-    shutil.copytree(tiny_partitioned, w)
-    (w / "merg3r.yaml").write_text(
-        "infer-subset:\n  backend: vggt\n  backend_options:\n"
-        f"    weights: {checkpoint}\n    image_size: {IMAGE_SIZE}\n"
-    )
-    capsys.readouterr()
-    assert cli("infer-subset", w, "--subset", "all") == 0
-    assert capsys.readouterr().err.count("vggt: loaded weights") == 1
-    units = sorted((w / "infer-subset").glob("subset_*"))
-    assert len(units) >= 2
-    digest = hash_file(checkpoint)
-    for unit in units:
-        group, attrs = open_zarr(unit / "prediction.zarr", SubsetPredictionGroup)
-        t = group["image_ids"].shape[0]
-        assert attrs.model == "vggt" and attrs.weights_hash == digest
-        assert attrs.version == "0.0.1" and attrs.info["weights"] == str(checkpoint)
+    options = {"image_size": IMAGE_SIZE}
+    for group, attrs in infer_subset_with(tiny_partitioned, tmp_path, "vggt", options, checkpoint):
+        assert attrs.model == "vggt" and attrs.version == "0.0.1"
         h, w_px = group["depth"].shape[1:]
         assert w_px == IMAGE_SIZE and h % 14 == 0
-        assert group["depth"].dtype == np.float32 and group["registered"].dtype == bool
-        assert group["cam_from_world"].shape == (t, 3, 4) and group["K"].shape == (t, 3, 3)
-        np.testing.assert_array_equal(group["original_size"][:], [[64, 48]] * t)

@@ -55,7 +55,16 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     w = root / "w"
     assert (
-        cli("embed", w, "--images", data / "images", "--backend", "histogram", "--features", "sift")
+        cli(
+            "embed",
+            w,
+            "--images",
+            data / "images",
+            "--descriptor",
+            "histogram",
+            "--features",
+            "sift",
+        )
         == 0
     )
     assert cli("order", w) == 0

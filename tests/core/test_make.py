@@ -29,7 +29,7 @@ def make(data: Path, work: Path, *flags: str, **variables: str) -> str:
         f"DATA={data}",
         f"WORK={work}",
         f"MERG3R={merg3r}",
-        "EMBED_ARGS=--backend histogram --features sift",
+        "EMBED_ARGS=--descriptor histogram --features sift",
         "PARTITION_ARGS=--subset-size 6 --overlap 2",
         "INFER_ARGS=--backend simulated",
         "BA_ARGS=--iterations 30",

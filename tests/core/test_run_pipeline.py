@@ -13,7 +13,7 @@ from merg3r_flow.pipeline import default_pipeline
 from merg3r_flow.run_pipeline import merge_overrides, parse_settings
 
 FAST = [
-    "--set", "embed.backend=histogram",
+    "--set", "embed.descriptor=histogram",
     "--set", "partition.subset_size=6",
     "--set", "partition.overlap=2",
     "--set", "embed.features=sift",
@@ -139,7 +139,12 @@ def test_run_shows_its_plan_first_and_dry_run_runs_nothing(
     assert cli(*argv, *FAST, "--upto", "partition", "--dry-run") == 0
     err = capsys.readouterr().err
     assert "plan: embed, order, partition fresh" in err and "plan: nothing to run" in err
-    reverted = ["--set", "embed.backend=histogram", "--set", "embed.features=sift"]  # no partition
+    reverted = [
+        "--set",
+        "embed.descriptor=histogram",
+        "--set",
+        "embed.features=sift",
+    ]  # no partition
     assert cli(*argv, *reverted, "--upto", "partition", "--dry-run") == 0
     err = " ".join(capsys.readouterr().err.split())
     assert (

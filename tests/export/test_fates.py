@@ -310,7 +310,7 @@ def _run_scene(root: Path) -> tuple[Path, Path]:
     shutil.copy(sorted(images.glob("*.png"))[0], images / "zz_copy.png")
     w = root / "w"
     sets = {
-        "embed.backend": "histogram", "embed.skip_bad": "true", "order.outliers": "false",
+        "embed.descriptor": "histogram", "embed.skip_bad": "true", "order.outliers": "false",
         "partition.subset_size": "6", "partition.overlap": "2",
         "infer-subset.backend": "simulated", "embed.features": "sift",
         "bundle-adjust.iterations": "30",

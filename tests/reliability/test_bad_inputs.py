@@ -108,7 +108,7 @@ def test_a_same_size_tampered_upstream_is_refused_before_use(
     # refused before anything was touched: the old order output stands, nothing was inferred
     assert (w / "order" / "manifest.json").read_text() == order_manifest
     assert not (w / "infer-subset").exists()
-    argv = ("--images", dataset / "images", "--backend", "histogram")
+    argv = ("--images", dataset / "images", "--descriptor", "histogram")
     assert cli("embed", w, "--force", *argv) == 0
     capsys.readouterr()
     assert cli("order", w) == 0  # embed is deterministic: the repaired output is the old one
@@ -223,7 +223,7 @@ def test_disconnected_scene_split_into_subsets_reconstructs_the_largest_group(
     argv = ["--set", "embed.features=sift", "--set", "export.dense=false"]
     # the split is what is tested: aliked-vlad's descriptors separate the two places here
     # (local-vlad's SIFT VLAD, the default, links them at 0.069, just over its group threshold)
-    argv += ["--set", "embed.backend=aliked-vlad"]
+    argv += ["--set", "embed.descriptor=aliked-vlad"]
     argv += ["--set", "infer-subset.backend_options={num_threads: 1}"]  # bitwise reproducible
     argv += ["--set", "partition.subset_size=20", "--set", "partition.split_groups=true"]
     argv += ["--accept-partial"]  # one of two places: possibly under half of the images

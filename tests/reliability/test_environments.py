@@ -27,7 +27,7 @@ def front(tmp_path: Path) -> Path:
     data = tmp_path / "data"
     generate(SynthOptions(scene="room", num_frames=10, width=96, height=72), data)
     w = tmp_path / "w"
-    argv = ("--images", data / "images", "--backend", "histogram", "--features", "sift")
+    argv = ("--images", data / "images", "--descriptor", "histogram", "--features", "sift")
     assert run_cli(build_app(default_pipeline), ["embed", str(w), *map(str, argv)]) == 0
     return w
 
@@ -77,7 +77,7 @@ def test_a_read_only_workspace_runs_fresh_stages_and_names_the_first_write(
     monkeypatch.setattr(os, "utime", read_only_utime)
     monkeypatch.setattr("builtins.open", _read_only_builtin_open(root))
     data = front.parent / "data" / "images"
-    argv = ("--images", data, "--backend", "histogram", "--features", "sift")
+    argv = ("--images", data, "--descriptor", "histogram", "--features", "sift")
     code, err = cli(capsys, "embed", front, *argv)
     assert code == 0, err  # fresh: nothing to write
     code, err = cli(capsys, "order", front)

@@ -94,7 +94,7 @@ def test_option_hint_spells_each_kind() -> None:
         ("bundle-adjust", "prefilter_px", 20, "bundle-adjust"),
         ("bundle-adjust", "lr", 0.0003, "bundle-adjust"),
         ("order", "similarity", "descriptor", "order"),
-        ("embed", "backend", "histogram", "embed"),
+        ("embed", "descriptor", "histogram", "embed"),
         ("embed", "max_keypoints", 8192, "embed"),
     ):
         assert check_hints(command, option_hint(stage, key, value)) == 1

@@ -66,7 +66,7 @@ def test_interrupting_parallel_extraction(
     env = {**os.environ, "MERG3R_TEST_TAG": tag, "MERG3R_PROGRESS_SECONDS": "0.2"}
     argv = [
         str(EXE), "embed", str(ws), "--images", str(images), "--features", "sift",
-        "--backend", "histogram", "--num-workers", "2",
+        "--descriptor", "histogram", "--num-workers", "2",
     ]  # fmt: skip
     proc = subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,

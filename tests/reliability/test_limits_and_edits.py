@@ -66,7 +66,7 @@ def test_view_names_a_damaged_camera_table_and_its_rerun(
 ) -> None:
     w = tmp_path / "w"
     settings = (
-        "--set", "embed.features=sift", "--set", "embed.backend=histogram",
+        "--set", "embed.features=sift", "--set", "embed.descriptor=histogram",
         "--set", "infer-subset.backend=simulated",
     )  # fmt: skip
     code, _out, _err = cli(capsys, "run", scene / "images", "-w", w, "--upto", "align", *settings)
@@ -87,7 +87,7 @@ def test_a_same_size_edit_inside_a_zarr_chunk_makes_the_stage_stale(
     """The edit keeps every size; the newer modification time makes run and status rehash, so
     embed reruns. A copy that only changes the times (no content change) stays fresh."""
     w = tmp_path / "w"
-    settings = ("--set", "embed.features=sift", "--set", "embed.backend=histogram")
+    settings = ("--set", "embed.features=sift", "--set", "embed.descriptor=histogram")
     assert cli(capsys, "run", scene / "images", "-w", w, "--upto", "embed", *settings)[0] == 0
     first = json.loads((w / "embed" / "manifest.json").read_text())["finished_at"]
     chunk = max(

@@ -50,7 +50,14 @@ def test_front_half_end_to_end(scene: Path, tmp_path: Path) -> None:
     w = tmp_path / "w"
     assert (
         cli(
-            "embed", w, "--images", scene / "images", "--backend", "histogram", "--features", "sift"
+            "embed",
+            w,
+            "--images",
+            scene / "images",
+            "--descriptor",
+            "histogram",
+            "--features",
+            "sift",
         )
         == 0
     )
@@ -100,7 +107,14 @@ def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> No
     w = tmp_path / "w"
     assert (
         cli(
-            "embed", w, "--images", scene / "images", "--backend", "histogram", "--features", "sift"
+            "embed",
+            w,
+            "--images",
+            scene / "images",
+            "--descriptor",
+            "histogram",
+            "--features",
+            "sift",
         )
         == 0
     )
@@ -143,7 +157,7 @@ def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> No
 
 def test_one_subset_when_n_is_at_most_t(scene: Path, tmp_path: Path) -> None:
     w = tmp_path / "w"
-    assert cli("embed", w, "--images", scene / "images", "--backend", "tiny") == 0
+    assert cli("embed", w, "--images", scene / "images", "--descriptor", "tiny") == 0
     assert cli("order", w) == 0
     assert cli("partition", w) == 0  # T = 100 > 24 images
     subsets = read_table(w / "partition" / "subsets.parquet", SubsetRow)
@@ -157,7 +171,7 @@ def test_two_images(scene: Path, tmp_path: Path) -> None:
         shutil.copy(p, images / p.name)
     w = tmp_path / "w"
     for argv in (
-        ("embed", w, "--images", images, "--backend", "tiny"),
+        ("embed", w, "--images", images, "--descriptor", "tiny"),
         ("order", w),
         ("partition", w, "--subset-size", "2", "--overlap", "1"),
     ):
@@ -174,7 +188,7 @@ def test_bad_inputs_are_one_line_errors(
     assert "embed needs the input images: pass --images" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert cli("embed", w, "--images", empty, "--backend", "tiny", "--features", "sift") == 2
+    assert cli("embed", w, "--images", empty, "--descriptor", "tiny", "--features", "sift") == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and str(empty) in err and len(err.strip().splitlines()) == 1
     assert cli("embed", w, "--images", tmp_path / "absent") == 2
@@ -196,11 +210,11 @@ def test_corrupt_files_skip_bad_and_duplicates(
     (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
     (images / "empty.jpg").write_bytes(b"")
     w = tmp_path / "w"
-    assert cli("embed", w, "--images", images, "--backend", "tiny") == 2
+    assert cli("embed", w, "--images", images, "--descriptor", "tiny") == 2
     err = capsys.readouterr().err
     assert "broken.png" in err and "empty.jpg" in err and "--skip-bad" in err
     assert not (w / "embed" / "manifest.json").exists()
-    assert cli("embed", w, "--images", images, "--backend", "tiny", "--skip-bad") == 0
+    assert cli("embed", w, "--images", images, "--descriptor", "tiny", "--skip-bad") == 0
     rows = {
         r["relpath"]: r for r in read_table(w / "embed" / "catalog.parquet", CatalogRow).to_pylist()
     }
@@ -218,7 +232,7 @@ def test_video_input(scene: Path, tmp_path: Path) -> None:
         writer.write(cv2.imread(str(p)))
     writer.release()
     w = tmp_path / "w"
-    assert cli("embed", w, "--images", video, "--backend", "tiny", "--video-fps", "5") == 0
+    assert cli("embed", w, "--images", video, "--descriptor", "tiny", "--video-fps", "5") == 0
     catalog = read_table(w / "embed" / "catalog.parquet", CatalogRow)
     assert catalog.num_rows == 10  # 2 s of video at 5 frames/s
     assert (w / "embed" / "frames").is_dir()
@@ -258,14 +272,14 @@ def test_default_backend_on_a_real_scene(shared_data: Path, tmp_path: Path) -> N
 def test_device_option(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     w = tmp_path / "w"
     images = scene / "images"
-    argv = ("--backend", "histogram", "--features", "sift", "--device", "cuda")
+    argv = ("--descriptor", "histogram", "--features", "sift", "--device", "cuda")
     assert cli("embed", w, "--images", images, *argv) == 2
     err = capsys.readouterr().err
     if cuda_available():  # the descriptor backend cannot use it
         assert "runs on the CPU only; drop --device cuda" in err
     else:  # an explicit CUDA device that is not there: said at once, in one line
         assert "--device cuda: no CUDA device" in err and len(err.strip().splitlines()) == 1
-    assert cli("embed", w, "--images", images, "--backend", "histogram", "--device", "cpu") == 0
+    assert cli("embed", w, "--images", images, "--descriptor", "histogram", "--device", "cpu") == 0
     assert cli("order", w, "--help") == 0
     assert "--device" not in capsys.readouterr().out
 
@@ -278,7 +292,7 @@ def test_dinov2_with_mnn_rescoring(
     w = tmp_path / "w"
     (tmp_path / "w").mkdir()
     (w / "merg3r.yaml").write_text(
-        f"embed:\n  backend: dinov2\n  backend_options:\n    weights: {weights}\n"
+        f"embed:\n  descriptor: dinov2\n  descriptor_options:\n    weights: {weights}\n"
         "    image_size: 56\norder:\n  similarity: mnn\n  mnn_candidates: 6\n"
     )
     assert cli("embed", w, "--images", scene / "images") == 0
@@ -291,7 +305,7 @@ def test_dinov2_with_mnn_rescoring(
     assert sorted(order.column("image_id").to_pylist()) == list(range(24))
 
     other = tmp_path / "w2"
-    assert cli("embed", other, "--images", scene / "images", "--backend", "tiny") == 0
+    assert cli("embed", other, "--images", scene / "images", "--descriptor", "tiny") == 0
     assert cli("order", other, "--similarity", "mnn") == 2
     assert "needs patch tokens" in capsys.readouterr().err
 
@@ -309,7 +323,7 @@ def test_partition_strategy_follows_the_backend(
 
     w = tmp_path / "w"
     base = ["run", scene / "images", "-w", w, "--upto", "partition"]
-    common = ["--set", "embed.backend=histogram", "--set", "partition.subset_size=10"]
+    common = ["--set", "embed.descriptor=histogram", "--set", "partition.subset_size=10"]
     assert cli(*base, *common) == 0
     out = "".join(capsys.readouterr())
     assert "partition.strategy=sliding (from infer-subset.backend" in out

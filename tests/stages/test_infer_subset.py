@@ -42,7 +42,7 @@ def partitioned(tmp_path_factory: pytest.TempPathFactory) -> Path:
         root / "data",
     )
     w = root / "w"
-    assert cli("embed", w, "--images", root / "data" / "images", "--backend", "tiny") == 0
+    assert cli("embed", w, "--images", root / "data" / "images", "--descriptor", "tiny") == 0
     assert cli("order", w) == 0
     assert cli("partition", w, "--subset-size", "8", "--overlap", "2") == 0
     return w

@@ -53,7 +53,16 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     )
     w = root / "w"
     assert (
-        cli("embed", w, "--images", data / "images", "--backend", "histogram", "--features", "sift")
+        cli(
+            "embed",
+            w,
+            "--images",
+            data / "images",
+            "--descriptor",
+            "histogram",
+            "--features",
+            "sift",
+        )
         == 0
     )
     assert cli("order", w) == 0

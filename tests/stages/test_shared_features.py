@@ -97,7 +97,7 @@ def test_changing_the_feature_extraction_reruns_exactly_what_reads_it(
     data, src = scene
     w = tmp_path / "w"
     shutil.copytree(src, w)
-    fixed = [*BASE, "--set", "embed.features=sift", "--set", "embed.backend=histogram"]
+    fixed = [*BASE, "--set", "embed.features=sift", "--set", "embed.descriptor=histogram"]
     assert cli("run", data / "images", "-w", w, *fixed) == 0  # the histogram baseline
     before = {s: manifest(w, s)["finished_at"] for s in ("order", "partition", "infer-subset")}
     assert cli("run", data / "images", "-w", w, *fixed, "--set", "embed.max_keypoints=1000") == 0

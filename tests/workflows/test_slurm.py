@@ -23,7 +23,7 @@ from tests.conftest import tiny_turntable
 MERG3R = Path(sys.executable).with_name("merg3r")
 CONFIG = """\
 embed:
-  backend: histogram
+  descriptor: histogram
   features: sift
 partition:
   subset_size: 6

@@ -18,7 +18,10 @@ a rerun sweeps what a killed run left):
 5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
    prediction resolution and sparse z-depth/confidence maps from the triangulated points
    (each point observed by a frame is projected into its nearest pixel, the nearest depth wins;
-   confidence from track length and reprojection error).
+   confidence from track length and reprojection error);
+6. with ``dense.enabled``, plane-sweep stereo on the CPU (:mod:`merg3r_flow.mvs`) fills the
+   pixels between the sparse points with dense depth and confidence, from the registered frames
+   and the sparse model (the images are read once more, at the stereo grid).
 
 A subset where no model can be built returns :func:`empty_prediction` (all unregistered).
 With SIMPLE_RADIAL cameras the contract's K is the pinhole part and the distortion is recorded
@@ -65,6 +68,7 @@ from merg3r_flow.backends.colmap_pairs import select_pairs, write_pairs_file
 from merg3r_flow.errors import UserError
 from merg3r_flow.features.base import Features
 from merg3r_flow.imageio import ExifCamera, exif_camera
+from merg3r_flow.mvs.subset import MvsOptions, SparseInput, dense_depth_maps, merge_sparse_dense
 
 if TYPE_CHECKING:
     import pycolmap
@@ -144,6 +148,11 @@ class Options(BaseModel):
         gt=0.0,
         description="reprojection error (px) at which a point's confidence drops to "
         "exp(-1/2) of that of an error-free point",
+    )
+    dense: MvsOptions = Field(
+        default_factory=MvsOptions,
+        description="dense depth by CPU plane-sweep stereo between the sparse points "
+        "(dense.enabled; options of merg3r_flow.mvs.subset.MvsOptions)",
     )
     seed: int = Field(0, ge=0, description="random seed of RANSAC and the mapper")
     num_threads: int = Field(
@@ -399,6 +408,28 @@ class Backend:
         K_pred = np.full((t, 3, 3), np.nan)
         K_pred[reg] = transfer_intrinsics(sparse.K_sfm[reg], pred_from_sfm[reg])
         depth, conf = sparse_depth_maps(sparse, K_pred, h, w)
+        dense_info: dict[str, float | int | str] = {}
+        if opt.dense.enabled:
+            subset.say(f"dense depth of {int(reg.sum())} registered frames")
+            stereo = SparseInput(
+                registered=reg,
+                cam_from_world=sparse.cam_from_world,
+                K=K_pred,
+                k1=np.where(reg, sparse.k1, 0.0),
+                points=sparse.points,
+                obs_frame=sparse.obs_frame,
+                obs_point=sparse.obs_point,
+            )
+            dense_depth, dense_conf, dense_info = dense_depth_maps(
+                subset.paths, subset.sizes, pred_from_orig, h, w, stereo, opt.dense, subset.say
+            )
+            depth, conf = merge_sparse_dense(depth, conf, dense_depth, dense_conf)
+        else:
+            subset.say(
+                f"depth from {len(sparse.points):,} triangulated points only (dense stereo off; "
+                "infer-subset.backend_options.dense.enabled: true in merg3r.yaml, or that --set "
+                "with merg3r run, turns it on)"
+            )
         k1 = sparse.k1[reg]
         disp_px = radial_corner_displacement(k1, K_pred[reg], h, w)
         prediction = SubsetPrediction(
@@ -427,6 +458,7 @@ class Backend:
                 "extract_seconds": float(extract_s),
                 "match_seconds": float(features_s - extract_s),
                 "seconds": float(time.perf_counter() - start),
+                **dense_info,
             },
         )
         return prediction

@@ -27,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from merg3r_flow.errors import InputError
 from merg3r_flow.export.inputs import RefinedCameras
 from merg3r_flow.export.voxel import DenseCloud, VoxelAccumulator
+from merg3r_flow.geometry.cameras import undistort_simple_radial
 
 
 class DenseOptions(BaseModel):
@@ -79,21 +80,6 @@ def frame_camera(cameras: RefinedCameras, row: int) -> FrameCamera:
         width=int(cameras.width[row]),
         height=int(cameras.height[row]),
     )
-
-
-def undistort_simple_radial(xd: np.ndarray, k1: float, iterations: int = 20) -> np.ndarray:
-    """Undistorted normalised coordinates [M, 2] of distorted ones ``xd`` [M, 2] under
-    ``x_d = x_u (1 + k1 |x_u|^2)`` (COLMAP SIMPLE_RADIAL / OpenCV k1), by fixed-point
-    iteration on the radius."""
-    xd = np.asarray(xd, np.float64).reshape(-1, 2)
-    if k1 == 0.0:
-        return xd.copy()
-    rd = np.linalg.norm(xd, axis=1)
-    ru = rd.copy()
-    for _ in range(iterations):
-        ru = rd / (1.0 + k1 * ru * ru)
-    scale = np.where(rd > 0, ru / np.where(rd > 0, rd, 1.0), 1.0)
-    return xd * scale[:, None]
 
 
 def _rows_times(x: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -277,3 +277,25 @@ class CameraSet:
             height=self.height[rows],
             distortion=self.distortion[rows],
         )
+
+
+def distort_simple_radial(xu: np.ndarray, k1: float) -> np.ndarray:
+    """Distorted normalised coordinates [M, 2] of undistorted ones ``xu`` [M, 2]:
+    ``x_d = x_u (1 + k1 |x_u|^2)`` (COLMAP SIMPLE_RADIAL / OpenCV k1)."""
+    xu = np.asarray(xu, np.float64).reshape(-1, 2)
+    return xu * (1.0 + k1 * np.sum(xu * xu, axis=1, keepdims=True))
+
+
+def undistort_simple_radial(xd: np.ndarray, k1: float, iterations: int = 20) -> np.ndarray:
+    """Undistorted normalised coordinates [M, 2] of distorted ones ``xd`` [M, 2] under
+    ``x_d = x_u (1 + k1 |x_u|^2)`` (the inverse of :func:`distort_simple_radial`), by
+    fixed-point iteration on the radius."""
+    xd = np.asarray(xd, np.float64).reshape(-1, 2)
+    if k1 == 0.0:
+        return xd.copy()
+    rd = np.linalg.norm(xd, axis=1)
+    ru = rd.copy()
+    for _ in range(iterations):
+        ru = rd / (1.0 + k1 * ru * ru)
+    scale = np.where(rd > 0, ru / np.where(rd > 0, rd, 1.0), 1.0)
+    return xd * scale[:, None]

@@ -39,6 +39,7 @@ from merg3r_flow.geometry.cameras import CameraSet  # noqa: E402
 from merg3r_flow.geometry.rotations import rotation_about_axis, rotation_angle  # noqa: E402
 from merg3r_flow.geometry.sim3 import umeyama  # noqa: E402
 from merg3r_flow.synth import SynthOptions  # noqa: E402
+from merg3r_flow.mvs.subset import MvsOptions  # noqa: E402
 
 #: (dataset folder, subset, true cameras in subset order, synth options, prediction)
 RoomCase = tuple[Path, SubsetInput, CameraSet, SynthOptions, SubsetPrediction]
@@ -687,3 +688,39 @@ def test_missing_embed_features_is_a_clear_error(room: RoomCase) -> None:
     _root, subset, _cameras, _options, _pred = room
     with pytest.raises(UserError, match=r"no local features from embed.*features=sift"):
         Backend(ROOM_OPTIONS).predict(dataclasses.replace(subset, features_path=None))
+
+
+def test_room_dense_depth_fills_between_the_sparse_points(room: RoomCase) -> None:
+    import zarr
+
+    root, subset, cameras, _options, sparse = room
+    options = ROOM_OPTIONS.model_copy(update={"dense": MvsOptions(enabled=True)})
+    pred = Backend(options).predict(subset)
+    pred.validate(len(subset))
+    # the stereo adds depth; it changes neither the cameras nor the sparse pixels
+    for key in ("cam_from_world", "K", "registered"):
+        np.testing.assert_array_equal(getattr(pred, key), getattr(sparse, key), err_msg=key)
+    has_sparse = sparse.depth > 0
+    np.testing.assert_array_equal(pred.depth[has_sparse], sparse.depth[has_sparse])
+    reg = pred.registered
+    assert (pred.depth[reg] > 0).mean() > 5 * (sparse.depth[reg] > 0).mean()
+    assert pred.info["dense_frames"] == reg.sum() and pred.info["dense_grid"] == "128x96"
+    np.testing.assert_array_equal(pred.confidence > 0, pred.depth > 0)
+    # against the rendered depth, in the truth's scale
+    _rot, _centre, s, _spread = _aligned_errors(pred, cameras)
+    group = zarr.open_group(str(root / "gt" / "depth.zarr"), mode="r")
+    row_of = {n: i for i, n in enumerate(group.attrs["image_names"])}
+    ratios = []
+    for i in np.flatnonzero(reg):
+        rows, cols = np.nonzero((pred.depth[i] > 0) & ~has_sparse[i])
+        xy = np.linalg.inv(np.vstack([pred.pred_from_orig[i], [0, 0, 1]]))[:2] @ np.stack(
+            [cols, rows, np.ones_like(cols)]
+        )
+        gt = np.asarray(group["depth"][row_of[subset.names[i]]])
+        c = np.clip(np.round(xy[0]).astype(int), 0, gt.shape[1] - 1)
+        r = np.clip(np.round(xy[1]).astype(int), 0, gt.shape[0] - 1)
+        ok = gt[r, c] > 0
+        ratios.append(s * pred.depth[i, rows, cols][ok] / gt[r, c][ok])
+    ratio = np.concatenate(ratios)
+    assert abs(np.median(ratio) - 1.0) < 0.01
+    assert np.mean(np.abs(ratio - 1.0) < 0.05) > 0.8

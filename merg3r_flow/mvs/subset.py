@@ -1,0 +1,270 @@
+"""Dense depth and confidence for every registered frame of a subset from its sparse model.
+
+The classical backend's own multi-view stereo (no neural model, no CUDA): for each registered
+frame, the ``num_source_views`` frames that share most well-triangulated sparse points with it
+(:mod:`merg3r_flow.mvs.views`), a plane sweep over the depth range of the frame's own sparse
+points (:mod:`merg3r_flow.mvs.plane_sweep`) at the MVS grid (the prediction grid downscaled by
+a whole factor to at most ``max_side``), then a geometric round-trip check against the sources'
+depths (:mod:`merg3r_flow.mvs.consistency`). The result fills the backend contract's ``depth`` /
+``confidence`` [T, h, w] (prediction pixels): a pixel keeps its sparse depth where a sparse
+point landed, else the dense depth where at least ``min_consistent_views`` sources agreed,
+else 0. Dense confidence is ``(ncc - min_ncc) / (1 - min_ncc)`` times the fraction of sources
+that agreed, in (0, 1] like the sparse points' confidence.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from merg3r_flow.geometry.cameras import undistort_simple_radial
+
+
+class MvsOptions(BaseModel):
+    """Options of the classical backend's dense depth (``backend_options.dense``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(
+        False,
+        description="estimate dense depth by plane-sweep stereo on the CPU (off: depth is the "
+        "sparse triangulated points only; cost and accuracy in BENCHMARKS.md)",
+    )
+    max_side: int = Field(
+        192,
+        ge=16,
+        le=4096,
+        description="longest side (px) of the stereo grid (at most the "
+        "prediction grid of depth_max_side, by a whole factor)",
+    )
+    num_depths: int = Field(64, ge=4, le=512, description="depth hypotheses per frame")
+    num_source_views: int = Field(4, ge=1, le=16, description="source frames per frame")
+    top_k: int = Field(2, ge=1, le=16, description="best source NCCs averaged per pixel")
+    window_radius: int = Field(2, ge=1, le=7, description="NCC window radius (px)")
+    min_ncc: float = Field(0.5, ge=-1.0, lt=1.0, description="least averaged NCC kept")
+    min_consistent_views: int = Field(
+        1, ge=0, description="sources whose depth must agree with a pixel's (round trip)"
+    )
+    max_reprojection_px: float = Field(
+        1.0, gt=0.0, description="round-trip pixel error allowed (stereo-grid px)"
+    )
+    max_relative_depth: float = Field(
+        0.01, gt=0.0, description="round-trip depth error allowed, relative"
+    )
+    min_angle_deg: float = Field(
+        3.0, gt=0.0, description="triangulation angle below which a source view scores less"
+    )
+    max_angle_deg: float = Field(
+        30.0, gt=0.0, description="triangulation angle above which a source view scores less"
+    )
+    min_points: int = Field(
+        10, ge=2, description="fewest sparse points a frame must observe (its depth range)"
+    )
+
+
+@dataclass(frozen=True)
+class SparseInput:
+    """What the stereo reads of a subset's sparse reconstruction (prediction pixels).
+
+    Attributes:
+        registered: [T] bool.
+        cam_from_world: [T, 3, 4] (NaN where unregistered).
+        K: [T, 3, 3] pinhole intrinsics in prediction pixels; ``k1`` [T] SIMPLE_RADIAL.
+        points: [P, 3] sparse points; ``obs_frame`` / ``obs_point`` [M] their observations.
+    """
+
+    registered: np.ndarray
+    cam_from_world: np.ndarray
+    K: np.ndarray
+    k1: np.ndarray
+    points: np.ndarray
+    obs_frame: np.ndarray
+    obs_point: np.ndarray
+
+
+def stereo_factor(h: int, w: int, max_side: int) -> int:
+    """Whole downscale factor from the prediction grid (h x w) to the stereo grid."""
+    return max(1, math.ceil(max(h, w) / max_side))
+
+
+def block_mean(image: np.ndarray, f: int) -> np.ndarray:
+    """[ceil(h / f), ceil(w / f)] mean of each f x f block of ``image`` [h, w] (NaN where a
+    block holds a NaN: padding stays padding)."""
+    h, w = image.shape
+    H, W = math.ceil(h / f), math.ceil(w / f)
+    padded = np.full((H * f, W * f), np.nan, np.float32)
+    padded[:h, :w] = image
+    return padded.reshape(H, f, W, f).mean(axis=(1, 3))
+
+
+def grid_rays(K: np.ndarray, k1: float, h: int, w: int) -> np.ndarray:
+    """[h, w, 2] undistorted normalised rays of the pixel centres of an h x w grid (OpenCV
+    centres) under pinhole ``K`` [3, 3] with SIMPLE_RADIAL ``k1``."""
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)], axis=1)
+    xn = pix @ np.linalg.inv(K).T
+    return undistort_simple_radial(xn[:, :2], float(k1)).reshape(h, w, 2)
+
+
+def load_grey(path: Path, size: tuple[int, int], canvas: tuple[int, int]) -> np.ndarray:
+    """[h, w] float32 grey image in [0, 1]: ``path`` EXIF-oriented, resized to ``size``
+    (width, height), at the top-left of a ``canvas`` (h, w) with NaN padding."""
+    from merg3r_flow.imageio import load_rgb, resize_to
+
+    rgb = resize_to(load_rgb(path), size).astype(np.float32) / 255.0
+    grey = rgb @ np.asarray([0.299, 0.587, 0.114], np.float32)
+    out = np.full(canvas, np.nan, np.float32)
+    out[: grey.shape[0], : grey.shape[1]] = grey
+    return out
+
+
+def dense_depth_maps(
+    paths: Sequence[Path],
+    sizes: np.ndarray,
+    pred_from_orig: np.ndarray,
+    h: int,
+    w: int,
+    sparse: SparseInput,
+    options: MvsOptions,
+    report: Callable[[str], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, float | int]]:
+    """Dense z-depth and confidence of every registered frame (see the module docstring).
+
+    Args:
+        paths: T image files; ``sizes`` [T, 2] their original (width, height).
+        pred_from_orig: [T, 2, 3] each image's map onto the prediction grid (a scale, no crop).
+        h, w: the prediction grid.
+        sparse: the subset's sparse model in prediction pixels.
+        options: the stereo options.
+        report: receives one-line progress messages.
+
+    Returns:
+        ``depth`` [T, h, w] float32 (0: none), ``confidence`` [T, h, w] float32 in [0, 1]
+        (0 exactly where depth is 0) from the stereo alone, and ``info`` (frames with dense
+        depth, mean share of valid prediction pixels, seconds).
+    """
+    import torch
+
+    from merg3r_flow.mvs.consistency import consistent_views, relative_pose
+    from merg3r_flow.mvs.plane_sweep import INVALID_NCC, inverse_depth_planes, sweep
+    from merg3r_flow.mvs.views import select_source_views, view_scores
+
+    start = time.perf_counter()
+    t = len(paths)
+    f = stereo_factor(h, w, options.max_side)
+    H, W = math.ceil(h / f), math.ceil(w / f)
+    depth_out = np.zeros((t, h, w), np.float32)
+    conf_out = np.zeros((t, h, w), np.float32)
+    reg = np.asarray(sparse.registered, bool)
+    scores = view_scores(
+        sparse.cam_from_world, reg, sparse.points, sparse.obs_frame, sparse.obs_point,
+        options.min_angle_deg, options.max_angle_deg,
+    )  # fmt: skip
+    sources = select_source_views(scores, options.num_source_views)
+    # depth range of each frame from the sparse points it observes
+    ranges: dict[int, tuple[float, float]] = {}
+    for i in np.flatnonzero(reg):
+        rows = sparse.obs_point[sparse.obs_frame == i]
+        if len(rows) < options.min_points or len(sources[i]) == 0:
+            continue
+        pose = sparse.cam_from_world[i]
+        z = sparse.points[rows] @ pose[:, :3].T[:, 2] + pose[2, 3]
+        z = z[z > 0]
+        if len(z) < options.min_points:
+            continue
+        ranges[int(i)] = (float(np.percentile(z, 1)) / 1.25, float(np.percentile(z, 99)) * 1.25)
+    refs = sorted(ranges)
+    info: dict[str, float | int] = {"dense_frames": 0, "dense_density": 0.0}
+    if not refs:
+        info["dense_seconds"] = float(time.perf_counter() - start)
+        return depth_out, conf_out, info
+    needed = sorted({*refs, *(int(j) for i in refs for j in sources[i])})
+    # stereo-grid intrinsics: pixel centres x_m = x_p / f + (1 / f - 1) / 2
+    to_grid = np.array([[1.0 / f, 0.0, (1.0 / f - 1.0) / 2.0], [0, 1.0 / f, (1.0 / f - 1.0) / 2.0],
+                        [0, 0, 1.0]])  # fmt: skip
+    K_grid = {j: to_grid @ sparse.K[j] for j in needed}
+    k1 = {j: float(sparse.k1[j]) if np.isfinite(sparse.k1[j]) else 0.0 for j in needed}
+    images: dict[int, torch.Tensor] = {}
+    rays: dict[int, torch.Tensor] = {}
+    for j in needed:
+        ow, oh = (int(v) for v in np.asarray(sizes)[j])
+        size = (
+            max(1, round(ow * pred_from_orig[j][0, 0])),
+            max(1, round(oh * pred_from_orig[j][1, 1])),
+        )
+        grey = load_grey(Path(paths[j]), size, (h, w))
+        images[j] = torch.from_numpy(block_mean(grey, f))
+        rays[j] = torch.from_numpy(grid_rays(K_grid[j], k1[j], H, W).astype(np.float32))
+    poses = {j: torch.from_numpy(sparse.cam_from_world[j].astype(np.float32)) for j in needed}
+    depth_grid: dict[int, torch.Tensor] = {}
+    score_grid: dict[int, torch.Tensor] = {}
+    last = time.perf_counter()
+    for n, i in enumerate(refs, 1):
+        src = [int(j) for j in sources[i]]
+        src_from_ref = torch.stack([relative_pose(poses[i], poses[j]) for j in src])
+        planes = inverse_depth_planes(*ranges[i], options.num_depths).astype(np.float32)
+        d, s = sweep(
+            images[i], torch.stack([images[j] for j in src]), rays[i], src_from_ref,
+            torch.from_numpy(np.stack([K_grid[j] for j in src]).astype(np.float32)),
+            torch.tensor([k1[j] for j in src], dtype=torch.float32),
+            torch.from_numpy(planes), options.window_radius, options.top_k,
+        )  # fmt: skip
+        keep = s >= options.min_ncc
+        depth_grid[i] = torch.where(keep, d, 0.0)
+        score_grid[i] = torch.where(keep, s, INVALID_NCC)
+        if report is not None and (time.perf_counter() - last > 10.0 or n == len(refs)):
+            report(f"dense depth: plane sweep {n}/{len(refs)} frames at {W}x{H}")
+            last = time.perf_counter()
+    valid_share: list[float] = []
+    for i in refs:
+        src = [int(j) for j in sources[i] if int(j) in depth_grid]
+        d = depth_grid[i]
+        if options.min_consistent_views > 0:
+            if not src:
+                continue
+            count = consistent_views(
+                d, rays[i], torch.stack([depth_grid[j] for j in src]),
+                torch.stack([rays[j] for j in src]),
+                torch.stack([relative_pose(poses[i], poses[j]) for j in src]),
+                torch.from_numpy(K_grid[i].astype(np.float32)), torch.tensor(k1[i]),
+                torch.from_numpy(np.stack([K_grid[j] for j in src]).astype(np.float32)),
+                torch.tensor([k1[j] for j in src], dtype=torch.float32),
+                options.max_reprojection_px, options.max_relative_depth,
+            )  # fmt: skip
+            agree = count >= options.min_consistent_views
+            share = count.float() / len(sources[i])
+        else:
+            agree = d > 0
+            share = torch.ones_like(d)
+        quality = ((score_grid[i] - options.min_ncc) / (1.0 - options.min_ncc)).clamp(0.0, 1.0)
+        conf = torch.where(agree & (d > 0), (quality * share).clamp_min(1e-6), 0.0)
+        dep = torch.where(conf > 0, d, 0.0)
+        up_d = np.repeat(np.repeat(dep.numpy(), f, axis=0), f, axis=1)[:h, :w]
+        up_c = np.repeat(np.repeat(conf.numpy(), f, axis=0), f, axis=1)[:h, :w]
+        depth_out[i], conf_out[i] = up_d, up_c
+        valid_share.append(float(np.mean(up_d > 0)))
+    info["dense_frames"] = int(sum(v > 0 for v in valid_share))
+    info["dense_density"] = float(np.mean(valid_share)) if valid_share else 0.0
+    info["dense_grid"] = f"{W}x{H}"
+    info["dense_seconds"] = float(time.perf_counter() - start)
+    return depth_out, conf_out, info
+
+
+def merge_sparse_dense(
+    sparse_depth: np.ndarray,
+    sparse_conf: np.ndarray,
+    dense_depth: np.ndarray,
+    dense_conf: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """[T, h, w] depth and confidence: the sparse value where a sparse point landed, else the
+    dense one (both 0 where neither)."""
+    has_sparse = sparse_depth > 0
+    depth = np.where(has_sparse, sparse_depth, dense_depth).astype(np.float32)
+    conf = np.where(has_sparse, sparse_conf, dense_conf).astype(np.float32)
+    return depth, np.where(depth > 0, conf, 0.0).astype(np.float32)

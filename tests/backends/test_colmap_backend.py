@@ -38,8 +38,8 @@ from merg3r_flow.errors import ConfigError  # noqa: E402
 from merg3r_flow.geometry.cameras import CameraSet  # noqa: E402
 from merg3r_flow.geometry.rotations import rotation_about_axis, rotation_angle  # noqa: E402
 from merg3r_flow.geometry.sim3 import umeyama  # noqa: E402
-from merg3r_flow.synth import SynthOptions  # noqa: E402
 from merg3r_flow.mvs.subset import MvsOptions  # noqa: E402
+from merg3r_flow.synth import SynthOptions  # noqa: E402
 
 #: (dataset folder, subset, true cameras in subset order, synth options, prediction)
 RoomCase = tuple[Path, SubsetInput, CameraSet, SynthOptions, SubsetPrediction]
@@ -379,17 +379,21 @@ def test_room_intrinsics_match_the_truth_at_original_resolution(room: RoomCase) 
     np.testing.assert_allclose(K_orig[:, :2, 2], np.tile(K_true[:2, 2], (reg.sum(), 1)))
 
 
-def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
+def _depth_ratios(
+    room: RoomCase, pred: SubsetPrediction, pixels: np.ndarray, min_per_frame: int = 1
+) -> np.ndarray:
+    """Predicted / rendered depth (in the truth's scale, by the Sim(3) of the cameras) at the
+    ``pixels`` [T, h, w] bool of every registered frame."""
     import zarr
 
-    root, subset, cameras, _options, pred = room
+    root, subset, cameras, _options, _pred = room
     _rot, _centre, s, _spread = _aligned_errors(pred, cameras)
     group = zarr.open_group(str(root / "gt" / "depth.zarr"), mode="r")
     row_of = {n: i for i, n in enumerate(group.attrs["image_names"])}
     ratios = []
     for i in np.flatnonzero(pred.registered):
-        rows, cols = np.nonzero(pred.depth[i])
-        assert len(rows) >= 20
+        rows, cols = np.nonzero(pixels[i])
+        assert len(rows) >= min_per_frame
         orig_from_pred = np.linalg.inv(np.vstack([pred.pred_from_orig[i], [0, 0, 1]]))
         xy = orig_from_pred[:2] @ np.stack([cols, rows, np.ones_like(cols)])
         gt = np.asarray(group["depth"][row_of[subset.names[i]]])
@@ -397,7 +401,12 @@ def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
         r = np.clip(np.round(xy[1]).astype(int), 0, gt.shape[0] - 1)
         ok = gt[r, c] > 0
         ratios.append(s * pred.depth[i, rows, cols][ok] / gt[r, c][ok])
-    ratio = np.concatenate(ratios)
+    return np.concatenate(ratios)
+
+
+def test_room_sparse_depth_matches_ground_truth(room: RoomCase) -> None:
+    pred = room[4]
+    ratio = _depth_ratios(room, pred, pred.depth > 0, min_per_frame=20)
     assert abs(np.median(ratio) - 1.0) < 0.01
     assert np.mean(np.abs(ratio - 1.0) < 0.05) > 0.9
     np.testing.assert_array_equal(pred.confidence > 0, pred.depth > 0)
@@ -691,9 +700,7 @@ def test_missing_embed_features_is_a_clear_error(room: RoomCase) -> None:
 
 
 def test_room_dense_depth_fills_between_the_sparse_points(room: RoomCase) -> None:
-    import zarr
-
-    root, subset, cameras, _options, sparse = room
+    _root, subset, _cameras, _options, sparse = room
     options = ROOM_OPTIONS.model_copy(update={"dense": MvsOptions(enabled=True)})
     pred = Backend(options).predict(subset)
     pred.validate(len(subset))
@@ -706,21 +713,7 @@ def test_room_dense_depth_fills_between_the_sparse_points(room: RoomCase) -> Non
     assert (pred.depth[reg] > 0).mean() > 5 * (sparse.depth[reg] > 0).mean()
     assert pred.info["dense_frames"] == reg.sum() and pred.info["dense_grid"] == "128x96"
     np.testing.assert_array_equal(pred.confidence > 0, pred.depth > 0)
-    # against the rendered depth, in the truth's scale
-    _rot, _centre, s, _spread = _aligned_errors(pred, cameras)
-    group = zarr.open_group(str(root / "gt" / "depth.zarr"), mode="r")
-    row_of = {n: i for i, n in enumerate(group.attrs["image_names"])}
-    ratios = []
-    for i in np.flatnonzero(reg):
-        rows, cols = np.nonzero((pred.depth[i] > 0) & ~has_sparse[i])
-        xy = np.linalg.inv(np.vstack([pred.pred_from_orig[i], [0, 0, 1]]))[:2] @ np.stack(
-            [cols, rows, np.ones_like(cols)]
-        )
-        gt = np.asarray(group["depth"][row_of[subset.names[i]]])
-        c = np.clip(np.round(xy[0]).astype(int), 0, gt.shape[1] - 1)
-        r = np.clip(np.round(xy[1]).astype(int), 0, gt.shape[0] - 1)
-        ok = gt[r, c] > 0
-        ratios.append(s * pred.depth[i, rows, cols][ok] / gt[r, c][ok])
-    ratio = np.concatenate(ratios)
+    # the dense pixels against the rendered depth
+    ratio = _depth_ratios(room, pred, (pred.depth > 0) & ~has_sparse)
     assert abs(np.median(ratio) - 1.0) < 0.01
     assert np.mean(np.abs(ratio - 1.0) < 0.05) > 0.8

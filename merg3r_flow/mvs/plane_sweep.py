@@ -7,7 +7,8 @@ is sampled there (bilinear). The match of a hypothesis is the zero-mean normalis
 cross-correlation (NCC) of a ``(2r + 1)^2`` window of the reference image with the warped
 source window; per pixel the NCCs of the ``top_k`` best sources are averaged (robust to a
 source that is occluded there). The best hypothesis wins, refined to sub-step by a parabola in
-inverse depth.
+inverse depth. The hypotheses are either planes shared by all pixels or a per-pixel band (the
+refinement step of a coarse-to-fine sweep); the warp is the same.
 
 Conventions: images are grey [h, w] float32 in [0, 1] on one common grid; pixel coordinates
 are OpenCV centres (the top-left pixel's centre is (0, 0)); ``src_from_ref`` [S, 3, 4] maps
@@ -87,7 +88,9 @@ def sweep(
         rays: [h, w, 2] undistorted normalised reference rays (``x / z``, ``y / z``).
         src_from_ref: [S, 3, 4].
         K_src: [S, 3, 3]; ``k1_src`` [S].
-        depths: [D] hypotheses (ascending in inverse depth order, any).
+        depths: [D] hypotheses shared by every pixel (planes), or [D, h, w] per pixel (a band
+            around an earlier estimate), ordered monotonically in inverse depth; 0 or
+            negative entries of a per-pixel band are invalid.
         radius: NCC window radius (pixels).
         top_k: sources averaged per pixel (the best ``top_k`` NCCs).
         chunk: hypotheses evaluated at once (memory ~ ``chunk * S * h * w`` floats x 6).
@@ -113,6 +116,8 @@ def sweep(
     R = src_from_ref[:, :, :3]
     t = src_from_ref[:, :, 3]
     scores = torch.empty(len(depths), h, w, dtype=ref.dtype)
+    per_pixel = depths.dim() == 3
+    planes = depths.reshape(len(depths), n) if per_pixel else depths[:, None]
     # R (d ray) + t = d (R ray) + t: the rays are rotated once per source
     rotated = torch.einsum("sij,nj->sin", R, ray3)  # [S, 3, n]
     # grid_sample's coordinates (align_corners: -1 and 1 are the outer pixel centres) of a
@@ -122,7 +127,7 @@ def sweep(
     gyy, gy0 = (K_src[:, 1, 1] * sy), (K_src[:, 1, 2] * sy - 1.0)
     col = (slice(None), None, None)  # [S] -> [S, 1, 1]
     for start in range(0, len(depths), chunk):
-        d = depths[start : start + chunk][None, :, None]  # [1, c, 1]
+        d = planes[start : start + chunk][None]  # [1, c, 1] or [1, c, n]
         c = d.shape[1]
         X = rotated[:, None, 0] * d + t[:, 0][col]  # [S, c, n]
         Y = rotated[:, None, 1] * d + t[:, 1][col]
@@ -148,9 +153,12 @@ def sweep(
         ncc = (cov * torch.rsqrt(var_s * var_r + 1e-8)).clamp(-1.0, 1.0)
         ncc = torch.where((stats[:, 3] > 0.999) & ref_window_ok, ncc, INVALID_NCC)
         best = torch.topk(ncc.reshape(S, c, h, w), k, dim=0).values.mean(dim=0)
+        if per_pixel:
+            best = torch.where(d.reshape(c, h, w) > 0, best, INVALID_NCC)
         scores[start : start + c] = best
     score, index = scores.max(dim=0)
-    inv = 1.0 / depths
+    inv = (1.0 / depths.clamp_min(1e-12)).reshape(len(depths), -1)  # [D, 1] or [D, n]
+    inv = inv.expand(len(depths), n).reshape(len(depths), h, w)
     # parabola through the scores of the neighbouring hypotheses, in inverse depth
     lo = (index - 1).clamp_min(0)
     hi = (index + 1).clamp_max(len(depths) - 1)
@@ -158,10 +166,12 @@ def sweep(
     s2 = scores.gather(0, hi[None])[0]
     curvature = s0 - 2.0 * score + s2
     inner = (index > 0) & (index < len(depths) - 1) & (curvature < 0)
+    inner &= (s0 > INVALID_NCC) & (s2 > INVALID_NCC)
     offset = torch.where(inner, 0.5 * (s0 - s2) / torch.where(inner, curvature, -1.0), 0.0)
     offset = offset.clamp(-0.5, 0.5)
-    step = torch.where(inner, (inv[hi] - inv[lo]) / 2.0, torch.zeros_like(score))
-    inv_best = inv[index] + offset * step
+    inv_lo, inv_hi = inv.gather(0, lo[None])[0], inv.gather(0, hi[None])[0]
+    step = torch.where(inner, (inv_hi - inv_lo) / 2.0, torch.zeros_like(score))
+    inv_best = inv.gather(0, index[None])[0] + offset * step
     depth = torch.where(
         (score > INVALID_NCC) & (inv_best > 0), 1.0 / inv_best.clamp_min(1e-12), 0.0
     )

@@ -3,9 +3,12 @@
 The classical backend's own multi-view stereo (no neural model, no CUDA): for each registered
 frame, the ``num_source_views`` frames that share most well-triangulated sparse points with it
 (:mod:`merg3r_flow.mvs.views`), a plane sweep over the depth range of the frame's own sparse
-points (:mod:`merg3r_flow.mvs.plane_sweep`) at the MVS grid (the prediction grid downscaled by
-a whole factor to at most ``max_side``), then a geometric round-trip check against the sources'
-depths (:mod:`merg3r_flow.mvs.consistency`). The result fills the backend contract's ``depth`` /
+points (:mod:`merg3r_flow.mvs.plane_sweep`) at the stereo grid (the prediction grid downscaled
+by a whole factor to at most ``max_side``; with ``coarse_to_fine``, the default, the planes are
+swept at half that grid and each pixel then tries ``refine_depths`` hypotheses around its
+coarse depth at the full grid: about a third of the time, sparser but more exact, see
+BENCHMARKS.md), then a geometric round-trip check against the sources' depths
+(:mod:`merg3r_flow.mvs.consistency`). The result fills the backend contract's ``depth`` /
 ``confidence`` [T, h, w] (prediction pixels): a pixel keeps its sparse depth where a sparse
 point landed, else the dense depth where at least ``min_consistent_views`` sources agreed,
 else 0. Dense confidence is ``(ncc - min_ncc) / (1 - min_ncc)`` times the fraction of sources
@@ -19,9 +22,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+if TYPE_CHECKING:
+    import torch
 
 from merg3r_flow.geometry.cameras import undistort_simple_radial
 
@@ -65,6 +72,14 @@ class MvsOptions(BaseModel):
     )
     min_points: int = Field(
         10, ge=2, description="fewest sparse points a frame must observe (its depth range)"
+    )
+    coarse_to_fine: bool = Field(
+        True,
+        description="sweep the num_depths planes at half the stereo grid, then refine_depths "
+        "per-pixel hypotheses around that estimate at the full grid (about half the work)",
+    )
+    refine_depths: int = Field(
+        12, ge=3, le=128, description="coarse_to_fine: hypotheses per pixel at the full grid"
     )
 
 
@@ -110,6 +125,39 @@ def grid_rays(K: np.ndarray, k1: float, h: int, w: int) -> np.ndarray:
     pix = np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)], axis=1)
     xn = pix @ np.linalg.inv(K).T
     return undistort_simple_radial(xn[:, :2], float(k1)).reshape(h, w, 2)
+
+
+def to_grid_of(f: int) -> np.ndarray:
+    """[3, 3] map from a grid's pixels to those of the grid downscaled by ``f`` (``f x f``
+    blocks), OpenCV centres: ``x_m = x_p / f + (1 / f - 1) / 2``."""
+    c = (1.0 / f - 1.0) / 2.0
+    return np.array([[1.0 / f, 0.0, c], [0.0, 1.0 / f, c], [0.0, 0.0, 1.0]])
+
+
+def refinement_band(
+    coarse: torch.Tensor, planes: torch.Tensor, num: int, h: int, w: int
+) -> torch.Tensor:
+    """[num, h, w] per-pixel depth hypotheses of the full grid around a coarse estimate.
+
+    Args:
+        coarse: [ceil(h / 2), ceil(w / 2)] depth of the half grid (0: none).
+        planes: [D] the planes the coarse sweep tried (their inverse-depth step sets the band:
+            +- 1.5 steps around each pixel's coarse inverse depth).
+        num: hypotheses per pixel.
+        h, w: the full grid.
+
+    Returns:
+        Depths, 0 where the coarse pixel had none (those pixels get no estimate).
+    """
+    import torch
+
+    up = coarse.repeat_interleave(2, dim=0).repeat_interleave(2, dim=1)[:h, :w]
+    inv_planes = 1.0 / planes
+    step = float((inv_planes.max() - inv_planes.min()) / max(len(planes) - 1, 1))
+    offsets = torch.linspace(-1.5 * step, 1.5 * step, num, dtype=coarse.dtype)
+    inv = torch.where(up > 0, 1.0 / up.clamp_min(1e-12), 0.0)[None] + offsets[:, None, None]
+    valid = (up > 0)[None] & (inv > 0)
+    return torch.where(valid, 1.0 / inv.clamp_min(1e-12), 0.0)
 
 
 def load_grey(path: Path, size: tuple[int, int], canvas: tuple[int, int]) -> np.ndarray:
@@ -185,22 +233,29 @@ def dense_depth_maps(
         info["dense_seconds"] = float(time.perf_counter() - start)
         return depth_out, conf_out, info
     needed = sorted({*refs, *(int(j) for i in refs for j in sources[i])})
-    # stereo-grid intrinsics: pixel centres x_m = x_p / f + (1 / f - 1) / 2
-    to_grid = np.array([[1.0 / f, 0.0, (1.0 / f - 1.0) / 2.0], [0, 1.0 / f, (1.0 / f - 1.0) / 2.0],
-                        [0, 0, 1.0]])  # fmt: skip
-    K_grid = {j: to_grid @ sparse.K[j] for j in needed}
+    K_grid = {j: to_grid_of(f) @ sparse.K[j] for j in needed}
     k1 = {j: float(sparse.k1[j]) if np.isfinite(sparse.k1[j]) else 0.0 for j in needed}
     images: dict[int, torch.Tensor] = {}
     rays: dict[int, torch.Tensor] = {}
+    coarse = options.coarse_to_fine and min(H, W) >= 32
+    half: dict[int, torch.Tensor] = {}  # coarse_to_fine: the grid halved
+    half_rays: dict[int, torch.Tensor] = {}
+    K_half = {j: to_grid_of(2) @ K_grid[j] for j in needed}
     for j in needed:
         ow, oh = (int(v) for v in np.asarray(sizes)[j])
         size = (
             max(1, round(ow * pred_from_orig[j][0, 0])),
             max(1, round(oh * pred_from_orig[j][1, 1])),
         )
-        grey = load_grey(Path(paths[j]), size, (h, w))
-        images[j] = torch.from_numpy(block_mean(grey, f))
+        grey = block_mean(load_grey(Path(paths[j]), size, (h, w)), f)
+        images[j] = torch.from_numpy(grey)
         rays[j] = torch.from_numpy(grid_rays(K_grid[j], k1[j], H, W).astype(np.float32))
+        if coarse:
+            small = block_mean(grey, 2)
+            half[j] = torch.from_numpy(small)
+            half_rays[j] = torch.from_numpy(
+                grid_rays(K_half[j], k1[j], *small.shape).astype(np.float32)
+            )
     poses = {j: torch.from_numpy(sparse.cam_from_world[j].astype(np.float32)) for j in needed}
     depth_grid: dict[int, torch.Tensor] = {}
     score_grid: dict[int, torch.Tensor] = {}
@@ -208,12 +263,21 @@ def dense_depth_maps(
     for n, i in enumerate(refs, 1):
         src = [int(j) for j in sources[i]]
         src_from_ref = torch.stack([relative_pose(poses[i], poses[j]) for j in src])
-        planes = inverse_depth_planes(*ranges[i], options.num_depths).astype(np.float32)
+        planes = torch.from_numpy(
+            inverse_depth_planes(*ranges[i], options.num_depths).astype(np.float32)
+        )
+        k1_src = torch.tensor([k1[j] for j in src], dtype=torch.float32)
+        if coarse:
+            d0, _ = sweep(
+                half[i], torch.stack([half[j] for j in src]), half_rays[i], src_from_ref,
+                torch.from_numpy(np.stack([K_half[j] for j in src]).astype(np.float32)),
+                k1_src, planes, options.window_radius, options.top_k,
+            )  # fmt: skip
+            planes = refinement_band(d0, planes, options.refine_depths, H, W)
         d, s = sweep(
             images[i], torch.stack([images[j] for j in src]), rays[i], src_from_ref,
             torch.from_numpy(np.stack([K_grid[j] for j in src]).astype(np.float32)),
-            torch.tensor([k1[j] for j in src], dtype=torch.float32),
-            torch.from_numpy(planes), options.window_radius, options.top_k,
+            k1_src, planes, options.window_radius, options.top_k,
         )  # fmt: skip
         keep = s >= options.min_ncc
         depth_grid[i] = torch.where(keep, d, 0.0)

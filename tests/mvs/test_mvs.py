@@ -209,15 +209,18 @@ def rendered(tmp_path_factory: pytest.TempPathFactory) -> dict:
             "size": (w, h)}  # fmt: skip
 
 
-def test_dense_depth_of_a_rendered_scene_matches_its_exact_depth(rendered: dict) -> None:
+@pytest.mark.parametrize(("coarse_to_fine", "min_density"), [(True, 0.2), (False, 0.3)])
+def test_dense_depth_of_a_rendered_scene_matches_its_exact_depth(
+    rendered: dict, coarse_to_fine: bool, min_density: float
+) -> None:
     w, h = rendered["size"]
     t = len(rendered["paths"])
     sizes = np.tile([w, h], (t, 1))
     A = np.tile(np.array([[1.0, 0, 0], [0, 1.0, 0]]), (t, 1, 1))  # prediction grid = images
     messages: list[str] = []
     depth, conf, info = dense_depth_maps(
-        rendered["paths"], sizes, A, h, w, rendered["sparse"], MvsOptions(enabled=True),
-        messages.append,
+        rendered["paths"], sizes, A, h, w, rendered["sparse"],
+        MvsOptions(enabled=True, coarse_to_fine=coarse_to_fine), messages.append,
     )  # fmt: skip
     truth = rendered["truth"]
     assert depth.shape == conf.shape == (t, h, w) and depth.dtype == np.float32
@@ -226,11 +229,13 @@ def test_dense_depth_of_a_rendered_scene_matches_its_exact_depth(rendered: dict)
     assert messages and messages[-1].startswith(f"dense depth: plane sweep {t}/{t}")
     ok = (depth > 0) & (truth > 0)
     rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
-    assert ok.mean() > 0.3, f"density {ok.mean():.2f}"
+    assert ok.mean() > min_density, f"density {ok.mean():.2f}"
     assert np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.8
     # the more confident half is the more accurate
     c = conf[ok]
     assert np.median(rel[c >= np.median(c)]) <= np.median(rel[c < np.median(c)])
+    if not coarse_to_fine:
+        return
     # a frame without sparse points gets no dense depth; its neighbours still do
     sp = rendered["sparse"]
     keep = sp.obs_frame != 0
@@ -240,3 +245,39 @@ def test_dense_depth_of_a_rendered_scene_matches_its_exact_depth(rendered: dict)
                                         MvsOptions(enabled=True, max_side=80))  # fmt: skip
     assert np.all(depth0[0] == 0) and info0["dense_frames"] == t - 1
     assert info0["dense_grid"] == "80x60"
+
+
+def test_refinement_band_brackets_the_coarse_depth() -> None:
+    from merg3r_flow.mvs.subset import refinement_band
+
+    planes = torch.from_numpy(inverse_depth_planes(1.0, 5.0, 33).astype(np.float32))
+    coarse = torch.full((3, 4), 2.0)
+    coarse[0, 0] = 0.0
+    band = refinement_band(coarse, planes, 7, 5, 7)
+    assert band.shape == (7, 5, 7)
+    assert bool((band[:, :2, :2] == 0).all())  # the coarse pixel without depth, upsampled
+    inv = 1.0 / band[:, 4, 6]
+    step = (1.0 - 0.2) / 32
+    np.testing.assert_allclose(inv.numpy(), 0.5 + np.linspace(-1.5, 1.5, 7) * step, rtol=1e-5)
+
+
+def test_sweep_over_a_per_pixel_band_recovers_the_plane() -> None:
+    ref = _texture(2)
+    z, baseline = 2.5, 0.3
+    src = _source_of_plane(ref, z, baseline, 0.0)[None]
+    src_from_ref = torch.tensor([[[1, 0, 0, -baseline], [0, 1, 0, 0], [0, 0, 1, 0]]],
+                                dtype=torch.float32)  # fmt: skip
+    rays = torch.from_numpy(grid_rays(K, 0.0, H, W).astype(np.float32))
+    # a band around a guess 3% off, with a hole where the guess is missing
+    guess = torch.full((H, W), z * 1.03)
+    guess[:, 60:] = 0.0
+    inv = 1.0 / guess[None] + torch.linspace(-0.03, 0.03, 13)[:, None, None]
+    band = torch.where(guess[None] > 0, 1.0 / inv, 0.0)
+    depth, score = sweep(
+        torch.from_numpy(ref), torch.from_numpy(src), rays, src_from_ref,
+        torch.from_numpy(K[None].astype(np.float32)), torch.zeros(1), band,
+    )  # fmt: skip
+    inner = depth[4:-4, 14:50]  # the left 9 columns leave the source image
+    assert float((inner > 0).float().mean()) > 0.95
+    assert float(((inner - z).abs() / z).median()) < 0.005
+    assert bool((depth[:, 60:] == 0).all()) and bool((score[:, 60:] == INVALID_NCC).all())

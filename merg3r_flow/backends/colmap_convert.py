@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from merg3r_flow.backends.base import affine3, resize_crop_affine
-from merg3r_flow.geometry.cameras import K_from_colmap_params
+from merg3r_flow.geometry.cameras import K_from_colmap_params, distort_simple_radial
 
 if TYPE_CHECKING:
     import pycolmap
@@ -267,8 +267,7 @@ def sparse_depth_maps(
         z = x_cam[:, 2]
         k1 = float(model.k1[i]) if np.isfinite(model.k1[i]) else 0.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            xn = x_cam[:, :2] / z[:, None]
-            xn = xn * (1.0 + k1 * np.sum(xn**2, axis=1, keepdims=True))
+            xn = distort_simple_radial(x_cam[:, :2] / z[:, None], k1)
             uv = xn @ K_pred[i][:2, :2].T + K_pred[i][:2, 2]
         depth[i], conf[i] = splat_sparse_depth(uv, z, model.point_conf[rows], h, w)
     return depth, conf

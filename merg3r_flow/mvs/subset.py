@@ -127,11 +127,18 @@ def grid_rays(K: np.ndarray, k1: float, h: int, w: int) -> np.ndarray:
     return undistort_simple_radial(xn[:, :2], float(k1)).reshape(h, w, 2)
 
 
-def to_grid_of(f: int) -> np.ndarray:
-    """[3, 3] map from a grid's pixels to those of the grid downscaled by ``f`` (``f x f``
-    blocks), OpenCV centres: ``x_m = x_p / f + (1 / f - 1) / 2``."""
-    c = (1.0 / f - 1.0) / 2.0
-    return np.array([[1.0 / f, 0.0, c], [0.0, 1.0 / f, c], [0.0, 0.0, 1.0]])
+def grid_from_finer(f: int) -> np.ndarray:
+    """[3, 3] map from a grid's pixels to those of the grid ``f`` times coarser (its f x f
+    blocks): the contract's resize affine at scale 1 / f (OpenCV centres)."""
+    from merg3r_flow.backends.base import affine3, resize_crop_affine
+
+    return affine3(resize_crop_affine(1.0 / f, 1.0 / f))
+
+
+def block_repeat(x: torch.Tensor, f: int, h: int, w: int) -> torch.Tensor:
+    """[h, w] of a coarse grid ``x`` [ceil(h / f), ceil(w / f)]: each cell repeated over its
+    f x f block, cut to h x w (the inverse layout of :func:`block_mean`)."""
+    return x.repeat_interleave(f, dim=0).repeat_interleave(f, dim=1)[:h, :w]
 
 
 def refinement_band(
@@ -151,7 +158,7 @@ def refinement_band(
     """
     import torch
 
-    up = coarse.repeat_interleave(2, dim=0).repeat_interleave(2, dim=1)[:h, :w]
+    up = block_repeat(coarse, 2, h, w)
     inv_planes = 1.0 / planes
     step = float((inv_planes.max() - inv_planes.min()) / max(len(planes) - 1, 1))
     offsets = torch.linspace(-1.5 * step, 1.5 * step, num, dtype=coarse.dtype)
@@ -163,10 +170,10 @@ def refinement_band(
 def load_grey(path: Path, size: tuple[int, int], canvas: tuple[int, int]) -> np.ndarray:
     """[h, w] float32 grey image in [0, 1]: ``path`` EXIF-oriented, resized to ``size``
     (width, height), at the top-left of a ``canvas`` (h, w) with NaN padding."""
+    from merg3r_flow.features.sift import LUMINANCE
     from merg3r_flow.imageio import load_rgb, resize_to
 
-    rgb = resize_to(load_rgb(path), size).astype(np.float32) / 255.0
-    grey = rgb @ np.asarray([0.299, 0.587, 0.114], np.float32)
+    grey = (resize_to(load_rgb(path), size).astype(np.float32) / 255.0) @ LUMINANCE
     out = np.full(canvas, np.nan, np.float32)
     out[: grey.shape[0], : grey.shape[1]] = grey
     return out
@@ -233,14 +240,14 @@ def dense_depth_maps(
         info["dense_seconds"] = float(time.perf_counter() - start)
         return depth_out, conf_out, info
     needed = sorted({*refs, *(int(j) for i in refs for j in sources[i])})
-    K_grid = {j: to_grid_of(f) @ sparse.K[j] for j in needed}
+    K_grid = {j: grid_from_finer(f) @ sparse.K[j] for j in needed}
     k1 = {j: float(sparse.k1[j]) if np.isfinite(sparse.k1[j]) else 0.0 for j in needed}
     images: dict[int, torch.Tensor] = {}
     rays: dict[int, torch.Tensor] = {}
     coarse = options.coarse_to_fine and min(H, W) >= 32
     half: dict[int, torch.Tensor] = {}  # coarse_to_fine: the grid halved
     half_rays: dict[int, torch.Tensor] = {}
-    K_half = {j: to_grid_of(2) @ K_grid[j] for j in needed}
+    K_half = {j: grid_from_finer(2) @ K_grid[j] for j in needed} if coarse else {}
     for j in needed:
         ow, oh = (int(v) for v in np.asarray(sizes)[j])
         size = (
@@ -260,13 +267,17 @@ def dense_depth_maps(
     depth_grid: dict[int, torch.Tensor] = {}
     score_grid: dict[int, torch.Tensor] = {}
     last = time.perf_counter()
+    # per reference: its sources, src_from_ref [S, 3, 4], K_src [S, 3, 3], k1_src [S]
+    geometry: dict[int, tuple[list[int], torch.Tensor, torch.Tensor, torch.Tensor]] = {}
     for n, i in enumerate(refs, 1):
         src = [int(j) for j in sources[i]]
         src_from_ref = torch.stack([relative_pose(poses[i], poses[j]) for j in src])
+        K_src = torch.from_numpy(np.stack([K_grid[j] for j in src]).astype(np.float32))
+        k1_src = torch.tensor([k1[j] for j in src], dtype=torch.float32)
+        geometry[i] = (src, src_from_ref, K_src, k1_src)
         planes = torch.from_numpy(
             inverse_depth_planes(*ranges[i], options.num_depths).astype(np.float32)
         )
-        k1_src = torch.tensor([k1[j] for j in src], dtype=torch.float32)
         if coarse:
             d0, _ = sweep(
                 half[i], torch.stack([half[j] for j in src]), half_rays[i], src_from_ref,
@@ -275,8 +286,7 @@ def dense_depth_maps(
             )  # fmt: skip
             planes = refinement_band(d0, planes, options.refine_depths, H, W)
         d, s = sweep(
-            images[i], torch.stack([images[j] for j in src]), rays[i], src_from_ref,
-            torch.from_numpy(np.stack([K_grid[j] for j in src]).astype(np.float32)),
+            images[i], torch.stack([images[j] for j in src]), rays[i], src_from_ref, K_src,
             k1_src, planes, options.window_radius, options.top_k,
         )  # fmt: skip
         keep = s >= options.min_ncc
@@ -287,30 +297,29 @@ def dense_depth_maps(
             last = time.perf_counter()
     valid_share: list[float] = []
     for i in refs:
-        src = [int(j) for j in sources[i] if int(j) in depth_grid]
+        src, src_from_ref, K_src, k1_src = geometry[i]
+        swept = torch.tensor([j in depth_grid for j in src])  # sources that are references too
         d = depth_grid[i]
         if options.min_consistent_views > 0:
-            if not src:
+            if not bool(swept.any()):
                 continue
             count = consistent_views(
-                d, rays[i], torch.stack([depth_grid[j] for j in src]),
-                torch.stack([rays[j] for j in src]),
-                torch.stack([relative_pose(poses[i], poses[j]) for j in src]),
+                d, rays[i], torch.stack([depth_grid[j] for j in src if j in depth_grid]),
+                torch.stack([rays[j] for j in src if j in depth_grid]), src_from_ref[swept],
                 torch.from_numpy(K_grid[i].astype(np.float32)), torch.tensor(k1[i]),
-                torch.from_numpy(np.stack([K_grid[j] for j in src]).astype(np.float32)),
-                torch.tensor([k1[j] for j in src], dtype=torch.float32),
+                K_src[swept], k1_src[swept],
                 options.max_reprojection_px, options.max_relative_depth,
             )  # fmt: skip
             agree = count >= options.min_consistent_views
-            share = count.float() / len(sources[i])
+            share = count.float() / len(src)
         else:
             agree = d > 0
             share = torch.ones_like(d)
         quality = ((score_grid[i] - options.min_ncc) / (1.0 - options.min_ncc)).clamp(0.0, 1.0)
         conf = torch.where(agree & (d > 0), (quality * share).clamp_min(1e-6), 0.0)
         dep = torch.where(conf > 0, d, 0.0)
-        up_d = np.repeat(np.repeat(dep.numpy(), f, axis=0), f, axis=1)[:h, :w]
-        up_c = np.repeat(np.repeat(conf.numpy(), f, axis=0), f, axis=1)[:h, :w]
+        up_d = block_repeat(dep, f, h, w).numpy()
+        up_c = block_repeat(conf, f, h, w).numpy()
         depth_out[i], conf_out[i] = up_d, up_c
         valid_share.append(float(np.mean(up_d > 0)))
     info["dense_frames"] = int(sum(v > 0 for v in valid_share))

@@ -12,12 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def camera_centres(cam_from_world: np.ndarray) -> np.ndarray:
-    """[T, 3] camera centres in the world frame of ``cam_from_world`` [T, 3, 4]: ``-R^T t``."""
-    R = np.asarray(cam_from_world, np.float64)[:, :, :3]
-    t = np.asarray(cam_from_world, np.float64)[:, :, 3]
-    return -np.einsum("nji,nj->ni", R, t)
+from merg3r_flow.align.views import camera_centers
 
 
 def angle_weight(angle_deg: np.ndarray, min_deg: float, max_deg: float) -> np.ndarray:
@@ -56,7 +51,7 @@ def view_scores(
     reg = np.asarray(registered, bool)
     if t == 0 or len(obs_frame) == 0:
         return scores
-    centres = camera_centres(np.where(reg[:, None, None], cam_from_world, 0.0))
+    centres = camera_centers(np.where(reg[:, None, None], cam_from_world, 0.0))
     observed = np.zeros((t, len(points)), bool)
     keep = reg[obs_frame]
     observed[obs_frame[keep], obs_point[keep]] = True

@@ -21,7 +21,7 @@ import os
 import shutil
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -47,6 +47,7 @@ from merg3r_flow.staleness import (
     StageState,
     output_modified,
     read_manifest,
+    same_params,
     stage_state,
     verify_upstream,
 )
@@ -59,15 +60,22 @@ Log = Callable[[str], None]
 FINISH_LOCK_WAIT_S = 120.0
 
 
-def unit_state(ws: Workspace, stage: str, unit: Unit, params_hash: str) -> str | None:
-    """None when the unit is fresh, else why it is not."""
+def unit_state(
+    ws: Workspace,
+    stage: str,
+    unit: Unit,
+    params: Mapping[str, Any],
+    renamed: Sequence[tuple[str, str]] = (),
+) -> str | None:
+    """None when the unit is fresh, else why it is not (``params``: the stage's current
+    ``params_dict``; ``renamed``: its ``StageSpec.renamed_params``)."""
     try:
         manifest = read_manifest(ws, stage, unit.name)
     except UserError as exc:
         return f"manifest damaged ({exc})"
     if manifest is None:
         return "never run"
-    if manifest.params_hash != params_hash:
+    if not same_params(manifest.params_hash, manifest.params, params, renamed):
         return "parameters changed"
     if manifest.inputs.get("unit") != unit.fingerprint:
         return "inputs changed"
@@ -179,8 +187,10 @@ def run_fanned(
         return RunOutcome(name, False, "fresh", state.manifest)
 
     verify_upstream(ws, spec, upstream)
-    params_hash = hash_json(params_dict(params))
-    todo = [u for u in chosen if force or unit_state(ws, name, u, params_hash) is not None]
+    recorded = params_dict(params)  # what the unit manifests record
+    params_hash = hash_json(recorded)
+    renamed = spec.renamed_params
+    todo = [u for u in chosen if force or unit_state(ws, name, u, recorded, renamed) is not None]
     ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing
     failures: dict[str, str] = {}
     started = now()
@@ -262,7 +272,9 @@ def run_fanned(
                 and (entry.name not in current)
             ):
                 shutil.rmtree(entry)  # a unit of an earlier partition
-        incomplete = [u.name for u in units if unit_state(ws, name, u, params_hash) is not None]
+        incomplete = [
+            u.name for u in units if unit_state(ws, name, u, recorded, renamed) is not None
+        ]
         if failures:
             first = "; ".join(f"{k}: {v}" for k, v in list(failures.items())[:3])
             raise StageError(

@@ -14,7 +14,7 @@ from merg3r_flow.config import check_sections, params_dict
 from merg3r_flow.devices import device_kind, require_device
 from merg3r_flow.errors import StageError
 from merg3r_flow.fanout import run_fanned, unit_state
-from merg3r_flow.hashing import canonical_json, hash_json
+from merg3r_flow.hashing import canonical_json
 from merg3r_flow.linked_defaults import defaults_lines
 from merg3r_flow.lock import stage_lock
 from merg3r_flow.manifests import RunOutcome, build_manifest, check_declared, hash_outputs, now
@@ -25,6 +25,7 @@ from merg3r_flow.staleness import (
     external_inputs,
     pipeline_status,
     read_manifest,
+    same_params,
     stage_state,
     verify_upstream,
 )
@@ -159,7 +160,9 @@ def write_stamp(
     stamp = Path(stamp_path)
     manifest = read_manifest(ws, name) if ws.manifest_path(name).is_file() else None
     drifted = manifest is not None and (
-        manifest.params_hash != hash_json(params_dict(params))
+        not same_params(
+            manifest.params_hash, manifest.params, params_dict(params), spec.renamed_params
+        )
         or any(manifest.inputs.get(k) != v for k, v in external_inputs(spec, params).items())
     )  # the stage was last run by hand with other parameters: make must rerun it
     if stamp.is_file() and stamp.read_text() == content and not drifted:
@@ -212,7 +215,8 @@ def write_unit_stamp(
     current = params_dict(params)
     content = canonical_json({"params": current, "unit": unit.fingerprint})
     stamp = Path(stamp_path)
-    drifted = unit_state(ws, name, unit, hash_json(current)) is not None
+    renamed = pipeline.get(name).renamed_params
+    drifted = unit_state(ws, name, unit, current, renamed) is not None
     if stamp.is_file() and stamp.read_text() == content and not drifted:
         return False
     with atomic_path(stamp) as tmp:

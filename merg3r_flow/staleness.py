@@ -9,6 +9,7 @@ its recorded size.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -93,6 +94,22 @@ def read_manifest(ws: Workspace, stage: str, unit: str | None = None) -> Manifes
     return read_json(path, Manifest)
 
 
+def same_params(
+    recorded_hash: str,
+    recorded: Mapping[str, Any],
+    current: Mapping[str, Any],
+    renamed: Sequence[tuple[str, str]] = (),
+) -> bool:
+    """Whether a manifest's recorded parameters are ``current`` (a ``params_dict``); a run
+    recorded before a parameter was renamed (``StageSpec.renamed_params``) is read under the
+    new names, so that it stays fresh. The one comparison behind stage staleness, Make stamps
+    and fanned-out units."""
+    target = hash_json(dict(current))
+    if recorded_hash == target:
+        return True
+    return bool(renamed) and hash_json(rename_keys(recorded, renamed)) == target
+
+
 def stage_state(
     ws: Workspace,
     spec: StageSpec,
@@ -113,11 +130,9 @@ def stage_state(
     if manifest is None:
         return StageState(spec.name, "missing", "never run (no manifest)")
     current = params_dict(params)
-    if manifest.params_hash != hash_json(current):
-        recorded = rename_keys(manifest.params, spec.renamed_params)  # a run before a rename
-        if hash_json(recorded) != hash_json(current):
-            change = describe_param_change(recorded, current)
-            return StageState(spec.name, "stale", f"parameters changed: {change}", manifest)
+    if not same_params(manifest.params_hash, manifest.params, current, spec.renamed_params):
+        change = describe_param_change(rename_keys(manifest.params, spec.renamed_params), current)
+        return StageState(spec.name, "stale", f"parameters changed: {change}", manifest)
     for up in spec.upstream:
         up_state = upstream_states[up]
         if up_state.manifest is None:

@@ -219,8 +219,8 @@ def unit_statuses(
     this needs the upstream stages to have run. Parameters resolve as the array tasks resolve
     them: defaults < the workspace configuration file.
     """
+    from merg3r_flow.config import params_dict
     from merg3r_flow.fanout import unit_state
-    from merg3r_flow.hashing import hash_json
     from merg3r_flow.params import resolve_stage_params
 
     assert spec.units is not None
@@ -231,7 +231,7 @@ def unit_statuses(
         out_dir=ws.stage_dir(spec.name),
         inputs={up: ws.stage_dir(up) for up in spec.upstream},
     )
-    params_hash = hash_json(params.model_dump(mode="json"))
+    current = params_dict(params)
     latest: dict[int, tuple[JobRecord, str]] = {}
     for record in jobs:
         if record.role == "array" and record.units:
@@ -240,7 +240,7 @@ def unit_statuses(
                 latest[index] = (record, (states or {}).get(task, ""))
     out = []
     for unit in spec.units(ctx):
-        why = unit_state(ws, spec.name, unit, params_hash)
+        why = unit_state(ws, spec.name, unit, current, spec.renamed_params)
         record, live = latest.get(unit.index, (None, ""))
         job = ""
         if record is not None:

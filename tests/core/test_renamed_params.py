@@ -5,6 +5,7 @@ a one-line warning; giving both is refused; a run recorded under the old name st
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -73,7 +74,11 @@ def test_a_run_recorded_under_the_old_name_stays_fresh(
     images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     w = tmp_path / "w"
-    assert cli("embed", w, "--images", images, "--descriptor", "tiny", "--features", "sift") == 0
+    args = ("embed", w, "--images", images, "--descriptor", "tiny", "--features", "sift")
+    assert cli(*args) == 0
+    stamp = tmp_path / "embed.stamp"
+    assert cli(*args, "--write-stamp", stamp) == 0
+    os.utime(stamp, ns=(1, 1))
     path = w / "embed" / "manifest.json"
     manifest = json.loads(path.read_text())
     old = {("backend" if k == "descriptor" else "backend_options" if k == "descriptor_options"
@@ -84,6 +89,9 @@ def test_a_run_recorded_under_the_old_name_stays_fresh(
     assert cli("embed", w, "--images", images, "--descriptor", "tiny", "--features", "sift") == 0
     assert "fresh" in capsys.readouterr().out
     assert json.loads(path.read_text())["params"] == old  # not rerun
+    # nor does Make see it as drifted: the stamp is left as it was
+    assert cli(*args, "--write-stamp", stamp) == 0
+    assert stamp.stat().st_mtime_ns == 1
     assert cli("embed", w, "--images", images, "--descriptor", "histogram",
                "--features", "sift") == 0  # fmt: skip
     assert "parameters changed: descriptor: 'tiny' -> 'histogram'" in capsys.readouterr().out

@@ -281,3 +281,23 @@ def test_sweep_over_a_per_pixel_band_recovers_the_plane() -> None:
     assert float((inner > 0).float().mean()) > 0.95
     assert float(((inner - z).abs() / z).median()) < 0.005
     assert bool((depth[:, 60:] == 0).all()) and bool((score[:, 60:] == INVALID_NCC).all())
+
+
+def test_without_the_round_trip_check_every_ncc_winner_is_kept(rendered: dict) -> None:
+    w, h = rendered["size"]
+    t = len(rendered["paths"])
+    sizes = np.tile([w, h], (t, 1))
+    A = np.tile(np.array([[1.0, 0, 0], [0, 1.0, 0]]), (t, 1, 1))
+
+    def run(views: int) -> tuple[np.ndarray, np.ndarray]:
+        options = MvsOptions(enabled=True, max_side=80, min_consistent_views=views)
+        depth, conf, _ = dense_depth_maps(
+            rendered["paths"], sizes, A, h, w, rendered["sparse"], options
+        )
+        return depth, conf
+
+    checked, _ = run(1)
+    unchecked, conf = run(0)
+    assert np.all(unchecked[checked > 0] == checked[checked > 0])  # the same winners
+    assert (unchecked > 0).sum() > (checked > 0).sum()  # and those the check refused
+    assert np.all((conf > 0) == (unchecked > 0)) and conf.max() <= 1.0

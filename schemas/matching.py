@@ -186,10 +186,11 @@ class LocalisedCameraRow(TableSchema):
     """``track/cameras.parquet``: every image ``align`` left without a camera, and whether
     ``track`` registered it against the tracks (absolute pose; world frame of ``align``); and
     every aligned image whose pose ``track`` re-localised or dropped because it disagreed with
-    the other images' tracks (``aligned`` true; see :mod:`merg3r_flow.tracks.recheck`)."""
+    the other images' tracks (``aligned`` true; see :mod:`merg3r_flow.tracks.recheck`), or
+    moved with its group of cameras (``corrected_group``; :mod:`merg3r_flow.tracks.groups`)."""
 
     SCHEMA_NAME: ClassVar[str] = "localised_cameras"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
 
     image_id: int
     aligned: bool = Field(
@@ -213,6 +214,39 @@ class LocalisedCameraRow(TableSchema):
         "aligned image)"
     )
     reason: str | None = Field(description="why it has no camera (null when it has one)")
+    corrected_group: int | None = Field(
+        None,
+        description="the camera group (track/groups.parquet) that track moved to the "
+        "reference group, this camera with it; null otherwise",
+    )
+
+
+class CameraGroupRow(TableSchema):
+    """``track/groups.parquet``: the groups of aligned cameras that agree with each other through
+    the tracks, largest (the reference) first, and how each was aligned to the reference (see
+    :mod:`merg3r_flow.tracks.groups`)."""
+
+    SCHEMA_NAME: ClassVar[str] = "camera_groups"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    group_id: int = Field(description="0 is the largest group, the reference")
+    images: int = Field(description="aligned images in the group")
+    subsets: list[int] = Field(description="the primary subsets of its images")
+    reference: bool = Field(description="the largest group, whose placement the others join")
+    joined: bool = Field(description="it agrees with the reference group, as aligned or once moved")
+    moved: bool = Field(description="its cameras were moved (and depths scaled) to the reference")
+    correspondences: int | None = Field(
+        description="3D-3D correspondences (two observations of one track, both with depth) "
+        "with the reference group (null: not compared)"
+    )
+    agreed: int | None = Field(description="of those, how many agree as align placed them")
+    agreed_moved: int | None = Field(description="how many agree once it is moved")
+    scale: float | None = Field(description="the move's scale (null: not moved)")
+    rotation_deg: float | None = Field(description="the move's rotation angle, degrees")
+    world_from_world: list[float] | None = Field(
+        description="the move x -> s R x + t as [s, R (9, row-major), t (3)], world frame of align"
+    )
+    reason: str | None = Field(description="why it was not moved (null: moved, or the reference)")
 
 
 ALL = [
@@ -224,4 +258,5 @@ ALL = [
     ObservationRow,
     TrackRow,
     LocalisedCameraRow,
+    CameraGroupRow,
 ]

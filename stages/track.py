@@ -18,9 +18,15 @@ registered image of its size gives intrinsics, then refined) is accepted with en
 (:mod:`merg3r_flow.tracks.localise`); its inlier observations join the tracks, its outliers
 leave them. Up to ``localise.rounds`` passes run, each on the tracks that the images registered
 in the earlier passes extend. Observations of images that stay unregistered are dropped.
-Before that, every aligned camera is re-checked against the tracks that the other images'
-depth locates (leave one out, :mod:`merg3r_flow.tracks.recheck`): a pose that disagrees with
-them is re-localised against them, or dropped with its reason (``localise.recheck``).
+Before that, the aligned cameras are grouped by agreement through the tracks (two images
+agree when the points their depths give their common tracks coincide), and every group other
+than the largest is aligned to it by a robust Sim(3) and moved when that makes its
+correspondences agree (a second alignment, :mod:`merg3r_flow.tracks.groups`, ``groups``,
+reported in ``track/groups.parquet``: ``align`` placed a stretch by frames that a subset's
+reconstruction had folded onto the object's other side); then every aligned camera is
+re-checked against the tracks that the other images' depth locates (leave one out,
+:mod:`merg3r_flow.tracks.recheck`): a pose that disagrees with them is re-localised against
+them, or dropped with its reason (``localise.recheck``).
 
 Reads: ``match/matches.parquet``, ``embed/features.zarr``, ``align/cameras.parquet``,
 ``align/subsets.parquet``, ``infer-subset/subset_KKKK/prediction.zarr``, ``embed`` (images).
@@ -36,7 +42,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
-from merg3r_flow.schemas.matching import LocalisedCameraRow, ObservationRow, TrackRow
+from merg3r_flow.schemas.matching import (
+    CameraGroupRow,
+    LocalisedCameraRow,
+    ObservationRow,
+    TrackRow,
+)
+from merg3r_flow.tracks.groups import GroupCheckOptions
 from merg3r_flow.tracks.localise import LocaliseOptions
 from merg3r_flow.tracks.triangulate import TriangulationOptions
 
@@ -51,7 +63,12 @@ TRACKS = ArtifactSpec(
 CAMERAS = ArtifactSpec(
     "cameras", "cameras.parquet", "table", LocalisedCameraRow,
     help="every image align left out (registered here against the tracks, or why not) and "
-    "every aligned camera re-localised or dropped here",
+    "every aligned camera re-localised, dropped or moved with its group here",
+)  # fmt: skip
+GROUPS = ArtifactSpec(
+    "groups", "groups.parquet", "table", CameraGroupRow,
+    help="the groups of aligned cameras that agree through the tracks, and how each was "
+    "aligned to the largest",
 )  # fmt: skip
 
 
@@ -74,6 +91,11 @@ class TrackParams(BaseModel):
         default_factory=LocaliseOptions,
         description="registration of the images align left out, against the tracks",
     )
+    groups: GroupCheckOptions = Field(
+        default_factory=GroupCheckOptions,
+        description="the groups of aligned cameras that agree through the tracks, aligned to "
+        "the largest (a second alignment)",
+    )
 
 
 def run(ctx: StageContext[TrackParams]) -> StageResult:
@@ -85,6 +107,7 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     from merg3r_flow.schemas.matching import MatchRow
     from merg3r_flow.store import read_table, write_rows, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks
+    from merg3r_flow.tracks.groups import recheck_groups
     from merg3r_flow.tracks.localise import localise_lost_images
     from merg3r_flow.tracks.observations import sample_observations
     from merg3r_flow.tracks.positions import FROM_DEPTH
@@ -111,13 +134,17 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     paths = image_paths(ctx.inputs["embed"]) if params.colours else None
     n_obs = graph.track.size
     xy, z, conf, rgb = sample_observations(graph, feats, depth, params.depth_interpolation, paths)
-    checked = recheck_aligned(graph, xy, z, conf, images, params.localise)
+    placed = recheck_groups(graph, xy, z, conf, images, params.groups)
+    write_rows(GROUPS.at(ctx.out_dir), CameraGroupRow, placed.rows)
+    checked = recheck_aligned(graph, xy, placed.z, conf, placed.images, params.localise)
     z = checked.z
     localised, cams, Ks, active = localise_lost_images(
         graph, xy, z, conf, checked.images, lost, params.localise, params.triangulation,
         checked.excluded,
     )  # fmt: skip
-    rows = {**localised, **checked.rows}
+    rows = {**placed.camera_rows, **localised, **checked.rows}
+    for image_id, row in placed.camera_rows.items():  # re-checked again after the move
+        rows[image_id]["corrected_group"] = row["corrected_group"]
     write_rows(CAMERAS.at(ctx.out_dir), LocalisedCameraRow, [rows[i] for i in sorted(rows)])
     points = locate_tracks(
         graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
@@ -157,7 +184,7 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     lengths = points.length[kept]
     tried = [r for r in localised.values() if r["correspondences"] > 0]
     return StageResult(
-        outputs=[OBSERVATIONS.path, TRACKS.path, CAMERAS.path],
+        outputs=[OBSERVATIONS.path, TRACKS.path, CAMERAS.path, GROUPS.path],
         summary={
             "matches": matches.num_rows, "tracks": int(kept.size),
             "observations": int(lengths.sum()),
@@ -170,6 +197,7 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
             "mean_length": round(float(lengths.mean()), 3) if kept.size else 0.0,
             "unregistered_images": len(localised), "localisation_tried": len(tried),
             "localised_images": sum(bool(r["registered"]) for r in localised.values()),
+            "camera_groups": len(placed.rows), "moved_groups": len(placed.moved),
             "rechecked_images": checked.checked,
             "relocalised_images": sum(bool(r["registered"]) for r in checked.rows.values()),
             "dropped_images": sum(not r["registered"] for r in checked.rows.values()),
@@ -184,5 +212,5 @@ SPEC = StageSpec(
     params=TrackParams,
     upstream=("embed", "infer-subset", "align", "match"),
     run=run,
-    outputs=(OBSERVATIONS, TRACKS, CAMERAS),
+    outputs=(OBSERVATIONS, TRACKS, CAMERAS, GROUPS),
 )

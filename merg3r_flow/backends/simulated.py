@@ -14,6 +14,11 @@ is deterministic and an image seen by two subsets gets independent errors):
   ``depth_noise_lowfreq``) and ``p ~ N(0, depth_noise_pixel^2)`` per pixel;
 - outliers: with probability ``outlier_rate`` a frame gets a uniformly random rotation and a
   centre moved by 0.5 to 2 scene scales in a random direction;
+- a fold: in the subsets listed in ``fold_subsets``, the last ``fold_fraction`` of the frames
+  (in subset order) are turned together by ``fold_deg`` about the world's vertical axis (z)
+  through the point the subset's cameras look at (the mean over its frames of the camera centre
+  plus the median depth along the optical axis), their depth unchanged: what classical SfM
+  does to a stretch of views on a symmetric object, a wrong part that is consistent in itself;
 - confidence: ``exp(-|r| / confidence_sigma) * frame_factor`` per pixel, ``r = exp(l + p) - 1``
   the injected relative depth error, ``frame_factor = max(confidence_floor,
   exp(-angle_deg / confidence_rotation_deg - centre_error / (scene_scale *
@@ -97,6 +102,15 @@ class Options(BaseModel):
         le=1.0,
         description="probability that an image is not registered, in every subset holding it "
         "(as a classical backend loses views; drawn per image id)",
+    )
+    fold_subsets: list[int] = Field(
+        default_factory=list, description="subset ids whose last frames are folded (see module)"
+    )
+    fold_fraction: float = Field(
+        0.3, gt=0.0, le=1.0, description="fraction of a folded subset's frames that are turned"
+    )
+    fold_deg: float = Field(
+        180.0, ge=-360.0, le=360.0, description="angle of the fold about the vertical, degrees"
     )
     depth_max_side: int = Field(
         518, ge=8, description="longest side of the prediction (depth) image, pixels"
@@ -438,6 +452,28 @@ class Backend:
             _GT_CACHE[key] = cached
         return cached
 
+    def _fold(
+        self,
+        gt: GroundTruth,
+        rows: list[int | None],
+        true_depth: dict[str, np.ndarray],
+        gt_names: list[str],
+    ) -> Sim3:
+        """The fold ``x -> R (x - c) + c`` (world frame): ``fold_deg`` about the vertical
+        through the point ``c`` the subset's cameras look at (module docstring)."""
+        looked = []
+        for row, name in zip(rows, gt_names, strict=True):
+            if row is None:
+                continue
+            pose = gt.cameras.cam_from_world[row]
+            d = true_depth[name]
+            depth = float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
+            centre = -pose[:, :3].T @ pose[:, 3]
+            looked.append(centre + depth * pose[2, :3])
+        c = np.mean(looked, axis=0) if looked else np.zeros(3)
+        R = so3_exp(np.array([0.0, 0.0, math.radians(self.options.fold_deg)]))
+        return 1.0, R, c - R @ c
+
     def predict(self, subset: SubsetInput, device: str | None = None) -> SubsetPrediction:
         """Predict one subset (``device`` is ignored: numpy on the CPU).
 
@@ -495,6 +531,12 @@ class Backend:
         confidence = np.zeros((T, h, w), np.float32)
         registered = np.zeros(T, bool)
         outliers: list[int] = []
+        fold = (
+            self._fold(gt, rows, true_depth, gt_names)
+            if subset.subset_id in opts.fold_subsets
+            else None
+        )
+        folded: list[int] = []
 
         for i in range(T):
             f = factors[i]
@@ -527,6 +569,9 @@ class Backend:
             )
             if outlier:
                 outliers.append(ids[i])
+            if fold is not None and i >= T - math.ceil(opts.fold_fraction * T):
+                pose = transform_poses(pose[None], fold)[0]
+                folded.append(ids[i])
             cam_from_world[i] = transform_poses(pose[None], gauge)[0]
             Ki = affine3(pred_from_orig[i]) @ gt.cameras.K[row]
             focal = math.exp(draws.focal * opts.focal_error)
@@ -549,6 +594,7 @@ class Backend:
             "registered": int(registered.sum()),
             "outliers": len(outliers),
             "outlier_image_ids": json.dumps(outliers),
+            "folded_image_ids": json.dumps(folded),
         }
         return SubsetPrediction(
             cam_from_world=cam_from_world,

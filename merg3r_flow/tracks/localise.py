@@ -256,7 +256,7 @@ def localise_lost_images(
         out[image_id] = {
             "image_id": image_id, "aligned": False, "agreed": None, "registered": False,
             "cam_from_world": None, "K": None, "width": int(w), "height": int(h),
-            "correspondences": 0, "inliers": 0, "round": None,
+            "correspondences": 0, "inliers": 0, "round": None, "corrected_group": None,
             "reason": "no verified match with a registered image"
             if len(obs_of.get(image_id, ())) == 0 else None,
         }  # fmt: skip

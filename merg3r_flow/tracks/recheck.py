@@ -193,7 +193,7 @@ def recheck_aligned(
         found = int(result.inliers.sum())
         row: dict[str, Any] = {
             "image_id": int(image_id), "aligned": True, "agreed": agree, "width": w_img,
-            "height": h_img, "correspondences": n, "round": None,
+            "height": h_img, "correspondences": n, "round": None, "corrected_group": None,
         }  # fmt: skip
         if result.ok and found >= options.min_gain * agree and found > agree:
             cams[k], Ks[k], primary[k] = result.cam_from_world, result.K, -1

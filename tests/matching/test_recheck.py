@@ -13,70 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from merg3r_flow.geometry.rotations import so3_exp
-from merg3r_flow.results import AlignedImages
-from merg3r_flow.tracks import LocaliseOptions, build_tracks
+from merg3r_flow.tracks import LocaliseOptions
 from merg3r_flow.tracks.recheck import agreeing, recheck_aligned
-
-K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 119.5], [0.0, 0.0, 1.0]])
-W, H = 320, 240
-
-
-def _look_at(centre: np.ndarray) -> np.ndarray:
-    """[3, 4] cam_from_world of a camera at ``centre`` looking at the origin (OpenCV axes)."""
-    z = -centre / np.linalg.norm(centre)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return np.concatenate([R, (-R @ centre)[:, None]], axis=1)
-
-
-def _orbit(n: int = 8, m: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` cameras on a circle of radius 4 around ``m`` points in a unit ball: cam_from_world
-    [n, 3, 4] and points [m, 3] (every point seen by every camera)."""
-    rng = np.random.default_rng(seed)
-    ang = np.linspace(0.0, 1.2, n)
-    cams = np.stack([_look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5])) for a in ang])
-    return cams, rng.uniform(-1.0, 1.0, (m, 3))
-
-
-def _observations(cams: np.ndarray, X: np.ndarray):
-    """Tracks over all images (keypoint k of every image is point k) with their pixels, exact
-    z-depth and unit confidence, in the graph's observation order."""
-    n, m = len(cams), len(X)
-    a, b = np.triu_indices(n, 1)
-    kp = np.arange(m)
-    graph = build_tracks(
-        np.repeat(a, m), np.tile(kp, len(a)), np.repeat(b, m), np.tile(kp, len(a)),
-        np.ones(len(a) * m),
-    )  # fmt: skip
-    x_cam = np.einsum("nij,mj->nmi", cams[:, :, :3], X) + cams[:, None, :, 3]
-    uv = x_cam @ K.T
-    xy = (uv[..., :2] / uv[..., 2:])[graph.image, graph.keypoint]
-    z = x_cam[..., 2][graph.image, graph.keypoint]
-    return graph, xy, z, np.ones_like(z)
-
-
-def _images(cams: np.ndarray) -> AlignedImages:
-    n = len(cams)
-    return AlignedImages(
-        image_ids=np.arange(n, dtype=np.int64), cam_from_world=cams.copy(),
-        K=np.repeat(K[None], n, 0), width=np.full(n, W), height=np.full(n, H),
-        primary_subset=np.zeros(n, np.int64),
-    )  # fmt: skip
-
-
-def _rotated_about_origin(cam: np.ndarray, deg: float) -> np.ndarray:
-    """The camera moved rigidly by ``deg`` degrees about the world's vertical through the
-    origin (what a subset's mapping does to a view it seats on the wrong part of an orbit)."""
-    world_from_moved = so3_exp(np.array([0.0, 0.0, np.radians(deg)]))
-    out = cam.copy()
-    out[:, :3] = cam[:, :3] @ world_from_moved.T
-    return out
+from tests.matching.orbit import H, K, W, images_of, observations, orbit, rotated_about_origin
 
 
 def test_agreeing_counts_the_correspondences_in_front_within_the_threshold() -> None:
-    cams, X = _orbit(1, 50)
+    cams, X = orbit(1, 50)
     x_cam = X @ cams[0, :, :3].T + cams[0, :, 3]
     uv = x_cam @ K.T
     xy = uv[:, :2] / uv[:, 2:]
@@ -88,12 +31,12 @@ def test_agreeing_counts_the_correspondences_in_front_within_the_threshold() -> 
 
 
 def test_recheck_keeps_good_cameras_relocalises_a_misplaced_one_and_drops_a_wrong_one() -> None:
-    cams, X = _orbit()
-    graph, xy, z, conf = _observations(cams, X)
-    images = _images(cams)
-    images.cam_from_world[2] = _rotated_about_origin(cams[2], 40.0)  # seated 40 deg off
+    cams, X = orbit()
+    graph, xy, z, conf = observations(cams, X)
+    images = images_of(cams)
+    images.cam_from_world[2] = rotated_about_origin(cams[2], 40.0)  # seated 40 deg off
     # image 5: its subset placed it 60 deg off and its keypoints match nothing the others see
-    images.cam_from_world[5] = _rotated_about_origin(cams[5], 60.0)
+    images.cam_from_world[5] = rotated_about_origin(cams[5], 60.0)
     rng = np.random.default_rng(1)
     on5 = graph.image == 5
     xy[on5] = rng.uniform([0, 0], [W, H], (int(on5.sum()), 2))
@@ -122,17 +65,17 @@ def test_recheck_keeps_good_cameras_relocalises_a_misplaced_one_and_drops_a_wron
 
 
 def test_recheck_leaves_cameras_alone_when_off_or_without_evidence() -> None:
-    cams, X = _orbit()
-    graph, xy, z, conf = _observations(cams, X)
-    images = _images(cams)
-    images.cam_from_world[2] = _rotated_about_origin(cams[2], 40.0)
+    cams, X = orbit()
+    graph, xy, z, conf = observations(cams, X)
+    images = images_of(cams)
+    images.cam_from_world[2] = rotated_about_origin(cams[2], 40.0)
     off = recheck_aligned(graph, xy, z, conf, images, LocaliseOptions(recheck=False))
     assert off.rows == {} and off.checked == 0 and off.images is images
     # without depth no track is located by another image: nothing is judged
     none = recheck_aligned(graph, xy, np.zeros_like(z), conf, images, LocaliseOptions())
     assert none.rows == {} and none.checked == 0
     # a small disagreement under the re-check ratio is left as it is
-    images.cam_from_world[2] = _rotated_about_origin(cams[2], 0.05)
+    images.cam_from_world[2] = rotated_about_origin(cams[2], 0.05)
     assert recheck_aligned(graph, xy, z, conf, images, LocaliseOptions()).rows == {}
 
 
@@ -251,10 +194,10 @@ def test_a_replacing_pose_needs_recheck_min_ratio_not_min_inlier_ratio(floor: fl
     """Image 2 is misplaced and 60% of its matches are wrong: the pose found from the rest
     (about 40% inliers) replaces the aligned one above ``recheck_min_ratio``, else the camera
     is dropped."""
-    cams, X = _orbit()
-    graph, xy, z, conf = _observations(cams, X)
-    images = _images(cams)
-    images.cam_from_world[2] = _rotated_about_origin(cams[2], 40.0)
+    cams, X = orbit()
+    graph, xy, z, conf = observations(cams, X)
+    images = images_of(cams)
+    images.cam_from_world[2] = rotated_about_origin(cams[2], 40.0)
     on2 = np.flatnonzero(graph.image == 2)
     rng = np.random.default_rng(4)
     wrong = rng.choice(on2, int(0.6 * len(on2)), replace=False)
@@ -275,9 +218,9 @@ def test_a_well_placed_camera_with_many_wrong_matches_is_kept() -> None:
     """Image 3 is where it should be but 55% of its matches are wrong (a symmetric scene):
     its pose agrees with under half of its correspondences, no pose does clearly better, and it
     stays as aligned."""
-    cams, X = _orbit()
-    graph, xy, z, conf = _observations(cams, X)
-    images = _images(cams)
+    cams, X = orbit()
+    graph, xy, z, conf = observations(cams, X)
+    images = images_of(cams)
     on3 = np.flatnonzero(graph.image == 3)
     rng = np.random.default_rng(7)
     wrong = rng.choice(on3, int(0.55 * len(on3)), replace=False)

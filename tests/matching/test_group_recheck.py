@@ -1,0 +1,197 @@
+"""Groups of aligned cameras that agree through the tracks, and the second alignment between
+them (:func:`merg3r_flow.tracks.groups.recheck_groups`): on a hand-made orbit with exact
+geometry (a subset folded in part, and the next one placed by the fold, are one group moved as
+a whole; a right scene is left as it was), and through ``merg3r run`` on a synthetic room whose
+simulated subset folds its last views."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from merg3r_flow.geometry.rotations import rotation_angle
+from merg3r_flow.tracks import LocaliseOptions
+from merg3r_flow.tracks.groups import GroupCheckOptions, cross_pairs, recheck_groups
+from merg3r_flow.tracks.recheck import recheck_aligned
+from tests.matching.orbit import images_of, observations, orbit, rotated_about_origin
+
+#: primary subset of the 14 orbit cameras: 0-3, 4-9 and 10-13
+PRIMARY = np.array([0] * 4 + [1] * 6 + [2] * 4)
+
+
+def _scene(folded: tuple[int, ...]):
+    """The orbit with the cameras ``folded`` turned by 180 degrees about the vertical through
+    the object, together with their points (their depth is their own subset's: unchanged)."""
+    cams, X = orbit(14, 200, seed=3)
+    graph, xy, z, conf = observations(cams, X)
+    images = images_of(cams)
+    images.primary_subset[:] = PRIMARY
+    for i in folded:
+        images.cam_from_world[i] = rotated_about_origin(cams[i], 180.0)
+    return cams, graph, xy, z, conf, images
+
+
+def test_cross_pairs_pairs_observations_of_one_track_in_different_units() -> None:
+    track = np.array([0, 0, 0, 1, 1, 2])
+    unit = np.array([0, 1, 1, 0, 0, 2])
+    usable = np.array([True, True, True, True, True, True])
+    a, b = cross_pairs(track, unit, usable)
+    assert sorted(zip(a.tolist(), b.tolist(), strict=True)) == [(0, 1), (0, 2)]
+    a, b = cross_pairs(track, unit, usable, reach=1)
+    assert sorted(zip(a.tolist(), b.tolist(), strict=True)) == [(0, 1)]
+    usable[0] = False
+    assert cross_pairs(track, unit, usable)[0].size == 0
+
+
+def test_a_stretch_placed_by_a_folded_neighbour_is_one_group_moved_as_a_whole() -> None:
+    # subset 1's own mapping folded its views 8 and 9; align placed subset 2 by them
+    cams, graph, xy, z, conf, images = _scene(folded=(8, 9, 10, 11, 12, 13))
+    out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions())
+    rows = {r["group_id"]: r for r in out.rows}
+    assert len(rows) == 2 and set(out.moved) == {1}
+    # the reference is the larger side (0-7); the folded part of subset 1 moves with subset 2
+    assert rows[0]["reference"] and rows[0]["images"] == 8 and rows[0]["subsets"] == [0, 1]
+    assert rows[1]["images"] == 6 and rows[1]["subsets"] == [1, 2] and rows[1]["moved"]
+    n = rows[1]["correspondences"]  # points near the fold's axis agree either way
+    assert rows[1]["agreed"] < 0.1 * n and rows[1]["agreed_moved"] == n
+    s, R, _t = out.moved[1]
+    assert abs(s - 1.0) < 1e-9 and abs(np.degrees(rotation_angle(R)) - 180.0) < 1e-6
+    assert abs(rows[1]["rotation_deg"] - 180.0) < 1e-6 and rows[1]["reason"] is None
+    np.testing.assert_allclose(out.images.cam_from_world, cams, atol=1e-8)
+    assert set(out.camera_rows) == set(range(8, 14))
+    assert all(r["registered"] and r["corrected_group"] == 1 for r in out.camera_rows.values())
+    np.testing.assert_allclose(out.z, z)
+    # nothing is left for the per-camera re-check
+    assert recheck_aligned(graph, xy, out.z, conf, out.images, LocaliseOptions()).rows == {}
+
+
+def test_the_larger_side_of_a_fold_is_the_reference() -> None:
+    cams, graph, xy, z, conf, images = _scene(folded=tuple(range(4, 14)))
+    out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions())
+    assert set(out.moved) == {1}
+    assert {r["group_id"]: r["images"] for r in out.rows} == {0: 10, 1: 4}
+    np.testing.assert_allclose(out.images.cam_from_world[4:], images.cam_from_world[4:])
+    # subset 0 joins the folded world: the whole orbit is then one similarity off the truth
+    for i in range(4):
+        np.testing.assert_allclose(
+            out.images.cam_from_world[i], rotated_about_origin(cams[i], 180.0), atol=1e-8
+        )
+
+
+def test_a_scaled_and_shifted_subset_is_moved_with_its_depths() -> None:
+    from merg3r_flow.geometry.sim3 import invert_sim3, transform_poses
+
+    cams, graph, xy, z, conf, images = _scene(folded=())
+    wrong = (1.5, np.eye(3), np.array([0.5, 0.0, 0.0]))  # subset 2 placed 1.5x too large
+    rows2 = PRIMARY == 2
+    images.cam_from_world[rows2] = transform_poses(cams[rows2], wrong)
+    on2 = rows2[graph.image]
+    z = z.copy()
+    z[on2] *= 1.5
+    out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions())
+    assert set(out.moved) == {1} and out.rows[1]["subsets"] == [2]
+    assert abs(out.moved[1][0] - invert_sim3(wrong)[0]) < 1e-6
+    np.testing.assert_allclose(out.images.cam_from_world[rows2], cams[rows2], atol=1e-6)
+    np.testing.assert_allclose(out.z[on2], z[on2] / 1.5)
+    np.testing.assert_array_equal(out.z[~on2], z[~on2])
+
+
+def test_a_right_scene_and_small_disagreements_are_left_as_they_are() -> None:
+    cams, graph, xy, z, conf, images = _scene(folded=())
+    out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions())
+    assert out.moved == {} and out.camera_rows == {}
+    np.testing.assert_array_equal(out.images.cam_from_world, images.cam_from_world)
+    assert len(out.rows) == 1 and out.rows[0]["reference"] and out.rows[0]["images"] == 14
+    # a stretch off by 3 degrees about the object agrees within inlier_rel: one group, unmoved
+    for i in range(10, 14):
+        images.cam_from_world[i] = rotated_about_origin(cams[i], 3.0)
+    out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions())
+    assert out.moved == {} and len(out.rows) == 1
+    np.testing.assert_array_equal(out.images.cam_from_world, images.cam_from_world)
+    # with a tighter tolerance it is a group of its own, but under min_rotation_deg: not moved
+    tight = GroupCheckOptions(inlier_rel=0.005)
+    out = recheck_groups(graph, xy, z, conf, images, tight)
+    assert out.moved == {} and len(out.rows) == 2
+    assert "min_rotation_deg" in out.rows[1]["reason"] and not out.rows[1]["joined"]
+    np.testing.assert_array_equal(out.images.cam_from_world, images.cam_from_world)
+    # a single misplaced image is left to the per-camera re-check
+    images.cam_from_world[10:] = cams[10:]
+    images.cam_from_world[5] = rotated_about_origin(cams[5], 40.0)
+    out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions())
+    assert out.moved == {} and "min_group_images" in out.rows[1]["reason"]
+    # nothing at all when the check is off
+    off = GroupCheckOptions(enabled=False)
+    assert recheck_groups(graph, xy, z, conf, images, off).rows == []
+
+
+def _cli(*argv: object) -> int:
+    from merg3r_flow.cli.app import build_app, run_cli
+    from merg3r_flow.pipeline import Pipeline
+    from merg3r_flow.stages import STAGES
+
+    return run_cli(build_app(lambda: Pipeline(STAGES)), [str(a) for a in argv])
+
+
+def _auc30(w: Path, data: Path) -> float:
+    assert _cli("eval", w, "--reference", data) == 0
+    metrics = json.loads((w / "eval" / "metrics.json").read_text())
+    return float(metrics["cameras"]["auc"]["AUC@30"])
+
+
+@pytest.fixture(scope="module")
+def folded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A room orbit in contiguous subsets whose second subset folds its last views by 180
+    degrees (the simulated backend's ``fold_subsets``): align places the third subset by the
+    frames it shares with the folded stretch."""
+    from merg3r_flow.synth import SynthOptions, generate
+
+    root = tmp_path_factory.mktemp("subset_recheck")
+    data = root / "data"
+    generate(
+        SynthOptions(scene="room", num_frames=36, width=160, height=120, texture_size=128, seed=4),
+        data,
+    )
+    w = root / "w"
+    w.mkdir()
+    (w / "merg3r.yaml").write_text(json.dumps({
+        "infer-subset": {"backend": "simulated",
+                         "backend_options": {"fold_subsets": [1], "fold_fraction": 0.4}},
+        "embed": {"features": "sift"}, "export": {"dense": False},
+        "partition": {"subset_size": 14, "strategy": "sliding"},
+    }))  # fmt: skip
+    assert _cli("run", data / "images", "-w", w) == 0
+    return data, w
+
+
+def test_track_moves_the_cameras_that_align_placed_by_a_folded_neighbour(
+    folded: tuple[Path, Path], tmp_path: Path
+) -> None:
+    import pyarrow.parquet as pq
+    import yaml
+
+    data, w = folded
+    groups = pq.read_table(w / "track" / "groups.parquet").to_pylist()
+    moved = [r for r in groups if r["moved"]]
+    assert len(moved) == 1, groups
+    assert abs(moved[0]["rotation_deg"] - 180.0) < 10.0
+    cams = pq.read_table(w / "track" / "cameras.parquet").to_pylist()
+    assert {r["image_id"] for r in cams if r["corrected_group"] == moved[0]["group_id"]}
+    summary = json.loads((w / "track" / "manifest.json").read_text())["summary"]
+    assert summary["moved_groups"] == 1
+    auc = _auc30(w, data)
+    assert auc > 95.0, auc
+
+    # without the subset check, the third subset stays turned by 180 degrees
+    off = tmp_path / "w"
+    shutil.copytree(w, off)
+    config = yaml.safe_load((off / "merg3r.yaml").read_text())
+    config["track"] = {"groups": {"enabled": False}}
+    (off / "merg3r.yaml").write_text(yaml.safe_dump(config))
+    for stage in ("track", "bundle-adjust", "export"):
+        assert _cli(stage, off) == 0, stage
+    assert pq.read_table(off / "track" / "groups.parquet").num_rows == 0
+    assert _auc30(off, data) < auc - 10.0

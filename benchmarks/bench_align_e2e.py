@@ -4,9 +4,11 @@ synth -> embed (histogram) -> order -> partition -> infer-subset (simulated, noi
 align -> eval. Align variants: ``pose_graph`` (the default: per pair the better of the dense
 fit and the shared cameras on held-out shared cameras, robust pose graph), ``chain`` (same
 pairs, naive breadth-first chaining), ``dense-only`` (the dense fit whenever trusted) and
-``cameras-only`` (the shared cameras' transform). Partitions: ``interleave`` (a chain of
-subsets) and ``sliding`` with an overlap above half a window (subset s shares frames with s + 1
-and s + 2: a graph with cycles). Reports, per configuration, the ATE of the aligned cameras
+``cameras-only`` (the shared cameras' transform). Partitions: ``interleave`` without anchors
+(a chain of subsets), ``anchors`` (interleave with ``--anchors`` frames in every subset, the
+default: every two subsets share them, a complete graph) and ``sliding`` with an overlap above
+half a window (subset s shares frames with s + 1 and s + 2: a graph with cycles). Reports,
+per configuration, the ATE of the aligned cameras
 (Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames the backend made
 catastrophically wrong) against the injected translation noise ``sigma_t`` (RMS camera-centre
 error per frame), the RRE (deg) and AUC@30 of `merg3r eval`, the pair methods, the frames the
@@ -14,7 +16,7 @@ pair checks rejected, and the align time. Prints a table and writes
 benchmarks/results/bench_align_e2e.json.
 
     .venv/bin/python benchmarks/bench_align_e2e.py [--sizes 200 2000] [--width 160 --height 120]
-        [--configs interleave:mild interleave:medium interleave:outliers sliding:mild]
+        [--configs interleave:mild anchors:mild ... sliding:mild] [--aligns pose_graph chain]
 """
 
 from __future__ import annotations
@@ -55,7 +57,10 @@ ALIGN = {
     "dense-only": ([], {"pair": {"evidence": "dense"}}),
     "cameras-only": ([], {"pair": {"evidence": "cameras"}}),
 }
-CONFIGS = ["interleave:mild", "interleave:medium", "interleave:outliers", "sliding:mild"]
+CONFIGS = [
+    "interleave:mild", "interleave:medium", "interleave:outliers", "anchors:mild",
+    "anchors:medium", "anchors:outliers", "sliding:mild",
+]  # fmt: skip
 
 
 def cli(*argv: object) -> None:
@@ -100,6 +105,7 @@ def main() -> None:
     ap.add_argument("--subset-size", type=int, default=40)
     ap.add_argument("--overlap", type=int, default=5)
     ap.add_argument("--sliding-overlap", type=int, default=30)
+    ap.add_argument("--anchors", type=int, default=4, help="A of the 'anchors' partition")
     ap.add_argument("--configs", nargs="+", default=CONFIGS, help="partition:noise")
     ap.add_argument("--aligns", nargs="+", default=list(ALIGN))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_align_e2e.json"))
@@ -120,7 +126,12 @@ def main() -> None:
             cli("order", base)
             t_prep = time.perf_counter() - t0
             partitions = {
-                "interleave": (f"interleave T={args.subset_size} O={args.overlap}", [
+                "interleave": (f"interleave T={args.subset_size} O={args.overlap} (chain)", [
+                    "--strategy", "interleave", "--anchors", 0,
+                    "--subset-size", args.subset_size, "--overlap", args.overlap]),
+                "anchors": (f"interleave T={args.subset_size} O={args.overlap} "
+                            f"A={args.anchors}", [
+                    "--strategy", "interleave", "--anchors", args.anchors,
                     "--subset-size", args.subset_size, "--overlap", args.overlap]),
                 "sliding": (f"sliding T={args.subset_size} O={args.sliding_overlap}", [
                     "--strategy", "sliding", "--subset-size", args.subset_size,

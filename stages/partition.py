@@ -7,7 +7,10 @@ own (``split_groups``, ``min_group_images``; see :mod:`merg3r_flow.partitioning.
 reconstructs best (:attr:`merg3r_flow.backends.registry.BackendEntry.subsets`): ``interleave``
 (the paper) for the feed-forward networks, ``sliding`` (contiguous stretches of the
 pseudo-video) for the classical ``colmap`` backend. The choice is said at the start of the run
-and recorded in the manifest (see :mod:`merg3r_flow.linked_defaults`).
+and recorded in the manifest (see :mod:`merg3r_flow.linked_defaults`). Interleaved subsets
+also share ``anchors`` frames (default 4) wherever a sequence needs ``anchor_min_subsets`` (8)
+or more subsets, so that ``align`` solves a pose graph with cycles rather than chaining along
+a long chain of consecutive overlaps.
 
 Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
 Writes: the artifacts of ``SPEC.outputs`` (the subsets, each with its group).
@@ -43,6 +46,25 @@ class PartitionParams(PartitionOptions):
         "auto: the one infer-subset's backend reconstructs best (interleave for vggt, pi3 and "
         "simulated, sliding for colmap)",
     )
+    anchors: int | None = Field(  # type: ignore[assignment]
+        None,
+        ge=0,
+        description="A, frames evenly spaced along the pseudo-video added to every interleaved "
+        "subset where a sequence needs at least anchor_min_subsets subsets, so that align's "
+        "subset graph has cycles instead of a chain (T counts them); None: 4 with interleave, "
+        "0 otherwise (contiguous subsets could not register a far-away anchor)",
+    )
+
+
+#: anchors of interleaved subsets when ``partition.anchors`` is not set
+DEFAULT_ANCHORS = 4
+
+
+def resolved_anchors(params: PartitionParams) -> int:
+    """``params.anchors``, or its default for the (resolved) strategy."""
+    if params.anchors is not None:
+        return params.anchors
+    return DEFAULT_ANCHORS if params.strategy == "interleave" else 0
 
 
 def _preferred(backend: str) -> str:
@@ -70,8 +92,6 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
         raise ConfigError(
             "partition.strategy is 'auto': resolve it with the stage's linked defaults"
         )
-    order = read_table(ctx.inputs["order"] / "order.parquet", OrderRow)
-    group, _attrs = open_zarr(ctx.inputs["order"] / "similarity.zarr", SimilarityGroup)
     order = read_table(ctx.input_path("order", "order"), OrderRow)
     group, _attrs = open_zarr(ctx.input_path("order", "similarity"), SimilarityGroup)
     image_ids = np.asarray(group["image_ids"][:], np.int64)
@@ -97,7 +117,9 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
         )
     else:
         similarity = None
-    options = PartitionOptions.model_validate(params.model_dump())
+    options = PartitionOptions.model_validate(
+        {**params.model_dump(), "anchors": resolved_anchors(params)}
+    )
     partition = partition_sequence(path, options, similarity, groups)
     rows = partition.records()
     write_table(
@@ -126,6 +148,7 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
             "subsets_per_group": {str(g): partition.groups.count(g) for g in split},
             "strategy": options.strategy,
             "refined": partition.refined,
+            "anchors": options.anchors,
         },
     )
 

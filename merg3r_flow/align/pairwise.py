@@ -64,6 +64,14 @@ class PairOptions(BaseModel):
     held_out_folds: int = Field(
         10, ge=2, description="most folds of the held-out check (leave-one-frame-out below)"
     )
+    held_out_scale: float = Field(
+        0.05,
+        gt=0.0,
+        description="held-out error (relative to the subset's extent) at which the weight of "
+        "an edge chosen by the held-out check halves: weight n_kept / (1 + (error / "
+        "held_out_scale)^2), so a pair whose best estimate still moves left-out shared cameras "
+        "far (a few shared frames, some wrong) hardly counts where other edges say otherwise",
+    )
     camera_edge_factor: float = Field(
         0.25,
         gt=0.0,
@@ -89,7 +97,8 @@ class PairAlignment:
             (all shared frames).
         fit: the dense fit of the kept frames when computed.
         weight: pose-graph edge weight: ``n_kept * inlier_fraction`` for a dense fit,
-            ``n_kept`` for a camera/hybrid transform chosen by the held-out check,
+            ``n_kept / (1 + (e / held_out_scale)^2)`` for an estimate chosen by the held-out
+            check with held-out error ``e``,
             ``camera_edge_factor * n_kept`` for a camera fallback, 0 when failed.
         scale_a, scale_b: characteristic lengths (median shared depth) of each subset, units of
             that subset; ``None`` without correspondences.
@@ -211,10 +220,10 @@ def align_correspondences(
                     f"chose '{best}': it moves left-out shared cameras least (error relative "
                     f"to the subset's extent: {tried})"
                 )
-    if method == "dense" and fit is not None:
+    if compared:
+        weight = n_kept / (1.0 + (scores[method] / opts.held_out_scale) ** 2)
+    elif method == "dense" and fit is not None:
         weight = n_kept * fit.inlier_fraction
-    elif method in ("cameras", "hybrid") and compared:
-        weight = float(n_kept)
     elif method in ("cameras", "hybrid"):
         weight = opts.camera_edge_factor * n_kept
     else:

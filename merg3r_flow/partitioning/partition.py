@@ -38,6 +38,7 @@ from merg3r_flow.ordering.oracle import Similarity, as_similarity
 from merg3r_flow.ordering.similarity import TopKGraph
 from merg3r_flow.partitioning.graph import graph_members
 from merg3r_flow.partitioning.interleave import interleave_members
+from merg3r_flow.partitioning.layout import window_layout
 from merg3r_flow.partitioning.refined import refined_members
 from merg3r_flow.partitioning.sliding import sliding_members
 from merg3r_flow.partitioning.types import Partition, make_partition
@@ -53,6 +54,22 @@ class PartitionOptions(BaseModel):
     strategy: Strategy = "interleave"
     subset_size: int = Field(100, description="T, the most images per subset (>= 2)")
     overlap: int = Field(5, description="O, images shared by consecutive subsets (1 <= O < T)")
+    anchors: int = Field(
+        0,
+        ge=0,
+        description="A, images added to every interleaved subset of a sequence (frames evenly "
+        "spaced along the pseudo-video; T counts them), so that every two subsets share them "
+        "and align's subset graph has cycles instead of a chain; used where the sequence "
+        "needs at least anchor_min_subsets subsets (interleave only: a contiguous subset "
+        "could not register a far-away anchor)",
+    )
+    anchor_min_subsets: int = Field(
+        8,
+        ge=3,
+        description="fewest subsets (without anchors) of a sequence that gets anchors: short "
+        "chains hardly drift, and there an edge of a few anchors, some of them wrong in one "
+        "subset, can only add error",
+    )
     refined: bool | None = Field(
         None, description="refined interleaving; None = when N > refined_min_images"
     )
@@ -80,6 +97,16 @@ class PartitionOptions(BaseModel):
             raise ConfigError(
                 f"overlap must satisfy 1 <= overlap < subset_size ({self.subset_size}), "
                 f"got {self.overlap}"
+            )
+        if self.anchors and self.strategy != "interleave":
+            raise ConfigError(
+                f"anchors ({self.anchors}) are for interleaved subsets only; set "
+                f"partition.anchors=0 with strategy {self.strategy!r}"
+            )
+        if self.anchors and self.overlap + self.anchors >= self.subset_size:
+            raise ConfigError(
+                f"anchors + overlap ({self.anchors} + {self.overlap}) must be below "
+                f"subset_size ({self.subset_size}); lower partition.anchors"
             )
         return self
 
@@ -121,10 +148,27 @@ def group_sequences(
     return out + [(g, path[groups == g]) for g in split]
 
 
+def anchor_positions(n: int, anchors: int) -> np.ndarray:
+    """[A'] int64 path positions of ``anchors`` frames evenly spaced along a path of ``n``
+    images (the middles of ``anchors`` equal stretches; fewer when ``n`` is smaller)."""
+    return np.unique(np.minimum(((np.arange(anchors) + 0.5) * n / anchors).astype(np.int64), n - 1))
+
+
 def _members(
     path: np.ndarray, opts: PartitionOptions, sim: Similarity | None
 ) -> tuple[list[np.ndarray], bool]:
-    """Member images of the subsets of one sequence, and whether it was refined."""
+    """Member images of the subsets of one sequence, and whether it was refined.
+
+    With ``anchors``, where the sequence needs at least ``anchor_min_subsets`` subsets of
+    ``T`` images: the anchor frames leave the path, the rest is partitioned with subsets of
+    ``T - A``, and the anchors join every subset."""
+    layout = window_layout(path.size, opts.subset_size, opts.overlap)
+    if opts.anchors and len(layout) >= opts.anchor_min_subsets:
+        at = anchor_positions(path.size, opts.anchors)
+        rest = np.delete(path, at)
+        smaller = opts.model_copy(update={"subset_size": opts.subset_size - at.size, "anchors": 0})
+        members, refined = _members(rest, smaller, sim)
+        return [np.concatenate([m, path[at]]) for m in members], refined
     t, o = opts.subset_size, opts.overlap
     if opts.strategy == "interleave":
         refined = opts.refined if opts.refined is not None else path.size > opts.refined_min_images

@@ -251,3 +251,33 @@ def test_reference_option(clean: Path, tmp_path: Path) -> None:
     ref = [s for s in subsets if s["is_reference"]]
     assert [s["subset_id"] for s in ref] == [2]
     assert ref[0]["scale"] == pytest.approx(1.0) and ref[0]["translation"] == [0.0, 0.0, 0.0]
+
+
+def test_anchor_frames_link_every_two_interleaved_subsets(
+    partitioned: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # interleaved subsets form a chain; anchors shared by all of them give every pair an
+    # edge in align/pairs.parquet (with its evidence), and the pose graph beats the chain
+    data, w = partitioned
+    anc = tmp_path / "anc"
+    shutil.copytree(w, anc)
+    argv = ["--strategy", "interleave", "--subset-size", 20, "--overlap", 3, "--anchors", 3]
+    assert cli("partition", anc, *argv, "--anchor-min-subsets", 3, "--force") == 0
+    summary = json.loads((anc / "partition" / "manifest.json").read_text())["summary"]
+    assert summary["anchors"] == 3 and summary["subsets"] >= 6
+    assert cli("infer-subset", anc, "--backend", "simulated") == 0
+    assert cli("align", anc) == 0
+    pairs = read_table(anc / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+    n = summary["subsets"]
+    assert len(pairs) == n * (n - 1) // 2  # every two subsets share the anchors
+    far = [p for p in pairs if p["subset_b"] - p["subset_a"] >= 2]
+    assert all(p["shared_frames"] == 3 and p["method"] != "failed" and p["reason"] for p in far)
+    assert json.loads((anc / "align" / "manifest.json").read_text())["summary"]["method"] == (
+        "pose_graph"
+    )
+    pose_graph = _ate(anc, data)
+    assert cli("align", anc, "--solver", "chain", "--force") == 0
+    chained = _ate(anc, data)
+    sigma_t = 0.01 * float(next(iter(_infos(anc).values()))["scene_scale"])
+    assert pose_graph < chained, (pose_graph, chained, sigma_t)
+    assert pose_graph < 3.0 * sigma_t

@@ -301,8 +301,8 @@ def recheck_groups(
     while pending and progress:
         progress = False
         for g in list(pending):
-            in_g = label[rows_of] == g
-            in_ref = joined[label[rows_of]]
+            in_g = reg & (label[rows_of] == g)  # observations of the group's images
+            in_ref = reg & joined[label[rows_of]]
             sel = np.flatnonzero((in_g[first] & in_ref[second]) | (in_ref[first] & in_g[second]))
             if sel.size < options.min_agreeing:
                 evidence[g] = {"correspondences": int(sel.size), "reason": (
@@ -337,7 +337,7 @@ def recheck_groups(
             ev["agreed_moved"] = after
             ev["sim"] = sim
             rows = np.flatnonzero(label == g)
-            depth = float(np.median(z[in_g & has]))
+            depth = float(np.median(z[in_g & has])) if np.any(in_g & has) else 1.0
             shift = float(np.median(np.linalg.norm(
                 camera_centers(subset_cameras_to_world(cams[rows], sim))
                 - camera_centers(cams[rows]), axis=1,

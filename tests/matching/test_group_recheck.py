@@ -98,6 +98,20 @@ def test_a_scaled_and_shifted_subset_is_moved_with_its_depths() -> None:
     np.testing.assert_allclose(out.images.cam_from_world[rows2], cams[rows2], atol=1e-6)
     np.testing.assert_allclose(out.z[on2], z[on2] / 1.5)
     np.testing.assert_array_equal(out.z[~on2], z[~on2])
+    # an image align left out (13) keeps its observations' depth as it was
+    from dataclasses import replace
+
+    keep = np.arange(13)
+    fewer = replace(
+        images, image_ids=images.image_ids[keep], cam_from_world=images.cam_from_world[keep],
+        K=images.K[keep], width=images.width[keep], height=images.height[keep],
+        primary_subset=images.primary_subset[keep],
+    )  # fmt: skip
+    out = recheck_groups(graph, xy, z, conf, fewer, GroupCheckOptions())
+    assert set(out.moved) == {1}
+    lost = graph.image == 13
+    np.testing.assert_array_equal(out.z[lost], z[lost])
+    np.testing.assert_allclose(out.z[on2 & ~lost], z[on2 & ~lost] / 1.5)
 
 
 def test_a_right_scene_and_small_disagreements_are_left_as_they_are() -> None:

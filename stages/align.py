@@ -56,6 +56,13 @@ class AlignParams(BaseModel):
         "chaining along a spanning tree (the official code's method, for comparison)",
     )
     reference: int | None = Field(None, description="reference subset (default: best connected)")
+    pairs: Literal["powers_of_two", "all"] = Field(
+        "powers_of_two",
+        description="which overlapping pairs of subsets to fit: 'powers_of_two' (default): "
+        "subset ids 1, 2, 4, 8, ... apart, and any others needed to keep the graph connected "
+        "(O(S log S) pairs where partition anchors make every two subsets overlap); 'all': "
+        "every overlapping pair (S(S-1)/2 with anchors: quadratic)",
+    )
     pair: PairOptions = Field(default_factory=PairOptions)
     pose_graph: PoseGraphOptions = Field(default_factory=PoseGraphOptions)
     fusion: FusionOptions = Field(default_factory=FusionOptions)
@@ -97,6 +104,7 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
         chain,
         overlap_pairs,
         rank_components,
+        select_pairs,
         solve_world_frames,
         spanning_tree,
     )
@@ -118,9 +126,14 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
     if not any(len(r) for r in registered.values()):
         raise InputError(no_frame_message(ctx.inputs["infer-subset"], views, ctx.workspace.root))
 
+    from merg3r_flow.progress import progress_bar
+
+    chosen = select_pairs(overlap_pairs(registered), params.pairs)
     pairs = []
-    for a, b, _n in overlap_pairs(registered):
-        pairs.append(align_pair(views[a], views[b], params.pair))
+    with progress_bar("align pairs", len(chosen)) as update:
+        for done, (a, b, _n) in enumerate(chosen):
+            pairs.append(align_pair(views[a], views[b], params.pair))
+            update(done + 1, len(chosen))
     edges = [
         Edge(p.subset_a, p.subset_b, p.a_from_b, p.weight, p.scale_a or 1.0, p.scale_b or 1.0)
         for p in pairs

@@ -36,6 +36,7 @@ from merg3r_flow.align.graph import (
     optimise_pose_graph,
     overlap_pairs,
     pick_reference,
+    select_pairs,
     solve_world_frames,
     spanning_tree,
 )
@@ -83,6 +84,7 @@ __all__ = [
     "optimise_pose_graph",
     "overlap_pairs",
     "pick_reference",
+    "select_pairs",
     "shared_correspondences",
     "shared_image_ids",
     "sim3_from_cameras",

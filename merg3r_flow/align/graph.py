@@ -75,6 +75,36 @@ def overlap_pairs(registered: Mapping[int, Iterable[int]]) -> list[tuple[int, in
     return sorted((a, b, n) for (a, b), n in counts.items())
 
 
+def select_pairs(
+    pairs: Sequence[tuple[int, int, int]], rule: Literal["all", "powers_of_two"]
+) -> list[tuple[int, int, int]]:
+    """The overlapping pairs ``(a, b, n_shared)`` (``a < b``) that ``align`` fits.
+
+    ``all``: every pair. ``powers_of_two``: the pairs whose id difference ``b - a`` is 1, 2,
+    4, 8, ... (consecutive subsets, and cycles of every length with a graph diameter of about
+    log2 of the subset count: O(S log S) pairs where anchor frames make all S(S-1)/2 overlap),
+    plus, wherever that leaves the graph in more components than all pairs give, the dropped
+    pairs with the most shared images that join them (so nothing is disconnected by the rule).
+    """
+    pairs = sorted((int(a), int(b), int(n)) for a, b, n in pairs)
+    if rule == "all" or not pairs:
+        return pairs
+
+    def power_of_two(d: int) -> bool:
+        return d > 0 and d & (d - 1) == 0
+
+    kept = [p for p in pairs if power_of_two(p[1] - p[0])]
+    uf = UnionFind(max(b for _a, b, _n in pairs) + 1)
+    for a, b, _n in kept:
+        uf.union(a, b)
+    for a, b, n in sorted(
+        (p for p in pairs if not power_of_two(p[1] - p[0])), key=lambda p: (-p[2], p[0], p[1])
+    ):
+        if uf.union(a, b):
+            kept.append((a, b, n))
+    return sorted(kept)
+
+
 def connected_components(
     nodes: Iterable[int], edges: Iterable[tuple[int, int, float]]
 ) -> list[list[int]]:

@@ -272,3 +272,18 @@ def test_rank_components_prefers_images_over_subsets() -> None:
     }  # fmt: skip
     ranked = rank_components([comp(2, 3, 4), comp(5), comp(0, 1)], registered)
     assert [sorted(r.world_from_subset) for r in ranked] == [[0, 1], [5], [2, 3, 4]]
+
+
+def test_select_pairs_keeps_power_of_two_offsets_and_connectivity() -> None:
+    from merg3r_flow.align.graph import select_pairs
+
+    complete = [(a, b, 4) for a in range(20) for b in range(a + 1, 20)]
+    kept = select_pairs(complete, "powers_of_two")
+    assert {b - a for a, b, _ in kept} == {1, 2, 4, 8, 16}
+    assert len(kept) == sum(20 - d for d in (1, 2, 4, 8, 16)) < len(complete)
+    assert select_pairs(complete, "all") == complete
+    # a pair 3 apart that is the only link between two parts is kept
+    split = [(0, 1, 5), (1, 2, 5), (2, 5, 3), (5, 6, 5), (0, 3, 1)]
+    kept = select_pairs(split, "powers_of_two")
+    assert (2, 5, 3) in kept and (0, 3, 1) in kept
+    assert select_pairs([], "powers_of_two") == []

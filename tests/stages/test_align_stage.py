@@ -269,7 +269,10 @@ def test_anchor_frames_link_every_two_interleaved_subsets(
     assert cli("align", anc) == 0
     pairs = read_table(anc / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
     n = summary["subsets"]
-    assert len(pairs) == n * (n - 1) // 2  # every two subsets share the anchors
+    # every two subsets share the anchors; align fits those 1, 2, 4, ... apart
+    offsets = [d for d in (1, 2, 4, 8, 16) if d < n]
+    assert len(pairs) == sum(n - d for d in offsets)
+    assert {p["subset_b"] - p["subset_a"] for p in pairs} == set(offsets)
     far = [p for p in pairs if p["subset_b"] - p["subset_a"] >= 2]
     assert all(p["shared_frames"] == 3 and p["method"] != "failed" and p["reason"] for p in far)
     assert json.loads((anc / "align" / "manifest.json").read_text())["summary"]["method"] == (

@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from merg3r_flow.tracks.positions import lift_observations
+from merg3r_flow.tracks.positions import lift_aligned
 
 if TYPE_CHECKING:
     from merg3r_flow.geometry.sim3 import Sim3
@@ -274,12 +274,8 @@ def recheck_groups(
     n_obs, n_cams = graph.track.size, len(images.image_ids)
     if not options.enabled or not n_obs or n_cams < 2:
         return GroupRecheck([], {}, images, z, {})
-    rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, n_cams - 1)
-    reg = images.image_ids[rows_of] == graph.image
-    has = reg & (z > 0) & (np.asarray(conf, np.float64) > 0)
+    rows_of, reg, has, X = lift_aligned(graph.image, xy, z, conf, images)
     cams = images.cam_from_world.copy()
-    X = np.full((n_obs, 3), np.nan)
-    X[has] = lift_observations(xy[has], z[has], cams[rows_of[has]], images.K[rows_of[has]])
     first, second = cross_pairs(graph.track, rows_of, has)
     tol = options.inlier_rel
     agree = agree_3d(X[first], X[second], z[first], z[second], tol)

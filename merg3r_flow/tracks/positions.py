@@ -10,10 +10,14 @@ triangulated (multi-view DLT) and take the triangulation's quality as confidence
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from merg3r_flow.tracks.triangulate import TriangulationOptions, triangulate_tracks
+
+if TYPE_CHECKING:
+    from merg3r_flow.results import AlignedImages
 
 #: per-track method codes in :attr:`TrackPoints.method`.
 FROM_DEPTH = 0
@@ -63,6 +67,34 @@ def lift_observations(
     out = np.einsum("oji,oj->oi", R, x_cam - t)
     out[~(z > 0)] = np.nan
     return out
+
+
+def lift_aligned(
+    image: np.ndarray, xy: np.ndarray, z: np.ndarray, conf: np.ndarray, images: AlignedImages
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each observation's aligned camera and world point.
+
+    Args:
+        image: [O] image id per observation; ``xy`` [O, 2] pixels, ``z`` [O] world z-depth
+            (0: none), ``conf`` [O] its confidence.
+        images: the aligned cameras (ascending ids).
+
+    Returns:
+        ``(rows_of, reg, has, X)``: [O] row of the observation's camera in ``images`` (only
+        meaningful where ``reg``), [O] bool its image has an aligned camera, [O] bool it also
+        has depth with a positive confidence, [O, 3] its lifted world point (NaN unless
+        ``has``).
+    """
+    n_cams = len(images.image_ids)
+    image = np.asarray(image, np.int64)
+    rows_of = np.clip(np.searchsorted(images.image_ids, image), 0, max(n_cams - 1, 0))
+    reg = (images.image_ids[rows_of] == image) if n_cams else np.zeros(image.size, bool)
+    has = reg & (np.asarray(z) > 0) & (np.asarray(conf, np.float64) > 0)
+    X = np.full((image.size, 3), np.nan)
+    X[has] = lift_observations(
+        xy[has], z[has], images.cam_from_world[rows_of[has]], images.K[rows_of[has]]
+    )
+    return rows_of, reg, has, X
 
 
 def sample_colours(image: np.ndarray, xy: np.ndarray) -> np.ndarray:

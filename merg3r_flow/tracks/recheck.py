@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from merg3r_flow.tracks.localise import localise_image
-from merg3r_flow.tracks.positions import lift_observations
+from merg3r_flow.tracks.positions import lift_aligned
 
 if TYPE_CHECKING:
     from merg3r_flow.results import AlignedImages
@@ -153,13 +153,7 @@ def recheck_aligned(
     n_cams = len(images.image_ids)
     if not options.recheck or not n_obs or not n_cams:
         return Recheck({}, images, z, excluded, 0)
-    rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, n_cams - 1)
-    reg = images.image_ids[rows_of] == graph.image
-    has = reg & (z > 0) & (np.asarray(conf, np.float64) > 0)
-    X = np.zeros((n_obs, 3))
-    X[has] = lift_observations(
-        xy[has], z[has], images.cam_from_world[rows_of[has]], images.K[rows_of[has]]
-    )
+    _rows_of, _reg, has, X = lift_aligned(graph.image, xy, z, conf, images)
     points, support = leave_one_out_median(graph.track, graph.num_tracks, X, has)
 
     cams, Ks = images.cam_from_world.copy(), images.K.copy()

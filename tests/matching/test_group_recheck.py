@@ -18,6 +18,7 @@ from merg3r_flow.tracks import LocaliseOptions
 from merg3r_flow.tracks.groups import GroupCheckOptions, cross_pairs, recheck_groups
 from merg3r_flow.tracks.recheck import recheck_aligned
 from tests.matching.orbit import images_of, observations, orbit, rotated_about_origin
+from tests.matching.workspace import auc30, cli
 
 #: primary subset of the 14 orbit cameras: 0-3, 4-9 and 10-13
 PRIMARY = np.array([0] * 4 + [1] * 6 + [2] * 4)
@@ -142,20 +143,6 @@ def test_a_right_scene_and_small_disagreements_are_left_as_they_are() -> None:
     assert recheck_groups(graph, xy, z, conf, images, off).rows == []
 
 
-def _cli(*argv: object) -> int:
-    from merg3r_flow.cli.app import build_app, run_cli
-    from merg3r_flow.pipeline import Pipeline
-    from merg3r_flow.stages import STAGES
-
-    return run_cli(build_app(lambda: Pipeline(STAGES)), [str(a) for a in argv])
-
-
-def _auc30(w: Path, data: Path) -> float:
-    assert _cli("eval", w, "--reference", data) == 0
-    metrics = json.loads((w / "eval" / "metrics.json").read_text())
-    return float(metrics["cameras"]["auc"]["AUC@30"])
-
-
 @pytest.fixture(scope="module")
 def folded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A room orbit in contiguous subsets whose second subset folds its last views by 180
@@ -177,7 +164,7 @@ def folded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         "embed": {"features": "sift"}, "export": {"dense": False},
         "partition": {"subset_size": 14, "strategy": "sliding"},
     }))  # fmt: skip
-    assert _cli("run", data / "images", "-w", w) == 0
+    assert cli("run", data / "images", "-w", w) == 0
     return data, w
 
 
@@ -196,7 +183,7 @@ def test_track_moves_the_cameras_that_align_placed_by_a_folded_neighbour(
     assert {r["image_id"] for r in cams if r["corrected_group"] == moved[0]["group_id"]}
     summary = json.loads((w / "track" / "manifest.json").read_text())["summary"]
     assert summary["moved_groups"] == 1
-    auc = _auc30(w, data)
+    auc = auc30(w, data)
     assert auc > 95.0, auc
 
     # without the subset check, the third subset stays turned by 180 degrees
@@ -206,6 +193,6 @@ def test_track_moves_the_cameras_that_align_placed_by_a_folded_neighbour(
     config["track"] = {"groups": {"enabled": False}}
     (off / "merg3r.yaml").write_text(yaml.safe_dump(config))
     for stage in ("track", "bundle-adjust", "export"):
-        assert _cli(stage, off) == 0, stage
+        assert cli(stage, off) == 0, stage
     assert pq.read_table(off / "track" / "groups.parquet").num_rows == 0
-    assert _auc30(off, data) < auc - 10.0
+    assert auc30(off, data) < auc - 10.0

@@ -16,6 +16,7 @@ import pytest
 from merg3r_flow.tracks import LocaliseOptions
 from merg3r_flow.tracks.recheck import agreeing, recheck_aligned
 from tests.matching.orbit import H, K, W, images_of, observations, orbit, rotated_about_origin
+from tests.matching.workspace import auc30, cli
 
 
 def test_agreeing_counts_the_correspondences_in_front_within_the_threshold() -> None:
@@ -79,20 +80,6 @@ def test_recheck_leaves_cameras_alone_when_off_or_without_evidence() -> None:
     assert recheck_aligned(graph, xy, z, conf, images, LocaliseOptions()).rows == {}
 
 
-def _cli(*argv: object) -> int:
-    from merg3r_flow.cli.app import build_app, run_cli
-    from merg3r_flow.pipeline import Pipeline
-    from merg3r_flow.stages import STAGES
-
-    return run_cli(build_app(lambda: Pipeline(STAGES)), [str(a) for a in argv])
-
-
-def _auc30(w: Path, data: Path) -> float:
-    assert _cli("eval", w, "--reference", data) == 0
-    metrics = json.loads((w / "eval" / "metrics.json").read_text())
-    return float(metrics["cameras"]["auc"]["AUC@30"])
-
-
 @pytest.fixture(scope="module")
 def misplaced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A room orbit whose subsets seat about one view in five at a random pose (the simulated
@@ -113,7 +100,7 @@ def misplaced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         "embed": {"features": "sift"}, "export": {"dense": False},
         "partition": {"subset_size": 16},
     }))  # fmt: skip
-    assert _cli("run", data / "images", "-w", w) == 0
+    assert cli("run", data / "images", "-w", w) == 0
     return data, w
 
 
@@ -159,7 +146,7 @@ def test_track_relocalises_the_cameras_their_subsets_misplaced(
     )
     fates = {r["image_id"]: r for r in pq.read_table(w / "export" / "images.parquet").to_pylist()}
     assert all(fates[i]["registered"] for i in outliers)
-    auc = _auc30(w, data)
+    auc = auc30(w, data)
     assert auc > 99.0, auc
 
     # without the re-check the misplaced cameras stay where their subsets put them
@@ -169,10 +156,10 @@ def test_track_relocalises_the_cameras_their_subsets_misplaced(
     config["track"] = {"localise": {"recheck": False}}
     (off / "merg3r.yaml").write_text(yaml.safe_dump(config))
     for stage in ("track", "bundle-adjust", "export"):
-        assert _cli(stage, off) == 0, stage
+        assert cli(stage, off) == 0, stage
     assert not any(r["aligned"] for r in pq.read_table(off / "track" / "cameras.parquet")
                    .to_pylist())  # fmt: skip
-    assert _auc30(off, data) < auc - 5.0
+    assert auc30(off, data) < auc - 5.0
 
 
 def test_leave_one_out_median_leaves_the_observation_out() -> None:

@@ -7,7 +7,6 @@ simulated subset folds its last views."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ from merg3r_flow.tracks import LocaliseOptions
 from merg3r_flow.tracks.groups import GroupCheckOptions, cross_pairs, recheck_groups
 from merg3r_flow.tracks.recheck import recheck_aligned
 from tests.matching.orbit import images_of, observations, orbit, rotated_about_origin
-from tests.matching.workspace import auc30, cli
+from tests.matching.workspace import auc30, cli, rerun_track_with
 
 #: primary subset of the 14 orbit cameras: 0-3, 4-9 and 10-13
 PRIMARY = np.array([0] * 4 + [1] * 6 + [2] * 4)
@@ -172,7 +171,6 @@ def test_track_moves_the_cameras_that_align_placed_by_a_folded_neighbour(
     folded: tuple[Path, Path], tmp_path: Path
 ) -> None:
     import pyarrow.parquet as pq
-    import yaml
 
     data, w = folded
     groups = pq.read_table(w / "track" / "groups.parquet").to_pylist()
@@ -187,12 +185,6 @@ def test_track_moves_the_cameras_that_align_placed_by_a_folded_neighbour(
     assert auc > 95.0, auc
 
     # without the subset check, the third subset stays turned by 180 degrees
-    off = tmp_path / "w"
-    shutil.copytree(w, off)
-    config = yaml.safe_load((off / "merg3r.yaml").read_text())
-    config["track"] = {"groups": {"enabled": False}}
-    (off / "merg3r.yaml").write_text(yaml.safe_dump(config))
-    for stage in ("track", "bundle-adjust", "export"):
-        assert cli(stage, off) == 0, stage
+    off = rerun_track_with(w, tmp_path / "w", {"groups": {"enabled": False}})
     assert pq.read_table(off / "track" / "groups.parquet").num_rows == 0
     assert auc30(off, data) < auc - 10.0

@@ -7,7 +7,6 @@ misplaced one camera.
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ import pytest
 from merg3r_flow.tracks import LocaliseOptions
 from merg3r_flow.tracks.recheck import agreeing, recheck_aligned
 from tests.matching.orbit import H, K, W, images_of, observations, orbit, rotated_about_origin
-from tests.matching.workspace import auc30, cli
+from tests.matching.workspace import auc30, cli, rerun_track_with
 
 
 def test_agreeing_counts_the_correspondences_in_front_within_the_threshold() -> None:
@@ -124,7 +123,6 @@ def test_track_relocalises_the_cameras_their_subsets_misplaced(
     misplaced: tuple[Path, Path], tmp_path: Path
 ) -> None:
     import pyarrow.parquet as pq
-    import yaml
 
     data, w = misplaced
     outliers = _outlier_ids(w)
@@ -150,13 +148,7 @@ def test_track_relocalises_the_cameras_their_subsets_misplaced(
     assert auc > 99.0, auc
 
     # without the re-check the misplaced cameras stay where their subsets put them
-    off = tmp_path / "w"
-    shutil.copytree(w, off)
-    config = yaml.safe_load((off / "merg3r.yaml").read_text())
-    config["track"] = {"localise": {"recheck": False}}
-    (off / "merg3r.yaml").write_text(yaml.safe_dump(config))
-    for stage in ("track", "bundle-adjust", "export"):
-        assert cli(stage, off) == 0, stage
+    off = rerun_track_with(w, tmp_path / "w", {"localise": {"recheck": False}})
     assert not any(r["aligned"] for r in pq.read_table(off / "track" / "cameras.parquet")
                    .to_pylist())  # fmt: skip
     assert auc30(off, data) < auc - 5.0

@@ -20,3 +20,19 @@ def auc30(w: Path, data: Path) -> float:
     assert cli("eval", w, "--reference", data) == 0
     metrics = json.loads((w / "eval" / "metrics.json").read_text())
     return float(metrics["cameras"]["auc"]["AUC@30"])
+
+
+def rerun_track_with(w: Path, dst: Path, track: dict) -> Path:
+    """A copy of workspace ``w`` at ``dst`` whose ``track`` section is ``track``, rerun from
+    ``track`` to ``export``."""
+    import shutil
+
+    import yaml
+
+    shutil.copytree(w, dst)
+    config = yaml.safe_load((dst / "merg3r.yaml").read_text())
+    config["track"] = track
+    (dst / "merg3r.yaml").write_text(yaml.safe_dump(config))
+    for stage in ("track", "bundle-adjust", "export"):
+        assert cli(stage, dst) == 0, stage
+    return dst

@@ -51,8 +51,9 @@ class PartitionParams(PartitionOptions):
         ge=0,
         description="A, frames evenly spaced along the pseudo-video added to every interleaved "
         "subset where a sequence needs at least anchor_min_subsets subsets, so that align's "
-        "subset graph has cycles instead of a chain (T counts them); None: 4 with interleave, "
-        "0 otherwise (contiguous subsets could not register a far-away anchor)",
+        "subset graph has cycles instead of a chain (T counts them); None: 4 with interleave "
+        "(at most (T - O) / 4), 0 otherwise (contiguous subsets could not register a far-away "
+        "anchor)",
     )
 
 
@@ -61,10 +62,13 @@ DEFAULT_ANCHORS = 4
 
 
 def resolved_anchors(params: PartitionParams) -> int:
-    """``params.anchors``, or its default for the (resolved) strategy."""
+    """``params.anchors``, or its default for the (resolved) strategy: ``DEFAULT_ANCHORS`` with
+    interleave, at most a quarter of the frames a subset holds beyond the overlap; 0 else."""
     if params.anchors is not None:
         return params.anchors
-    return DEFAULT_ANCHORS if params.strategy == "interleave" else 0
+    if params.strategy != "interleave":
+        return 0
+    return min(DEFAULT_ANCHORS, (params.subset_size - params.overlap) // 4)
 
 
 def _preferred(backend: str) -> str:

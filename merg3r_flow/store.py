@@ -297,6 +297,12 @@ def table_writer(path: Path, schema: type[TableSchema]) -> Iterator[TableWriter]
             writer.close()
 
 
+def float_list(values: Any) -> list[float]:
+    """``values`` (any shape) as a flat list of Python floats, row-major: a list cell of a
+    table row (a 3x4 pose, a 3x3 K, a rotation)."""
+    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
+
+
 def write_rows(
     path: Path, schema: type[TableSchema], rows: Sequence[Mapping[str, Any]]
 ) -> pa.Table:

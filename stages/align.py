@@ -30,6 +30,7 @@ from merg3r_flow.align.pairwise import PairOptions
 from merg3r_flow.artifacts import ArtifactSpec, artifact_path, unit_dirs
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.schemas.artifacts import AlignedCameraRow, AlignedPairRow, AlignedSubsetRow
+from merg3r_flow.store import float_list
 
 SUBSETS = ArtifactSpec(
     "subsets", "subsets.parquet", "table", AlignedSubsetRow,
@@ -66,12 +67,6 @@ class AlignParams(BaseModel):
     pair: PairOptions = Field(default_factory=PairOptions)
     pose_graph: PoseGraphOptions = Field(default_factory=PoseGraphOptions)
     fusion: FusionOptions = Field(default_factory=FusionOptions)
-
-
-def _flat(values: object) -> list[float]:
-    import numpy as np
-
-    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
 
 
 def no_frame_message(infer_dir: Path, views: dict[int, Any], workspace: Path) -> str:
@@ -160,8 +155,8 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
         subset_rows.append({
             "subset_id": s, "aligned": sim is not None,
             "scale": None if sim is None else float(sim[0]),
-            "rotation": None if sim is None else _flat(sim[1]),
-            "translation": None if sim is None else _flat(sim[2]),
+            "rotation": None if sim is None else float_list(sim[1]),
+            "translation": None if sim is None else float_list(sim[2]),
             "is_reference": s == kept.reference, "component": component.get(s, -1),
             "registered_frames": len(registered[s]),
         })  # fmt: skip
@@ -180,8 +175,8 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
             "method": {"dense": "dense-irls"}.get(p.method, p.method),
             "reason": p.reason or None,
             "scale": None if sim is None else float(sim[0]),
-            "rotation": None if sim is None else _flat(sim[1]),
-            "translation": None if sim is None else _flat(sim[2]),
+            "rotation": None if sim is None else float_list(sim[1]),
+            "translation": None if sim is None else float_list(sim[2]),
         })  # fmt: skip
     write_rows(PAIRS.at(ctx.out_dir), AlignedPairRow, pair_rows)
 
@@ -222,8 +217,8 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
         ok = bool(fused.registered[i])
         cam_rows.append({
             "image_id": image_id, "registered": ok,
-            "cam_from_world": _flat(fused.cam_from_world[i]) if ok else None,
-            "K": _flat(fused.K_original[i]) if ok else None,
+            "cam_from_world": float_list(fused.cam_from_world[i]) if ok else None,
+            "K": float_list(fused.K_original[i]) if ok else None,
             "width": size[image_id][0], "height": size[image_id][1],
             "source_subsets": list(fused.source_subsets[i]),
             "primary_subset": int(fused.chosen_subset[i]) if ok else None,

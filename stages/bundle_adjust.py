@@ -44,6 +44,7 @@ from merg3r_flow.schemas.bundle import (
     BAPointRow,
     BAStats,
 )
+from merg3r_flow.store import float_list
 
 CAMERAS = ArtifactSpec(
     "cameras", "cameras.parquet", "table", BACameraRow,
@@ -107,10 +108,6 @@ def intrinsics_fingerprint(params: BundleAdjustParams) -> Mapping[str, str]:
         )
         return {"intrinsics_from": fingerprint_files(path, names)}
     return {"intrinsics_from": "missing"}
-
-
-def _flat(values: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
 
 
 def _mean_by(index: np.ndarray, values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -207,8 +204,8 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
         ok = i is not None
         cam_rows.append({
             "image_id": r["image_id"], "registered": ok,
-            "cam_from_world": _flat(state.cam_from_world[i]) if ok else None,
-            "K": _flat(K[i]) if ok else None, "k1": float(k1[i]) if ok else 0.0,
+            "cam_from_world": float_list(state.cam_from_world[i]) if ok else None,
+            "K": float_list(K[i]) if ok else None, "k1": float(k1[i]) if ok else 0.0,
             "model": params.camera_model,
             "camera_id": int(state.group[i]) + 1 if ok else None,
             "width": r["width"], "height": r["height"],

@@ -50,7 +50,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from merg3r_flow.backends.base import SubsetInput, SubsetPrediction, affine3, resize_crop_affine
 from merg3r_flow.errors import InputError
 from merg3r_flow.geometry.cameras import CameraSet
-from merg3r_flow.geometry.rotations import so3_exp
+from merg3r_flow.geometry.rotations import rotation_about_axis, so3_exp
 from merg3r_flow.geometry.sim3 import Sim3, sim3_from_matrix, sim3_to_matrix, transform_poses
 
 NAME = "simulated"
@@ -461,17 +461,16 @@ class Backend:
     ) -> Sim3:
         """The fold ``x -> R (x - c) + c`` (world frame): ``fold_deg`` about the vertical
         through the point ``c`` the subset's cameras look at (module docstring)."""
-        looked = []
-        for row, name in zip(rows, gt_names, strict=True):
-            if row is None:
-                continue
-            pose = gt.cameras.cam_from_world[row]
-            d = true_depth[name]
-            depth = float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
-            centre = -pose[:, :3].T @ pose[:, 3]
-            looked.append(centre + depth * pose[2, :3])
-        c = np.mean(looked, axis=0) if looked else np.zeros(3)
-        R = so3_exp(np.array([0.0, 0.0, math.radians(self.options.fold_deg)]))
+        from merg3r_flow.align.views import camera_centers
+
+        seen = [(row, true_depth[name]) for row, name in zip(rows, gt_names, strict=True)]
+        seen = [(row, d) for row, d in seen if row is not None]
+        c = np.zeros(3)
+        if seen:
+            poses = gt.cameras.cam_from_world[[row for row, _d in seen]]
+            depth = np.array([np.median(d[d > 0]) if np.any(d > 0) else 1.0 for _r, d in seen])
+            c = np.mean(camera_centers(poses) + depth[:, None] * poses[:, 2, :3], axis=0)
+        R = rotation_about_axis(np.array([0.0, 0.0, 1.0]), math.radians(self.options.fold_deg))
         return 1.0, R, c - R @ c
 
     def predict(self, subset: SubsetInput, device: str | None = None) -> SubsetPrediction:

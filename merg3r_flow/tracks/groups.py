@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from merg3r_flow.store import float_list
 from merg3r_flow.tracks.positions import lift_aligned
 
 if TYPE_CHECKING:
@@ -173,10 +174,6 @@ def _rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(rotation_angle(np.asarray(R, np.float64))))
 
 
-def _flat(values: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
-
-
 def _sim3_row(sim: Sim3) -> list[float]:
     """``[s, R (9, row-major), t (3)]``."""
     s, R, t = sim
@@ -202,6 +199,8 @@ def camera_groups(
     """
     import heapq
 
+    from merg3r_flow.graphs import UnionFind
+
     ca, cb = cam[first], cam[second]
     key = ca * n_cams + cb
     uniq, inverse = np.unique(key, return_inverse=True)
@@ -217,14 +216,14 @@ def camera_groups(
         adj[a][b] = adj[b][a] = w
     heap = [(-w, a, b) for a in range(n_cams) for b, w in adj[a].items() if a < b and w > 0]
     heapq.heapify(heap)
-    parent = np.arange(n_cams)
+    groups = UnionFind(n_cams)
     while heap:
         neg, a, b = heapq.heappop(heap)
-        if parent[a] != a or parent[b] != b or adj[a].get(b) != -neg:
+        if groups.find(a) != a or groups.find(b) != b or adj[a].get(b) != -neg:
             continue  # stale: a side was merged, or the total changed (pushed again then)
         if len(adj[a]) < len(adj[b]):
             a, b = b, a
-        parent[b] = a
+        groups.union(b, a)  # a stays the root, with the merged neighbour totals
         del adj[a][b]
         for c, w in adj[b].items():
             if c == a:
@@ -235,10 +234,7 @@ def camera_groups(
             if total > 0:
                 heapq.heappush(heap, (-total, min(a, c), max(a, c)))
         adj[b] = {}
-    root = parent.copy()
-    while np.any(root != root[root]):
-        root = root[root]
-    _, labels = np.unique(root, return_inverse=True)
+    _, labels = np.unique([groups.find(i) for i in range(n_cams)], return_inverse=True)
     size = np.bincount(labels)
     first_cam = np.full(size.size, n_cams)
     np.minimum.at(first_cam, labels, np.arange(n_cams))
@@ -265,10 +261,9 @@ def recheck_groups(
         images: the aligned cameras (ascending ids).
         options: the thresholds.
     """
-    from merg3r_flow.align.fuse import subset_cameras_to_world
     from merg3r_flow.align.irls import DegenerateAlignmentError, IrlsOptions, irls_sim3
     from merg3r_flow.align.views import camera_centers
-    from merg3r_flow.geometry.sim3 import apply_sim3
+    from merg3r_flow.geometry.sim3 import apply_sim3, transform_poses
 
     z = np.asarray(z, np.float64).copy()
     n_obs, n_cams = graph.track.size, len(images.image_ids)
@@ -331,11 +326,10 @@ def recheck_groups(
                 agree_3d(apply_sim3(sim, X[src]), X[dst], fit.s * z[src], z[dst], tol).sum()
             )
             ev["agreed_moved"] = after
-            ev["sim"] = sim
             rows = np.flatnonzero(label == g)
             depth = float(np.median(z[in_g & has])) if np.any(in_g & has) else 1.0
             shift = float(np.median(np.linalg.norm(
-                camera_centers(subset_cameras_to_world(cams[rows], sim))
+                camera_centers(transform_poses(cams[rows], sim))
                 - camera_centers(cams[rows]), axis=1,
             ))) / depth  # fmt: skip
             noticeable = _rotation_deg(sim[1]) >= options.min_rotation_deg or (
@@ -354,7 +348,7 @@ def recheck_groups(
                     f"{before}): fewer than min_gain x {before} or min_agreeing"
                 )
                 continue
-            cams[rows] = subset_cameras_to_world(cams[rows], sim)
+            cams[rows] = transform_poses(cams[rows], sim)
             z[in_g] *= float(sim[0])
             X[in_g & has] = apply_sim3(sim, X[in_g & has])
             moved[g] = sim
@@ -366,7 +360,8 @@ def recheck_groups(
         for k in np.flatnonzero(label == g).tolist():
             camera_rows[int(images.image_ids[k])] = {
                 "image_id": int(images.image_ids[k]), "aligned": True, "agreed": None,
-                "registered": True, "cam_from_world": _flat(cams[k]), "K": _flat(images.K[k]),
+                "registered": True, "cam_from_world": float_list(cams[k]),
+                "K": float_list(images.K[k]),
                 "width": int(images.width[k]), "height": int(images.height[k]),
                 "correspondences": 0, "inliers": 0, "round": None, "reason": None,
                 "corrected_group": int(g),

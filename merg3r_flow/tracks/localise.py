@@ -27,6 +27,7 @@ from merg3r_flow.geometry.cameras import (
     colmap_from_opencv_pixels,
     colmap_params_from_K,
 )
+from merg3r_flow.store import float_list
 from merg3r_flow.tracks.positions import locate_tracks
 from merg3r_flow.tracks.triangulate import TriangulationOptions
 
@@ -197,10 +198,6 @@ def intrinsics_guess(
     return np.median(np.asarray(K, np.float64)[same], axis=0)
 
 
-def _flat(values: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
-
-
 def localise_lost_images(
     graph: TrackGraph,
     xy: np.ndarray,
@@ -288,7 +285,8 @@ def localise_lost_images(
             cams[obs_of[image_id]], Ks[obs_of[image_id]] = result.cam_from_world, result.K
             active[keep] = True
             row.update(
-                registered=True, cam_from_world=_flat(result.cam_from_world), K=_flat(result.K),
+                registered=True, cam_from_world=float_list(result.cam_from_world),
+                K=float_list(result.K),
                 inliers=int(result.inliers.sum()), round=round_, reason=None,
             )  # fmt: skip
             done.append(image_id)

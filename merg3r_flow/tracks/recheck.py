@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from merg3r_flow.store import float_list
 from merg3r_flow.tracks.localise import localise_image
 from merg3r_flow.tracks.positions import lift_aligned
 
@@ -70,10 +71,6 @@ class Recheck:
     z: np.ndarray
     excluded: np.ndarray
     checked: int
-
-
-def _flat(values: np.ndarray) -> list[float]:
-    return [float(v) for v in np.asarray(values, np.float64).reshape(-1)]
 
 
 def agreeing(
@@ -196,7 +193,8 @@ def recheck_aligned(
             excluded[o[result.inliers]] = False
             z[block] = 0.0
             row.update(
-                registered=True, cam_from_world=_flat(result.cam_from_world), K=_flat(result.K),
+                registered=True, cam_from_world=float_list(result.cam_from_world),
+                K=float_list(result.K),
                 inliers=found, reason=None,
             )  # fmt: skip
         elif agree < options.recheck_min_ratio * n:

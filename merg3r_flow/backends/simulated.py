@@ -463,8 +463,11 @@ class Backend:
         through the point ``c`` the subset's cameras look at (module docstring)."""
         from merg3r_flow.align.views import camera_centers
 
-        seen = [(row, true_depth[name]) for row, name in zip(rows, gt_names, strict=True)]
-        seen = [(row, d) for row, d in seen if row is not None]
+        seen = [
+            (row, true_depth[name])
+            for row, name in zip(rows, gt_names, strict=True)
+            if row is not None  # a distractor has no ground truth
+        ]
         c = np.zeros(3)
         if seen:
             poses = gt.cameras.cam_from_world[[row for row, _d in seen]]

@@ -211,3 +211,14 @@ def test_sparse_depth_is_sampled_where_both_subsets_have_it() -> None:
     assert fit.method == "dense", fit.reason
     rot, s_err, t_err = _err(fit.a_from_b, a_from_b)
     assert rot < 0.05 and s_err < 1e-3 and t_err < 5e-3
+
+
+def test_an_edge_chosen_on_held_out_cameras_weighs_by_its_held_out_error() -> None:
+    rng = np.random.default_rng(6)
+    a, b, _ = _pair(rng, 0.5, 0.5)
+    fit = align_pair(a, b)  # evidence: held_out
+    error = fit.scores[fit.method.replace("dense-irls", "dense")]
+    n_kept = fit.kept_image_ids.size
+    assert fit.weight == pytest.approx(n_kept / (1.0 + (error / 0.05) ** 2))
+    tight = align_pair(a, b, PairOptions(held_out_scale=1e-12))  # errors ~1e-10 here
+    assert tight.weight < 1e-3 * fit.weight and tight.a_from_b is not None

@@ -421,3 +421,29 @@ def test_helpers() -> None:
     field = smooth_field(nodes, 5, 9)
     assert field.shape == (5, 9)
     assert field[0, 0] == 0.0 and field[-1, -1] == 8.0 and field[2, 4] == 4.0
+
+
+def test_a_folded_subset_turns_its_last_frames_together(dataset: Path, truth: Any) -> None:
+    from merg3r_flow.geometry.rotations import relative_rotation_angle
+
+    cameras, _, _ = truth
+    subset = subset_of(dataset, subset_id=3)
+    keep, rows = scene_rows(subset, cameras)
+    plain = predict(subset, random_gauge=False, **ZERO)
+    folded = predict(
+        subset, random_gauge=False, fold_subsets=[3], fold_fraction=0.5, fold_deg=90.0, **ZERO
+    )
+    ids = json.loads(folded.info["folded_image_ids"])
+    T = len(subset)
+    last_half = set(range(T - -(-T // 2), T))
+    assert ids == [int(subset.image_ids[k]) for k in keep if k in last_half]  # scene frames
+    turned = np.isin(subset.image_ids, ids)
+    angle = np.degrees(relative_rotation_angle(
+        folded.cam_from_world[keep][:, :, :3], cameras.cam_from_world[rows][:, :, :3]
+    ))  # fmt: skip
+    np.testing.assert_allclose(angle[turned[keep]], 90.0, atol=1e-6)
+    np.testing.assert_allclose(angle[~turned[keep]], 0.0, atol=1e-6)
+    np.testing.assert_array_equal(folded.depth, plain.depth)  # consistent in itself
+    # another subset is not folded
+    other = predict(subset_of(dataset, subset_id=4), fold_subsets=[3], **ZERO)
+    assert json.loads(other.info["folded_image_ids"]) == []

@@ -188,3 +188,27 @@ def test_track_moves_the_cameras_that_align_placed_by_a_folded_neighbour(
     off = rerun_track_with(w, tmp_path / "w", {"groups": {"enabled": False}})
     assert pq.read_table(off / "track" / "groups.parquet").num_rows == 0
     assert auc30(off, data) < auc - 10.0
+
+
+def test_every_reason_a_group_is_not_moved() -> None:
+    cams, graph, xy, z, conf, images = _scene(folded=(8, 9, 10, 11, 12, 13))
+
+    def reason(**options: object) -> str:
+        out = recheck_groups(graph, xy, z, conf, images, GroupCheckOptions(**options))
+        assert out.moved == {} and not out.rows[1]["joined"]
+        np.testing.assert_array_equal(out.images.cam_from_world, images.cam_from_world)
+        return out.rows[1]["reason"]
+
+    assert "min_gain" in reason(min_gain=1e6)
+    assert "fewer than min_agreeing" in reason(min_agreeing=10**7)
+    assert "min_group_images" in reason(min_group_images=7)
+    # with no pair judged (min_pair), every image is a group of its own; those of the right
+    # part agree with the reference (image 0) as they are, the folded ones are moved one by one
+    out = recheck_groups(
+        graph, xy, z, conf, images, GroupCheckOptions(min_pair=10**6, min_group_images=1)
+    )
+    assert len(out.rows) == 14
+    kept = [r for r in out.rows[1:] if r["joined"] and not r["moved"]]
+    assert len(kept) == 7 and all("as it is" in r["reason"] for r in kept)
+    assert len(out.moved) == 6
+    np.testing.assert_allclose(out.images.cam_from_world, cams, atol=1e-8)

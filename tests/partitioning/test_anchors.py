@@ -64,3 +64,19 @@ def test_anchors_are_refused_with_contiguous_subsets_and_when_they_fill_a_subset
         PartitionOptions(strategy="sliding", anchors=2)
     with pytest.raises(ConfigError, match=r"lower partition\.anchors"):
         PartitionOptions(subset_size=10, overlap=5, anchors=5)
+
+
+@pytest.mark.parametrize(
+    ("strategy", "t", "o", "given", "expected"),
+    [("interleave", 100, 5, None, 4), ("interleave", 6, 2, None, 1), ("interleave", 8, 5, None, 0),
+     ("sliding", 100, 5, None, 0), ("interleave", 100, 5, 7, 7)],
+)  # fmt: skip
+def test_the_stage_resolves_its_default_anchors_by_strategy_and_size(
+    strategy: str, t: int, o: int, given: int | None, expected: int
+) -> None:
+    from merg3r_flow.stages.partition import PartitionParams, resolved_anchors
+
+    params = PartitionParams(strategy=strategy, subset_size=t, overlap=o, anchors=given)
+    assert resolved_anchors(params) == expected
+    # whatever the default resolves to is valid for the engine
+    PartitionOptions.model_validate({**params.model_dump(), "anchors": expected})

@@ -279,6 +279,9 @@ def test_anchor_frames_link_every_two_interleaved_subsets(
         "pose_graph"
     )
     pose_graph = _ate(anc, data)
+    assert cli("align", anc, "--pairs", "all", "--force") == 0  # every overlapping pair
+    pairs = read_table(anc / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+    assert len(pairs) == n * (n - 1) // 2
     assert cli("align", anc, "--solver", "chain", "--force") == 0
     chained = _ate(anc, data)
     sigma_t = 0.01 * float(next(iter(_infos(anc).values()))["scene_scale"])

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import threading
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -67,20 +66,21 @@ def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray]) ->
 
 
 @contextlib.contextmanager
-def _signals_ignored() -> Iterator[None]:
-    """SIGINT and SIGTERM ignored in this process for the block (the previous handlers after;
-    nothing changes outside the main thread, where Python cannot set handlers)."""
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this thread for the block: a process started meanwhile
+    inherits the mask (through fork and exec), so a Ctrl-C or SIGTERM that reaches it while it
+    imports stays pending until its initializer ignores it (which discards it); one that
+    reaches this process is handled when the block ends, or at once by another thread's
+    delivery, never lost. (Ignoring them here instead, so that the children inherit the
+    ignoring, lost a signal that arrived during the block: the run went on to exit 0.)"""
     import signal
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    held = {signal.SIGINT, signal.SIGTERM}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held)
     try:
         yield
     finally:
-        for sig, handler in saved.items():
-            signal.signal(sig, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def _extract_one(path: Path) -> Features:
@@ -110,10 +110,9 @@ def extract_in_processes(
     todo = iter(paths)
     try:
         # the pool starts a process on each of the first submits: they start with SIGINT and
-        # SIGTERM ignored (inherited through exec, and Python keeps an ignored SIGINT), so a
-        # Ctrl-C while a worker is still importing prints nothing there; the parent's own
-        # handlers are back as soon as the workers exist
-        with _signals_ignored():
+        # SIGTERM blocked (the mask is inherited through exec), so a Ctrl-C while a worker is
+        # still importing prints nothing there; the parent handles one as soon as they exist
+        with _signals_held():
             for path in itertools.islice(todo, workers):
                 pending.append(pool.submit(_extract_one, path))
         for path in todo:

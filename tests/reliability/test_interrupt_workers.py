@@ -4,6 +4,7 @@ extraction process left behind, nothing half-written; the rerun completes embed.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -91,3 +92,29 @@ def test_interrupting_parallel_extraction(
     again = subprocess.run(argv, capture_output=True, text=True, env=env, check=False)
     assert again.returncode == 0, again.stderr[-2000:]
     assert (ws / "embed" / "manifest.json").is_file()
+
+
+def test_a_signal_while_the_workers_start_is_held_then_handled_not_lost() -> None:
+    """While the pool starts its processes the parent holds SIGINT/SIGTERM back; a process it
+    starts then begins with them blocked, and one that reaches the parent then is handled when
+    the block ends, not lost (a Ctrl-C at that moment once let the run go on to exit 0)."""
+    import threading
+
+    from merg3r_flow.features.store import _signals_held
+
+    got: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: got.append(signum))
+    probe = "import signal; print(sorted(int(s) for s in signal.pthread_sigmask(0, [])))"
+    try:
+        with _signals_held():
+            child = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
+            time.sleep(0.05)
+            assert got == []  # held back during the block
+        deadline = time.monotonic() + 2
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert got == [signal.SIGTERM]
+        assert {int(signal.SIGINT), int(signal.SIGTERM)} <= set(json.loads(child.stdout))
+    finally:
+        signal.signal(signal.SIGTERM, previous)

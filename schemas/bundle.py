@@ -92,7 +92,10 @@ class BAHistoryRow(TableSchema):
     loss: float = Field(
         description="objective: confidence-weighted mean loss, px^lambda (+ the focal prior)"
     )
-    learning_rate: float | None = Field(description="Adam learning rate (null for ceres)")
+    learning_rate: float | None = Field(
+        description="adam: the learning rate; lm: the Levenberg-Marquardt damping lambda after "
+        "the iteration; null for ceres"
+    )
     mean_error: float = Field(description="mean reprojection error of kept observations, px")
     median_error: float = Field(description="median reprojection error, px")
 
@@ -113,7 +116,7 @@ class BAStats(JsonSchema):
     SCHEMA_NAME: ClassVar[str] = "ba_stats"
     SCHEMA_VERSION: ClassVar[int] = 1
 
-    solver: str = Field(description="adam or ceres")
+    solver: str = Field(description="the solver that ran: lm, adam or ceres ('auto' resolved)")
     camera_model: str
     shared_intrinsics: bool
     images: int = Field(description="cameras optimised")

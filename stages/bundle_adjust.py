@@ -1,9 +1,15 @@
 """Stage ``bundle-adjust``: the paper's confidence-weighted global bundle adjustment.
 
 Minimises ``sum_l C_l sum_i ||y_li - pi_i(x_l)||^0.5`` over every registered camera's rotation,
-translation and intrinsics and every track point, by Adam (learning rate 3e-3, 300 steps,
-cosine annealing; MERG3R Sec. 3.6 and the supplementary), on a normalised parameterisation (see
-:mod:`merg3r_flow.bundle.params`); ``--solver ceres`` solves the same problem with pycolmap's
+translation and intrinsics and every track point (MERG3R Sec. 3.6). By default (``--solver
+auto``) with Levenberg-Marquardt on that objective (``lm``: at most 20 iterations, numpy, the
+points eliminated by the Schur complement; see :mod:`merg3r_flow.bundle.lm`) up to 2,000,000
+kept observations, and with Adam beyond (lm needs about 2 KB per observation, Adam about
+0.5 KB; the summary's ``solver`` says which ran): the paper's Adam
+(``--solver adam``: learning rate 3e-3, 300 steps, cosine annealing, on the normalised
+parameterisation of :mod:`merg3r_flow.bundle.params`) stops short of the optimum when the start
+is far from it (a scene split into several subsets: lego at 30 per subset, AUC@30 98.50 with
+Adam, 99.69 with lm, BENCHMARKS.md). ``--solver ceres`` solves the same problem with pycolmap's
 Levenberg-Marquardt instead (no confidence weights, Cauchy in place of the power loss; see
 :mod:`merg3r_flow.bundle.ceres`). Known intrinsics (``--intrinsics-from`` a COLMAP model or
 cameras file, or ``exif``) are fixed or a log-focal prior. Camera models: PINHOLE (fx, fy, cx,
@@ -188,7 +194,10 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
         obs_xy=np.stack([o["x"], o["y"]], axis=1).astype(np.float64),
     )  # fmt: skip
     known = _known_intrinsics(ctx, params, images)
-    device = "cpu" if params.solver == "ceres" else resolve_torch_device(ctx.device or "auto")
+    # the Adam solver's torch device ('auto' may resolve to adam on a large problem)
+    device = (
+        "cpu" if params.solver in ("lm", "ceres") else resolve_torch_device(ctx.device or "auto")
+    )
     options = BAOptions.model_validate(params.model_dump(exclude={"intrinsics_from"}))
     result = bundle_adjust(problem, options, known, device=device)
 
@@ -243,7 +252,7 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
     before_stats = error_stats(result.error_before[kept])
     after_stats = error_stats(result.error_after[kept])
     stats = BAStats(
-        solver=params.solver, camera_model=params.camera_model,
+        solver=result.solver, camera_model=params.camera_model,
         shared_intrinsics=params.shared_intrinsics,
         images=int(result.camera_optimised.sum()), points=int(p.size),
         observations=len(kept), observations_kept=int(kept.sum()),
@@ -253,7 +262,7 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
     )  # fmt: skip
     write_json(STATS.at(ctx.out_dir), stats)
     summary: dict[str, Any] = {
-        "solver": params.solver, "images": stats.images, "points": stats.points,
+        "solver": result.solver, "images": stats.images, "points": stats.points,
         "observations": stats.observations, "observations_kept": stats.observations_kept,
         "prefiltered": stats.prefiltered, "iterations": stats.iterations,
         "before_mean_px": round(before_stats["mean"], 4),

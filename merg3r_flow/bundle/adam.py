@@ -65,7 +65,7 @@ def learning_rate(options: BAOptions, step: int) -> float:
     """The learning rate of step ``step`` (0-based) of the schedule."""
     if options.schedule == "constant":
         return options.lr
-    return 0.5 * options.lr * (1.0 + math.cos(math.pi * step / options.iterations))
+    return 0.5 * options.lr * (1.0 + math.cos(math.pi * step / options.max_iterations))
 
 
 def prior_penalty(
@@ -196,7 +196,7 @@ def solve_adam(
 
     from merg3r_flow.progress import progress_bar
 
-    total = options.iterations if opt is not None else 0
+    total = options.max_iterations if opt is not None else 0
     with progress_bar("bundle adjustment", total, "steps") as update:
         for step in range(total):
             lr = learning_rate(options, step)
@@ -208,7 +208,7 @@ def solve_adam(
             (loss * m).backward()
             opt.step(lr)  # type: ignore[union-attr]
             update(step + 1, total)
-    steps = options.iterations if opt is not None else 0
+    steps = options.max_iterations if opt is not None else 0
     with torch.no_grad():
         loss, s = evaluate()
     check(steps, loss)

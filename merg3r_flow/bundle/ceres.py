@@ -172,7 +172,7 @@ def solve_ceres(
     ba.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss_name)
     ba.ceres.loss_function_scale = options.loss_scale
     solver = ba.ceres.solver_options
-    solver.max_num_iterations = options.iterations
+    solver.max_num_iterations = options.max_iterations
     solver.function_tolerance = 1e-6
     config = pycolmap.BundleAdjustmentConfig()
     for i in range(len(state.group)):

@@ -15,7 +15,7 @@ observations (``w_o = C_l`` of the observation's track), reduced in float64.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,20 +33,45 @@ CERES_LOSS: dict[str, str] = {
 }
 
 
-def rho(s: torch.Tensor, options: BAOptions) -> torch.Tensor:
-    """Loss [M] of squared pixel errors ``s`` [M] (see the module docstring)."""
+def _namespace(s: Any) -> Any:
+    """numpy or torch, whichever ``s`` belongs to."""
+    if isinstance(s, np.ndarray):
+        return np
     import torch
 
+    return torch
+
+
+def rho(s: Any, options: BAOptions) -> Any:
+    """Loss [M] of squared pixel errors ``s`` [M] (see the module docstring); numpy arrays or
+    torch tensors (differentiable)."""
+    xp = _namespace(s)
     if options.loss == "power":
         return (s + options.power_eps**2) ** (options.power / 2.0)
     if options.loss == "squared":
         return s
     a = options.loss_scale
     if options.loss == "huber":
-        r = torch.sqrt(torch.clamp(s, min=a * a))
-        return torch.where(s <= a * a, s, 2.0 * a * r - a * a)
+        r = xp.sqrt(xp.maximum(s, xp.full_like(s, a * a)))
+        return xp.where(s <= a * a, s, 2.0 * a * r - a * a)
     if options.loss == "cauchy":
-        return (a * a) * torch.log1p(s / (a * a))
+        return (a * a) * xp.log1p(s / (a * a))
+    raise ValueError(f"unknown loss {options.loss!r}")
+
+
+def rho_derivative(s: np.ndarray, options: BAOptions) -> np.ndarray:
+    """``d rho / d s`` [M] at squared pixel errors ``s`` [M] (numpy): the weight of each
+    residual in an iteratively reweighted least-squares step."""
+    s = np.asarray(s, np.float64)
+    if options.loss == "power":
+        return (options.power / 2.0) * (s + options.power_eps**2) ** (options.power / 2.0 - 1.0)
+    if options.loss == "squared":
+        return np.ones_like(s)
+    a = options.loss_scale
+    if options.loss == "huber":
+        return np.where(s <= a * a, 1.0, a / np.sqrt(np.maximum(s, a * a)))
+    if options.loss == "cauchy":
+        return 1.0 / (1.0 + s / (a * a))
     raise ValueError(f"unknown loss {options.loss!r}")
 
 
@@ -57,10 +82,8 @@ def weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
 
 def objective(errors_px: np.ndarray, weights: np.ndarray, options: BAOptions) -> float:
     """The data term (weighted mean loss) of given pixel errors [M] and weights [M]."""
-    import torch
-
-    e = torch.as_tensor(np.asarray(errors_px, np.float64))
-    w = torch.as_tensor(np.asarray(weights, np.float64))
+    e = np.asarray(errors_px, np.float64)
+    w = np.asarray(weights, np.float64)
     if not len(e):
         return 0.0
-    return float(weighted_mean(rho(e * e, options), w))
+    return float(np.sum(w * rho(e * e, options)) / np.sum(w))

@@ -8,6 +8,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.errors import ConfigError
 
+#: the number of iterations of each solver when ``iterations`` is not given: Adam's steps of
+#: the paper; Levenberg-Marquardt converges in far fewer (measured in BENCHMARKS.md,
+#: "Bundle adjustment"), each costing a sparse Schur-complement solve.
+DEFAULT_ITERATIONS: dict[str, int] = {"adam": 300, "lm": 20, "ceres": 300}
+#: ``solver: auto`` takes lm up to this many kept observations (about 4 GB), adam beyond.
+LM_MAX_OBSERVATIONS = 2_000_000
+
 
 class BAOptions(BaseModel):
     """What to optimise, with which objective and solver.
@@ -21,13 +28,19 @@ class BAOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    solver: Literal["adam", "ceres"] = Field(
-        "adam",
-        description="'adam': the paper's gradient descent (PyTorch); 'ceres': pycolmap's "
-        "Levenberg-Marquardt bundle adjustment on the same problem (no confidence weights)",
+    solver: Literal["auto", "adam", "lm", "ceres"] = Field(
+        "auto",
+        description="'lm': Levenberg-Marquardt on the paper's objective (confidence weights and "
+        "loss kept; numpy, about 2 KB of memory per observation); 'adam': the paper's gradient "
+        "descent (PyTorch, about 0.5 KB per observation); 'auto': lm up to "
+        "2,000,000 kept observations, adam beyond; 'ceres': pycolmap's Levenberg-Marquardt "
+        "bundle adjustment on the same problem (no confidence weights)",
     )
-    iterations: int = Field(
-        300, ge=1, description="adam: gradient steps; ceres: most Levenberg-Marquardt iterations"
+    iterations: int | None = Field(
+        None,
+        ge=1,
+        description="adam: gradient steps (default 300); lm: most Levenberg-Marquardt "
+        "iterations (default 20); ceres: most Levenberg-Marquardt iterations (default 300)",
     )
     lr: float = Field(3e-3, gt=0.0, description="Adam learning rate (normalised parameters)")
     schedule: Literal["cosine", "constant"] = Field(
@@ -66,7 +79,7 @@ class BAOptions(BaseModel):
     intrinsics_mode: Literal["fixed", "prior"] = Field(
         "fixed",
         description="known intrinsics: 'fixed' (not refined) or 'prior' (start there, penalise "
-        "the log-focal deviation with prior_weight; adam only)",
+        "the log-focal deviation with prior_weight; adam and lm)",
     )
     prior_weight: float = Field(
         1.0,
@@ -76,10 +89,27 @@ class BAOptions(BaseModel):
     )
     log_every: int = Field(10, ge=1, description="adam: history row every this many steps")
 
+    @property
+    def max_iterations(self) -> int:
+        """``iterations``, or the (resolved) solver's default when it is None."""
+        if self.iterations is not None:
+            return self.iterations
+        if self.solver == "auto":
+            raise ValueError("resolve solver 'auto' first (BAOptions.resolved)")
+        return DEFAULT_ITERATIONS[self.solver]
+
+    def resolved(self, observations: int) -> BAOptions:
+        """These options with ``solver: auto`` decided for a problem of ``observations`` kept
+        observations (see :data:`LM_MAX_OBSERVATIONS`)."""
+        if self.solver != "auto":
+            return self
+        solver = "lm" if observations <= LM_MAX_OBSERVATIONS else "adam"
+        return self.model_copy(update={"solver": solver})
+
     def check_known_intrinsics(self, given: bool) -> None:
         """ConfigError when known intrinsics come with a combination the solver cannot do."""
         if given and self.solver == "ceres" and self.intrinsics_mode == "prior":
             raise ConfigError(
-                "intrinsics_mode 'prior' needs solver 'adam' (pycolmap's bundle adjustment has no "
-                "focal prior); use intrinsics_mode 'fixed' with solver 'ceres'"
+                "intrinsics_mode 'prior' needs solver 'lm' or 'adam' (pycolmap's bundle adjustment "
+                "has no focal prior); use intrinsics_mode 'fixed' with solver 'ceres'"
             )

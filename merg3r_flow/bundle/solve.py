@@ -52,6 +52,7 @@ class BAResult:
         prefiltered: observations dropped at the start (behind the camera or over the filter).
         history: rows of :class:`~merg3r_flow.schemas.bundle.BAHistoryRow` as dicts.
         iterations: solver iterations.
+        solver: the solver that ran ('auto' resolved).
         wall_time_s: solver time, seconds.
         device: the device that computed.
         info: solver details.
@@ -66,6 +67,7 @@ class BAResult:
     prefiltered: int
     history: list[dict[str, Any]]
     iterations: int
+    solver: str
     wall_time_s: float
     device: str
     info: dict[str, Any]
@@ -185,6 +187,7 @@ def bundle_adjust(
     """
     from merg3r_flow.bundle.adam import solve_adam
     from merg3r_flow.bundle.ceres import solve_ceres
+    from merg3r_flow.bundle.lm import solve_lm
 
     problem.validate()
     options.check_known_intrinsics(known is not None)
@@ -206,7 +209,8 @@ def bundle_adjust(
     weights = problem.point_weight[problem.obs_point[obs_kept]]
     if not options.confidence_weights:
         weights = np.ones_like(weights)
-    if options.solver == "adam" and not weights.sum() > 0:
+    options = options.resolved(int(obs_kept.sum()))
+    if options.solver != "ceres" and not weights.sum() > 0:
         raise InputError(
             "every kept track has confidence 0; pass "
             + option_hint("bundle-adjust", "confidence_weights", False)
@@ -219,16 +223,18 @@ def bundle_adjust(
     )
     sub, groups = state0.subset(cameras, points)
     fixed = known is not None and options.intrinsics_mode == "fixed"
+    prior = None
+    if known is not None and options.intrinsics_mode == "prior":
+        prior = known_focal(known, options.camera_model)[cameras]
     t0 = time.perf_counter()
     if options.solver == "ceres":
         out = solve_ceres(
             sub, obs, options, problem.width[cameras], problem.height[cameras],
             fixed_intrinsics=fixed,
         )  # fmt: skip
-    else:
-        prior = None
-        if known is not None and options.intrinsics_mode == "prior":
-            prior = known_focal(known, options.camera_model)[cameras]
+    elif options.solver == "lm":
+        out = solve_lm(sub, obs, options, fixed_intrinsics=fixed, known_focal=prior)
+    elif options.solver == "adam":
         out = solve_adam(
             sub, obs, options, fixed_intrinsics=fixed, known_focal=prior, device=device,
             dtype=dtype,
@@ -241,6 +247,7 @@ def bundle_adjust(
     return BAResult(
         state=final, camera_optimised=optimised, point_kept=point_kept, obs_kept=obs_kept,
         error_before=before, error_after=state_errors(problem, final), prefiltered=prefiltered,
-        history=out.history, iterations=out.iterations, wall_time_s=wall, device=out.device,
+        history=out.history, iterations=out.iterations, solver=options.solver,
+        wall_time_s=wall, device=out.device,
         info=out.info,
     )  # fmt: skip

@@ -111,12 +111,12 @@ def test_artifacts_and_errors_go_down(scene: Path) -> None:
     assert min(points["length"]) >= 2
 
     stats = read_json(w / "bundle-adjust" / "stats.json", BAStats)
-    assert stats.solver == "adam" and stats.iterations == 300
+    assert stats.solver == "lm" and 1 <= stats.iterations <= 20  # the default solver
     assert stats.observations == len(kept) and stats.observations_kept == int(kept.sum())
     assert stats.after.mean == pytest.approx(float(np.mean(after[kept])), rel=1e-4)
     assert stats.after.mean < stats.before.mean and stats.points == len(points["track_id"])
     history = read_table(w / "bundle-adjust" / "history.parquet", BAHistoryRow).to_pydict()
-    assert history["iteration"][0] == 0 and history["iteration"][-1] == 300
+    assert history["iteration"] == list(range(stats.iterations + 1))  # one row an iteration
     assert history["mean_error"][-1] < history["mean_error"][0]
     s = summary(w, "bundle-adjust")
     assert s["after_mean_px"] < s["before_mean_px"] and s["observations"] == len(kept)

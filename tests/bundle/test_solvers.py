@@ -28,7 +28,7 @@ def syn() -> SyntheticBA:
 @pytest.fixture(scope="module")
 def adam_default(syn: SyntheticBA):
     """Adam with the paper's defaults on ``syn``."""
-    return bundle_adjust(syn.problem, BAOptions())
+    return bundle_adjust(syn.problem, BAOptions(solver="adam"))
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_ceres_reaches_at_least_adams_error(syn: SyntheticBA, adam_default) -> N
         < pose_errors(p.cam_from_world, syn.cam_from_world)[0]
     )
     # the identical objective (unweighted sum of squares): LM reaches at least Adam's RMS
-    same = BAOptions(loss="squared", confidence_weights=False)
+    same = BAOptions(solver="adam", loss="squared", confidence_weights=False)
     adam_sq = bundle_adjust(p, same)
     ceres_sq = bundle_adjust(p, same.model_copy(update={"solver": "ceres"}))
     assert ceres_sq.info["ceres_loss"] == "TRIVIAL"
@@ -95,7 +95,7 @@ def test_ceres_reaches_at_least_adams_error(syn: SyntheticBA, adam_default) -> N
     assert rms(ceres_sq) <= rms(adam_sq) + 1e-4, (rms(ceres_sq), rms(adam_sq))
 
 
-@pytest.mark.parametrize("solver", ["adam", "ceres"])
+@pytest.mark.parametrize("solver", ["adam", "lm", "ceres"])
 def test_simple_radial_recovers_k1(solver: str) -> None:
     syn = synthetic_problem(12, 300, k1=-0.1, seed=2)
     pinhole = bundle_adjust(syn.problem, BAOptions(solver=solver, **SHORT))
@@ -118,7 +118,7 @@ def test_simple_radial_recovers_k1(solver: str) -> None:
     assert abs(shared.state.k1[0] + 0.1) < 0.01, shared.state.k1
 
 
-@pytest.mark.parametrize("solver", ["adam", "ceres"])
+@pytest.mark.parametrize("solver", ["adam", "lm", "ceres"])
 def test_shared_intrinsics(syn: SyntheticBA, solver: str) -> None:
     r = bundle_adjust(syn.problem, BAOptions(solver=solver, shared_intrinsics=True, **SHORT))
     assert r.state.num_groups == 1 and np.all(r.state.group == 0)
@@ -174,7 +174,7 @@ def _known(syn: SyntheticBA, scale: float = 1.0) -> KnownIntrinsics:
     return KnownIntrinsics(K=K, k1=np.zeros(len(K)), source="test")
 
 
-@pytest.mark.parametrize("solver", ["adam", "ceres"])
+@pytest.mark.parametrize("solver", ["adam", "lm", "ceres"])
 def test_fixed_known_intrinsics_are_kept(syn: SyntheticBA, adam_default, solver: str) -> None:
     known = _known(syn)
     r = bundle_adjust(syn.problem, BAOptions(solver=solver), known)
@@ -200,7 +200,7 @@ def test_focal_prior_pulls_towards_the_known_focal(syn: SyntheticBA) -> None:
         bundle_adjust(syn.problem, BAOptions(solver="ceres", intrinsics_mode="prior"), known)
 
 
-@pytest.mark.parametrize("solver", ["adam", "ceres"])
+@pytest.mark.parametrize("solver", ["adam", "lm", "ceres"])
 def test_principal_point_refined_only_on_request(syn: SyntheticBA, solver: str) -> None:
     K = syn.problem.K.copy()
     K[:, 0, 2] += 6.0
@@ -219,15 +219,19 @@ def test_principal_point_refined_only_on_request(syn: SyntheticBA, solver: str) 
 
 
 def test_schedule_logging_and_weights(syn: SyntheticBA) -> None:
-    r = bundle_adjust(syn.problem, BAOptions(schedule="constant", iterations=40, log_every=7))
+    r = bundle_adjust(
+        syn.problem, BAOptions(solver="adam", schedule="constant", iterations=40, log_every=7)
+    )
     assert [h["iteration"] for h in r.history] == [0, 7, 14, 21, 28, 35, 40]
     assert all(h["learning_rate"] == pytest.approx(3e-3) for h in r.history)
     heavy = syn.problem.point_weight.copy()
     heavy[:150] = 100.0  # confidence weights change the optimum ...
     p = replace(syn.problem, point_weight=heavy)
-    weighted = bundle_adjust(p, BAOptions(iterations=60))
-    uniform = bundle_adjust(p, BAOptions(iterations=60, confidence_weights=False))
-    plain = bundle_adjust(syn.problem, BAOptions(iterations=60, confidence_weights=False))
+    weighted = bundle_adjust(p, BAOptions(solver="adam", iterations=60))
+    uniform = bundle_adjust(p, BAOptions(solver="adam", iterations=60, confidence_weights=False))
+    plain = bundle_adjust(
+        syn.problem, BAOptions(solver="adam", iterations=60, confidence_weights=False)
+    )
     assert not np.allclose(weighted.state.points, uniform.state.points)
     np.testing.assert_allclose(uniform.state.points, plain.state.points)  # ... unless off
     zero = replace(syn.problem, point_weight=np.zeros(syn.problem.num_points))

@@ -5,7 +5,7 @@ at random moments too).
 One workspace is killed four times in a row, each rerun resuming where the previous one died:
 inside embed (an artifact published, its manifest not written), inside the per-subset fan-out
 (subset 0 done, subset 1's prediction fully written but not yet published), from outside while
-bundle-adjust runs, and inside export right before dense.ply is published.
+bundle-adjust runs (Adam), and inside export right before dense.ply is published.
 """
 
 from __future__ import annotations
@@ -17,6 +17,13 @@ from pathlib import Path
 import pytest
 
 from benchmarks import bench_crash as bc
+
+
+def _start_with_slow_bundle_adjust(images: Path, ws: Path):
+    """A run whose bundle-adjust takes Adam's 300 steps (seconds): the default solver finishes
+    this tiny problem in milliseconds, before a signal from outside can land in it. The rerun
+    that resumes uses the defaults again."""
+    return bc.start_argv([*bc.run_argv(images, ws), "--set", "bundle-adjust.solver=adam"])
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +68,7 @@ def test_killed_runs_resume_and_match_an_uninterrupted_run(
     assert list((ws / "infer-subset" / "subset_0001").glob(".tmp.prediction.zarr.*"))
 
     # 3. from outside, while bundle-adjust runs (its folder exists, its manifest does not)
-    proc = bc.start(images, ws)
+    proc = _start_with_slow_bundle_adjust(images, ws)
     while proc.poll() is None and not (ws / "bundle-adjust").is_dir():
         time.sleep(0.002)
     time.sleep(0.3)
@@ -93,7 +100,7 @@ def test_an_interrupted_run_exits_130_says_so_and_resumes(
 
     images, reference = scene
     ws = tmp_path / "w"
-    proc = bc.start(images, ws)
+    proc = _start_with_slow_bundle_adjust(images, ws)
     while proc.poll() is None and not (ws / "bundle-adjust").is_dir():
         time.sleep(0.002)
     time.sleep(0.3)

@@ -1,4 +1,6 @@
-"""Bundle adjustment at scale: Adam (the paper's 300 steps) against pycolmap's Levenberg-Marquardt.
+"""Bundle adjustment at scale: our Levenberg-Marquardt (the default, at most 20 iterations) and
+Adam (the paper's 300 steps), both on the paper's objective, against pycolmap's
+Levenberg-Marquardt (Ceres).
 
 Synthetic problems of about 10k, 50k, 200k and 1M observations (a ring of cameras around a unit
 ball of points, tracks of about 12 observations, 0.5 px noise, start perturbed by 0.5 deg, 1 %
@@ -10,9 +12,10 @@ error after a Sim(3) fit to the truth, and the first logged Adam step whose mean
 1 % of Ceres' final one.
 
 Run from the repository root: ``PYTHONPATH=. .venv/bin/python benchmarks/bench_bundle.py
-[--sizes 10000,50000] [--device cuda] [--threads N]`` (torch threads default to 1: on a small
-shared machine more threads oversubscribe the cores; Ceres uses all cores). Writes
-benchmarks/results/bench_bundle.json.
+[--sizes 10000,50000] [--solvers adam,lm,ceres] [--device cuda] [--threads N] [--out F]``
+(torch threads default to 1: on a small shared machine more threads oversubscribe the cores;
+Ceres uses all cores; lm is numpy and scipy, on their default threads). Writes
+benchmarks/results/bench_bundle.json unless ``--out``.
 """
 
 from __future__ import annotations
@@ -84,6 +87,9 @@ def main() -> None:
     parser.add_argument("--sizes", default=",".join(str(s) for s in CASES))
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--solvers", default="adam,lm,ceres")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results"
+                        / "bench_bundle.json")  # fmt: skip
     parser.add_argument("--single", nargs=2, metavar=("SIZE", "SOLVER"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.single:
@@ -97,7 +103,7 @@ def main() -> None:
     print(header)
     for size in (int(s) for s in args.sizes.split(",")):
         pair = {}
-        for solver in ("adam", "ceres"):
+        for solver in args.solvers.split(","):
             device = args.device if solver == "adam" else "cpu"
             cmd = [sys.executable, __file__, "--single", str(size), solver, "--device", device,
                    "--threads", str(args.threads)]  # fmt: skip
@@ -105,9 +111,11 @@ def main() -> None:
             pair[solver] = json.loads(
                 next(ln for ln in out.splitlines() if ln.startswith("ROW "))[4:]
             )
-        target = pair["ceres"]["mean_after_px"] * 1.01
-        reach = next((it for it, e in pair["adam"]["history"] if e <= target), None)
-        pair["adam"]["iterations_to_ceres_plus_1pct"] = reach
+        reach = None
+        if "ceres" in pair and "adam" in pair:
+            target = pair["ceres"]["mean_after_px"] * 1.01
+            reach = next((it for it, e in pair["adam"]["history"] if e <= target), None)
+            pair["adam"]["iterations_to_ceres_plus_1pct"] = reach
         for solver, row in pair.items():
             rows.append(row)
             print(f"{row['observations']:>9} {row['cameras']:>5} {row['points']:>7} "
@@ -115,7 +123,7 @@ def main() -> None:
                   f"{row['peak_rss_mib']:>9.1f} {row['mean_before_px']:>7.3f} "
                   f"{row['mean_after_px']:>7.4f} {row['median_after_px']:>7.4f} "
                   f"{row['rot_err_deg'][1]:>8.4f} "
-                  f"{'' if solver == 'ceres' else str(reach):>19}", flush=True)  # fmt: skip
+                  f"{str(reach) if solver == 'adam' else '':>19}", flush=True)  # fmt: skip
     import pycolmap
     import torch
 
@@ -127,7 +135,7 @@ def main() -> None:
                 "includes building the problem (Ceres: the pycolmap Reconstruction, in Python), "
                 "ceres_solver_s is Ceres' solve alone",
     }  # fmt: skip
-    out = Path(__file__).parent / "results" / "bench_bundle.json"
+    out = args.out
     for row in rows:
         row.pop("history", None)
     out.write_text(json.dumps({"rows": rows, "info": info}, indent=2) + "\n")

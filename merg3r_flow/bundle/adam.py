@@ -159,6 +159,7 @@ def solve_adam(
     params = BAParameters(
         state, obs, options.camera_model == "SIMPLE_RADIAL",
         trainable_groups(options, fixed_intrinsics), device, dtype,
+        square_pixels=options.square_pixels,
     )  # fmt: skip
     m = len(obs)
     prior = None

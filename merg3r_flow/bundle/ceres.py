@@ -15,6 +15,8 @@ Where it differs from the Adam objective, honestly:
   and ``cauchy`` are Ceres' TRIVIAL, HUBER and CAUCHY with the same scale, the same functions
   of the squared pixel error as :mod:`merg3r_flow.bundle.losses`);
 - no focal prior (``intrinsics_mode prior`` is refused);
+- square pixels (the default) as COLMAP's SIMPLE_PINHOLE: fx = fy, where Adam and
+  Levenberg-Marquardt keep the starting ratio;
 - it stops on Ceres' tolerances (relative cost decrease ``1e-6``, gradient ``1e-4``) or after
   ``iterations`` Levenberg-Marquardt iterations.
 
@@ -42,6 +44,15 @@ if TYPE_CHECKING:
     import pycolmap
 
 
+def ceres_camera_model(options: BAOptions, fixed_intrinsics: bool = False) -> str:
+    """The COLMAP camera model that pycolmap refines: PINHOLE with square pixels becomes
+    SIMPLE_PINHOLE (one focal, ``f = sqrt(fx fy)``: pycolmap cannot keep another ratio), except
+    for fixed known intrinsics, which are kept as given."""
+    if options.camera_model == "PINHOLE" and options.square_pixels and not fixed_intrinsics:
+        return "SIMPLE_PINHOLE"
+    return options.camera_model
+
+
 def build_ba_reconstruction(
     state: CameraState,
     obs: Observations,
@@ -61,6 +72,8 @@ def build_ba_reconstruction(
         cx, cy = colmap_from_opencv_pixels(state.principal[g])
         if camera_model == "SIMPLE_RADIAL":
             params = [fx, cx, cy, state.k1[g]]
+        elif camera_model == "SIMPLE_PINHOLE":
+            params = [np.sqrt(fx * fy), cx, cy]
         else:
             params = [fx, fy, cx, cy]
         first = int(np.flatnonzero(state.group == g)[0])
@@ -158,7 +171,8 @@ def solve_ceres(
 
     from merg3r_flow.errors import InputError
 
-    rec, point_ids = build_ba_reconstruction(state, obs, options.camera_model, width, height)
+    model = ceres_camera_model(options, fixed_intrinsics)
+    rec, point_ids = build_ba_reconstruction(state, obs, model, width, height)
     ba = pycolmap.BundleAdjustmentOptions()
     ba.print_summary = False
     ba.refine_focal_length = options.refine_focal and not fixed_intrinsics
@@ -185,7 +199,7 @@ def solve_ceres(
     ceres = summary.ceres_summary
     if not summary.is_solution_usable():
         raise InputError(f"pycolmap bundle adjustment failed: {ceres.message}")
-    out = read_ba_reconstruction(rec, state, point_ids, options.camera_model)
+    out = read_ba_reconstruction(rec, state, point_ids, model)
     iterations = int(ceres.num_successful_steps + ceres.num_unsuccessful_steps)
     return SolveOutput(
         state=out,

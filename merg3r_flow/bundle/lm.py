@@ -13,8 +13,9 @@ loss. This solver keeps the objective and takes Gauss-Newton steps:
   Triggs correction), then accepts the step only when the true objective drops.
 - **Parameters** (the normalised frame of :class:`~merg3r_flow.bundle.problem.Normalisation`):
   per camera a left rotation increment ``R <- exp([w]_x) R`` (3) and its centre (3); per
-  intrinsics group the log focal length(s) (1 or 2), the principal point (2, pixels) and ``k1``
-  (1), as the options refine them; per point its position (3).
+  intrinsics group the log focal length (one scale of fx and fy; with ``square_pixels`` off
+  one of each), the principal point (2, pixels) and ``k1`` (1), as the options refine them;
+  per point its position (3).
 - **Schur complement**: the points are eliminated (3x3 blocks) and the reduced camera system
   ``S = U + lambda D - W V^-1 W^T`` is assembled by one sparse block product (scipy BSR; its
   sparsity pattern is computed once per problem), then solved by dense Cholesky up to
@@ -107,8 +108,10 @@ class _Problem:
         self.xy = obs.xy[order]
         self.weight = obs.weight[order] / obs.weight.sum()
         self.f0 = state.focal[:, :1].copy() if self.radial else state.focal.copy()
+        # one focal scale of (fx, fy) per group, or one of each (PINHOLE without square pixels)
+        self.tied = self.radial or options.square_pixels
         # which intrinsic columns are refined: focal (1 or 2), principal (2), k1 (1)
-        nf = self.f0.shape[1]
+        nf = 1 if self.tied else 2
         cols = []
         if "focal" in refine:
             cols += [("f", a) for a in range(nf)]
@@ -132,12 +135,12 @@ class _Problem:
         self.prior = None
         if known_focal is not None and "focal" in refine:
             # [N, 1 or 2]; SIMPLE_RADIAL's known focal is sqrt(fx fy) on both axes
-            self.prior = (np.log(known_focal)[:, :nf], options.prior_weight)
+            self.prior = (np.log(known_focal)[:, : self.f0.shape[1]], options.prior_weight)
         self.values = _Values(
             R=state.cam_from_world[:, :, :3].copy(),
             C=self.norm.to_norm(state.centres()),
             X=self.norm.to_norm(state.points),
-            log_f=np.zeros_like(self.f0),
+            log_f=np.zeros((self.g, nf)),
             pp=state.principal.copy(),
             k1=state.k1.copy() if self.radial else np.zeros(self.g),
         )
@@ -220,7 +223,7 @@ class _Problem:
         J_intr = np.zeros((m, 2, self.k))
         for j, (kind, axis) in enumerate(self.intr_cols):
             if kind == "f":
-                if self.radial:
+                if self.tied:
                     J_intr[:, 0, j], J_intr[:, 1, j] = fx * xd, fy * yd
                 else:
                     J_intr[:, axis, j] = (fx * xd, fy * yd)[axis]
@@ -368,8 +371,11 @@ class _Normal:
             for j, (kind, axis) in enumerate(prob.intr_cols):
                 if kind != "f":
                     continue
-                total = weight * np.bincount(prob.group, dev[:, axis], minlength=g) / dev.size
-                curv = weight * per_group / dev.size
+                # a tied focal moves every column of dev, an untied one its own
+                axes = list(range(dev.shape[1])) if prob.tied else [axis]
+                total = weight * np.bincount(prob.group, dev[:, axes].sum(axis=1),
+                                             minlength=g) / dev.size  # fmt: skip
+                curv = weight * len(axes) * per_group / dev.size
                 if self.joint:  # group == camera
                     self.g_cam[:, 6 + j] += total
                     self.U_cam[:, 6 + j, 6 + j] += curv

@@ -67,6 +67,12 @@ class BAOptions(BaseModel):
         "PINHOLE",
         description="PINHOLE (fx, fy, cx, cy) or SIMPLE_RADIAL (f, cx, cy, k1; COLMAP's model)",
     )
+    square_pixels: bool = Field(
+        True,
+        description="PINHOLE: one focal scale per intrinsics group, fx / fy kept at their "
+        "starting ratio (false: fx and fy refined separately, a direction that a narrow field "
+        "of view barely constrains); ceres: SIMPLE_PINHOLE, f = sqrt(fx fy)",
+    )
     shared_intrinsics: bool = Field(
         False, description="one set of intrinsics for all images (else one per image)"
     )

@@ -8,7 +8,8 @@ delta from its initial value, kept at float64 on the host:
 - camera centre ``C = C0 + dC`` [N, 3] (the pose is ``x_cam = R (X - C)``, so a rotation step
   does not move the centre);
 - points ``X = X0 + dX`` [P, 3];
-- focal ``f = f0 exp(u)`` per intrinsics group, [G, 2] (fx, fy) for PINHOLE, [G, 1] for
+- focal ``f = f0 exp(u)`` per intrinsics group, ``u`` [G, 2] (fx, fy) for PINHOLE, [G, 1] for
+  PINHOLE with square pixels (one scale of both) and for
   SIMPLE_RADIAL;
 - principal point ``c = c0 + f0 v`` [G, 2] (``v`` in focal lengths, i.e. radians of view);
 - distortion ``k1 = k1_0 + dk`` [G].
@@ -64,6 +65,7 @@ class BAParameters:
         state: the initial state (world frame).
         obs: the observations.
         radial: SIMPLE_RADIAL (one focal and k1 per group) rather than PINHOLE.
+        square_pixels: PINHOLE with one focal delta per group (fx / fy keep their ratio).
         trainable: the names of :data:`GROUPS` to optimise.
         device, dtype: where and in which precision to compute.
     """
@@ -76,6 +78,7 @@ class BAParameters:
         trainable: set[str],
         device: str | torch.device = "cpu",
         dtype: torch.dtype | None = None,
+        square_pixels: bool = False,
     ) -> None:
         import torch
 
@@ -107,7 +110,8 @@ class BAParameters:
         self.weight = t(obs.weight / max(float(np.mean(obs.weight)), 1e-300))
         shapes = {
             "rotation": (len(self.R0), 3), "centre": (len(self.C0), 3),
-            "points": (len(self.X0), 3), "focal": self.f0.shape, "principal": (g, 2),
+            "points": (len(self.X0), 3), "focal": (g, 1 if square_pixels else self.f0.shape[1]),
+            "principal": (g, 2),
             "distortion": (g,),
         }  # fmt: skip
         unknown = set(trainable) - set(GROUPS)
@@ -157,7 +161,7 @@ class BAParameters:
         v = dict(self.deltas)
         v.update(deltas or {})
         lf = torch.as_tensor(np.log(self.f0), dtype=v["focal"].dtype, device=v["focal"].device)
-        out = v["focal"] + lf
+        out = v["focal"] + lf  # square pixels: [G, 1] + [G, 2]
         return out.expand(-1, 2) if self.radial else out
 
     def state(self) -> CameraState:

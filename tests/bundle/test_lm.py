@@ -40,14 +40,17 @@ def _problem(syn: SyntheticBA, options: BAOptions, known=None):
 
 
 @pytest.mark.parametrize(
-    ("model", "shared", "principal"),
-    [("PINHOLE", False, False), ("PINHOLE", True, True), ("SIMPLE_RADIAL", False, True),
-     ("SIMPLE_RADIAL", True, False)],
+    ("model", "shared", "principal", "square"),
+    [("PINHOLE", False, False, True), ("PINHOLE", False, False, False),
+     ("PINHOLE", True, True, False), ("PINHOLE", True, True, True),
+     ("SIMPLE_RADIAL", False, True, True), ("SIMPLE_RADIAL", True, False, True)],
 )  # fmt: skip
-def test_jacobians_match_finite_differences(model: str, shared: bool, principal: bool) -> None:
+def test_jacobians_match_finite_differences(
+    model: str, shared: bool, principal: bool, square: bool
+) -> None:
     syn = synthetic_problem(5, 40, k1=-0.05, seed=3)
     options = BAOptions(camera_model=model, shared_intrinsics=shared,
-                        refine_principal_point=principal)  # fmt: skip
+                        refine_principal_point=principal, square_pixels=square)  # fmt: skip
     prob = _problem(syn, options)
     v = prob.values
     r, J_pose, J_intr, J_point = prob.jacobians(v)
@@ -55,7 +58,7 @@ def test_jacobians_match_finite_differences(model: str, shared: bool, principal:
     assert (
         J_intr.shape[2]
         == k
-        == (2 if model == "PINHOLE" else 1) + 2 * principal + (model == "SIMPLE_RADIAL")
+        == (1 if square else 2) + 2 * principal + (model == "SIMPLE_RADIAL")
     )
     h = 1e-6
     rng = np.random.default_rng(0)
@@ -170,3 +173,21 @@ def test_stopping_rules() -> None:
     assert BAOptions(solver="lm").max_iterations == 20
     assert BAOptions(solver="adam").max_iterations == 300
     assert BAOptions(solver="lm", iterations=7).max_iterations == 7
+
+
+@pytest.mark.parametrize("solver", ["lm", "adam", "ceres"])
+def test_square_pixels_keep_the_focal_ratio(syn: SyntheticBA, solver: str) -> None:
+    """By default (square pixels) every solver refines one focal scale per camera: fx / fy stay
+    at their start (1 here); turned off, fx and fy move apart (a weakly constrained direction
+    that the separate fit uses to lower the objective)."""
+    start = syn.problem.K[:, 0, 0] / syn.problem.K[:, 1, 1]
+    square = bundle_adjust(syn.problem, BAOptions(solver=solver))
+    K = square.state.K()
+    np.testing.assert_allclose(K[:, 0, 0] / K[:, 1, 1], start, rtol=1e-9)
+    assert np.abs(K[:, 0, 0] - syn.problem.K[:, 0, 0]).max() > 0.1  # the focal did move
+    if solver == "lm":
+        free = bundle_adjust(syn.problem, BAOptions(solver=solver, square_pixels=False))
+        Kf = free.state.K()
+        assert np.abs(Kf[:, 0, 0] / Kf[:, 1, 1] - 1).max() > 1e-4
+        opts = BAOptions()
+        assert _objective(free, syn, opts) < _objective(square, syn, opts)

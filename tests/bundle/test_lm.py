@@ -55,11 +55,7 @@ def test_jacobians_match_finite_differences(
     v = prob.values
     r, J_pose, J_intr, J_point = prob.jacobians(v)
     n, g, p, k = prob.n, prob.g, prob.p, prob.k
-    assert (
-        J_intr.shape[2]
-        == k
-        == (1 if square else 2) + 2 * principal + (model == "SIMPLE_RADIAL")
-    )
+    assert J_intr.shape[2] == k == (1 if square else 2) + 2 * principal + (model == "SIMPLE_RADIAL")
     h = 1e-6
     rng = np.random.default_rng(0)
     for _ in range(6):

@@ -118,7 +118,10 @@ class BAStats(JsonSchema):
 
     solver: str = Field(description="the solver that ran: lm, adam or ceres ('auto' resolved)")
     camera_model: str
-    shared_intrinsics: bool
+    shared_intrinsics: bool = Field(description="one set of intrinsics for every image")
+    intrinsics_groups: int | None = Field(
+        None, description="sets of intrinsics refined (shared_intrinsics 'auto': one per camera)"
+    )
     images: int = Field(description="cameras optimised")
     points: int = Field(description="points optimised")
     observations: int = Field(description="observations of the input tracks")

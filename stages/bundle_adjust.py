@@ -147,6 +147,21 @@ def _known_intrinsics(
     )  # fmt: skip
 
 
+def _camera_keys(ctx: StageContext[BundleAdjustParams], image_ids: np.ndarray) -> np.ndarray:
+    """[N] physical-camera identity of each image (its EXIF make, model and focal length; all
+    equal without EXIF), for ``shared_intrinsics: auto``."""
+    from merg3r_flow.catalog import image_paths
+    from merg3r_flow.imageio import exif_camera
+
+    paths = image_paths(ctx.inputs["embed"])
+    names: dict[tuple[Any, Any], int] = {}
+    keys = []
+    for i in image_ids:
+        exif = exif_camera(paths[int(i)])
+        keys.append(names.setdefault((exif.make_model, exif.focal_mm), len(names)))
+    return np.asarray(keys, np.int64)
+
+
 def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
     from merg3r_flow.bundle import BAProblem, bundle_adjust, error_stats
     from merg3r_flow.errors import InputError
@@ -192,6 +207,8 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
         point_weight=t["confidence"].astype(np.float64),
         obs_camera=obs_camera, obs_point=obs_point,
         obs_xy=np.stack([o["x"], o["y"]], axis=1).astype(np.float64),
+        camera_key=_camera_keys(ctx, images.image_ids) if params.shared_intrinsics == "auto"
+        else None,
     )  # fmt: skip
     known = _known_intrinsics(ctx, params, images)
     # the Adam solver's torch device ('auto' may resolve to adam on a large problem)
@@ -253,7 +270,8 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
     after_stats = error_stats(result.error_after[kept])
     stats = BAStats(
         solver=result.solver, camera_model=params.camera_model,
-        shared_intrinsics=params.shared_intrinsics,
+        shared_intrinsics=result.state.num_groups == 1,
+        intrinsics_groups=result.state.num_groups,
         images=int(result.camera_optimised.sum()), points=int(p.size),
         observations=len(kept), observations_kept=int(kept.sum()),
         prefiltered=result.prefiltered, iterations=result.iterations,

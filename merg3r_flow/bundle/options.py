@@ -73,8 +73,12 @@ class BAOptions(BaseModel):
         "starting ratio (false: fx and fy refined separately, a direction that a narrow field "
         "of view barely constrains); ceres: SIMPLE_PINHOLE, f = sqrt(fx fy)",
     )
-    shared_intrinsics: bool = Field(
-        False, description="one set of intrinsics for all images (else one per image)"
+    shared_intrinsics: bool | Literal["auto"] = Field(
+        "auto",
+        description="'auto': one set of intrinsics per physical camera (the images of one size "
+        "and one EXIF make, model and focal length, or of one size without EXIF: what the "
+        "colmap backend maps as one camera); true: one set for all images (one size); false: "
+        "one per image (a focal-depth freedom per camera that the scene must constrain)",
     )
     refine_focal: bool = Field(True, description="refine the focal length(s)")
     refine_principal_point: bool = Field(False, description="refine the principal point")

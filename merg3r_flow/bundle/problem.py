@@ -29,6 +29,9 @@ class BAProblem:
         obs_camera: [M] int64 camera row of each observation (-1: the image has no camera).
         obs_point: [M] int64 point row of each observation.
         obs_xy: [M, 2] float64 observed pixels (original image, OpenCV centres).
+        camera_key: [N] int64 physical-camera identity (equal keys: one camera, e.g. the same
+            EXIF make, model and focal length), or None (unknown: images of one size are one
+            camera); read by ``shared_intrinsics: auto``.
     """
 
     cam_from_world: np.ndarray
@@ -41,6 +44,7 @@ class BAProblem:
     obs_camera: np.ndarray
     obs_point: np.ndarray
     obs_xy: np.ndarray
+    camera_key: np.ndarray | None = None
 
     @property
     def num_cameras(self) -> int:

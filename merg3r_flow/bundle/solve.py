@@ -97,13 +97,29 @@ def initial_state(
     K, k1 = (known.K, known.k1) if known is not None else (problem.K, problem.k1)
     focal, principal, k = _model_intrinsics(K, k1, options.camera_model)
     n = problem.num_cameras
-    if options.shared_intrinsics and n:
+    if options.shared_intrinsics == "auto" and n:
+        key = np.zeros(n, np.int64) if problem.camera_key is None else problem.camera_key
+        columns = [problem.width, problem.height, key]
+        if known is not None:  # known intrinsics: only images with equal ones share a set
+            columns += [*focal.T, *principal.T, k]
+        rows = np.stack(columns, axis=1).astype(np.float64)
+        _, first, inverse = np.unique(
+            rows.reshape(n, -1), axis=0, return_index=True, return_inverse=True
+        )
+        rank = np.empty(len(first), np.int64)
+        rank[np.argsort(first)] = np.arange(len(first))
+        group = rank[inverse.reshape(n)]  # groups numbered in the order of their first image
+        g = int(group.max()) + 1 if n else 0
+        focal = np.stack([np.median(focal[group == j], 0) for j in range(g)]).reshape(g, -1)
+        principal = np.stack([np.median(principal[group == j], 0) for j in range(g)]).reshape(g, 2)
+        k = np.array([np.median(k[group == j]) for j in range(g)])
+    elif options.shared_intrinsics is True and n:
         sizes = set(zip(problem.width.tolist(), problem.height.tolist(), strict=True))
         if len(sizes) > 1:
             shown = ", ".join(f"{w}x{h}" for w, h in sorted(sizes)[:4])
             raise ConfigError(
                 f"shared_intrinsics: the images have {len(sizes)} different sizes ({shown}); "
-                "use per-image intrinsics (--no-shared-intrinsics)"
+                "use per-image intrinsics (--shared-intrinsics false) or one per camera (auto)"
             )
         group = np.zeros(n, np.int64)
         focal, principal = np.median(focal, 0)[None], np.median(principal, 0)[None]

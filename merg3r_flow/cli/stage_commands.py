@@ -35,6 +35,18 @@ def _unwrap(tp: Any) -> Any:
     return tp
 
 
+def _bool_or_choice(tp: Any) -> tuple[Any, ...] | None:
+    """The choices of a ``bool | Literal[...]`` field (``true``, ``false`` and the literals),
+    else None."""
+    if typing.get_origin(tp) not in (Union, types.UnionType):
+        return None
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    literals = [a for a in args if typing.get_origin(a) is Literal]
+    if len(args) != 2 or bool not in args or len(literals) != 1:
+        return None
+    return (*typing.get_args(literals[0]), "true", "false")
+
+
 def _default_text(field: FieldInfo) -> str:
     if field.is_required():
         return "required"
@@ -50,8 +62,9 @@ def option_for_field(name: str, field: FieldInfo) -> inspect.Parameter | None:
     if tp is bool:
         opt = typer.Option(f"{flag}/--no-{flag[2:]}", help=help_text, show_default=False)
         annotation: Any = Annotated[bool | None, opt]
-    elif typing.get_origin(tp) is Literal:
-        choices = ", ".join(str(c) for c in typing.get_args(tp))
+    elif typing.get_origin(tp) is Literal or _bool_or_choice(tp):
+        values = _bool_or_choice(tp) or typing.get_args(tp)
+        choices = ", ".join(str(c) for c in values)
         opt = typer.Option(flag, help=f"{help_text} (one of: {choices})", show_default=False)
         annotation = Annotated[str | None, opt]
     elif tp in _SIMPLE:

@@ -120,6 +120,10 @@ def test_artifacts_and_errors_go_down(scene: Path) -> None:
     assert history["mean_error"][-1] < history["mean_error"][0]
     s = summary(w, "bundle-adjust")
     assert s["after_mean_px"] < s["before_mean_px"] and s["observations"] == len(kept)
+    # one synthetic camera (one size, no EXIF): one set of intrinsics by default
+    assert stats.intrinsics_groups == 1 and stats.shared_intrinsics
+    cams = read_table(w / "bundle-adjust" / "cameras.parquet", BACameraRow).to_pylist()
+    assert {c["camera_id"] for c in cams if c["registered"]} == {1}
 
 
 def test_second_run_is_fresh(scene: Path) -> None:
@@ -138,6 +142,11 @@ def test_ceres_and_known_intrinsics_through_the_cli(scene: Path, tmp_path: Path)
     stats = read_json(w / "bundle-adjust" / "stats.json", BAStats)
     assert stats.solver == "ceres" and stats.after.mean <= adam_after + 0.05
     assert summary(w, "bundle-adjust")["ceres_loss"] == "CAUCHY"
+    # per-image intrinsics from the command line
+    assert cli("bundle-adjust", w, "--shared-intrinsics", "false") == 0
+    stats = read_json(w / "bundle-adjust" / "stats.json", BAStats)
+    assert stats.intrinsics_groups == stats.images and not stats.shared_intrinsics
+    assert cli("bundle-adjust", w, "--shared-intrinsics", "sometimes") == 2
 
     cameras = aligned_cameras(w)  # the aligned cameras as a COLMAP model, catalogue names
     model = tmp_path / "known"

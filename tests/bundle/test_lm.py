@@ -81,8 +81,9 @@ def test_jacobians_match_finite_differences(
 
 def test_lm_reaches_a_lower_objective_and_better_cameras_than_adam(syn: SyntheticBA) -> None:
     p = syn.problem
-    lm = bundle_adjust(p, BAOptions())  # the default solver
-    adam = bundle_adjust(p, BAOptions(solver="adam"))
+    # per-image focal lengths: the hardest coupling (each focal against its camera's depth)
+    lm = bundle_adjust(p, BAOptions(shared_intrinsics=False))  # the default solver
+    adam = bundle_adjust(p, BAOptions(solver="adam", shared_intrinsics=False))
     assert lm.info["stop"] in {"iterations", "function tolerance"} and lm.iterations <= 20
     assert lm.device == "cpu" and lm.history[0]["iteration"] == 0
     assert [h["iteration"] for h in lm.history] == list(range(lm.iterations + 1))

@@ -214,7 +214,9 @@ def test_principal_point_refined_only_on_request(syn: SyntheticBA, solver: str) 
     )
     err0 = np.linalg.norm(kept.state.principal[0] - truth)
     assert np.linalg.norm(moved.state.principal[0] - truth) < 0.5 * err0
-    no_focal = bundle_adjust(p, BAOptions(solver=solver, refine_focal=False, iterations=20))
+    no_focal = bundle_adjust(
+        p, BAOptions(solver=solver, refine_focal=False, shared_intrinsics=False, iterations=20)
+    )
     np.testing.assert_allclose(no_focal.state.focal[:, 0], p.K[:, 0, 0])
 
 
@@ -310,3 +312,27 @@ def test_adam_matches_torch_optim_adam_step_for_step() -> None:
         ref.step()
     for a, b in zip(ours_p, ref_p, strict=True):  # torch's foreach kernels round differently
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_auto_intrinsics_are_one_set_per_physical_camera() -> None:
+    """``shared_intrinsics: auto`` (the default) groups the images by size and camera key: one
+    start focal (the members' median) per group; true is one group, false one per image."""
+    from dataclasses import replace
+
+    from merg3r_flow.bundle.solve import initial_state
+
+    p = synthetic_problem(6, 50, seed=2).problem
+    width = np.array([640, 640, 640, 640, 320, 320])
+    key = np.array([0, 0, 1, 1, 0, 0])
+    q = replace(p, width=width, camera_key=key)
+    state = initial_state(q, BAOptions())
+    assert state.group.tolist() == [0, 0, 1, 1, 2, 2]  # numbered by their first image
+    np.testing.assert_allclose(state.focal[0], np.median(p.K[:2, [0, 1], [0, 1]], axis=0))
+    # without keys: one camera per image size
+    assert initial_state(replace(q, camera_key=None), BAOptions()).group.tolist() == [
+        0, 0, 0, 0, 1, 1]  # fmt: skip
+    assert initial_state(p, BAOptions(shared_intrinsics=False)).group.tolist() == list(range(6))
+    assert initial_state(p, BAOptions(shared_intrinsics=True)).group.tolist() == [0] * 6
+    # one camera: the adjustment refines one focal
+    result = bundle_adjust(p, BAOptions())
+    assert result.state.num_groups == 1

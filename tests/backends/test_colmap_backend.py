@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -283,8 +284,11 @@ def test_options_are_validated() -> None:
 
 def _subset(root: Path, names: list[str], features: str = "sift") -> SubsetInput:
     """The images ``names`` of ``root/images`` as one subset, with their local features
-    extracted as embed does (into a store beside the images, keyed by the names)."""
+    extracted as embed does (into a store of this test process's temporary folder, keyed by
+    the folder and the names: never beside the images, which may be the read-only shared
+    datasets)."""
     import hashlib
+    import tempfile
 
     from PIL import Image
 
@@ -296,8 +300,10 @@ def _subset(root: Path, names: list[str], features: str = "sift") -> SubsetInput
     for p in paths:
         with Image.open(p) as im:
             sizes.append(im.size)
-    key = hashlib.sha1("\n".join([features, *names]).encode()).hexdigest()[:12]
-    store = root / f"features-{key}.zarr"
+    key = hashlib.sha1("\n".join([str(root.resolve()), features, *names]).encode()).hexdigest()
+    cache = Path(tempfile.gettempdir()) / f"merg3r-test-features-{os.getpid()}"
+    cache.mkdir(exist_ok=True)
+    store = cache / f"features-{key[:16]}.zarr"
     if not store.exists():
         write_features(store, list(enumerate(paths)), FeatureOptions(name=features))
     return SubsetInput(

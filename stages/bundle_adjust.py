@@ -12,11 +12,13 @@ is far from it (a scene split into several subsets: lego at 30 per subset, AUC@3
 Adam, 100.00 with lm and one set of intrinsics, BENCHMARKS.md). Intrinsics: by default one set
 per physical camera (``--shared-intrinsics auto``: one image size and one EXIF make, model and
 focal length), with square pixels (one focal scale, fx / fy kept); ``true`` shares one set,
-``false`` gives every image its own (its focal then trades against its depth). ``--solver ceres`` solves the same problem with pycolmap's
+``false`` gives every image its own (its focal then trades against its depth).
+``--solver ceres`` solves the same problem with pycolmap's
 Levenberg-Marquardt instead (no confidence weights, Cauchy in place of the power loss; see
 :mod:`merg3r_flow.bundle.ceres`). Known intrinsics (``--intrinsics-from`` a COLMAP model or
 cameras file, or ``exif``) are fixed or a log-focal prior. Camera models: PINHOLE (fx, fy, cx,
-cy; one focal scale unless ``--no-square-pixels``) or SIMPLE_RADIAL (COLMAP's: one focal f, written as ``fx = fy = f``, and k1). Observations
+cy; one focal scale unless ``--no-square-pixels``) or SIMPLE_RADIAL (COLMAP's: one focal f,
+written as ``fx = fy = f``, and k1). Observations
 behind their camera at the start, and with ``--prefilter-px`` those with a larger initial error,
 are dropped; tracks left with fewer than 2 observations are dropped; registered images without a
 kept observation keep their aligned camera. The result is re-anchored to align's world frame (the

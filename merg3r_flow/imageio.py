@@ -450,6 +450,12 @@ class ExifCamera:
             return None
         return self.focal_35mm * math.hypot(width, height) / math.hypot(36.0, 24.0)
 
+    @property
+    def identity(self) -> tuple[str | None, float | None]:
+        """What makes two images one physical camera (with one image size): the same make,
+        model and lens focal length; every image without EXIF has the same identity."""
+        return (self.make_model, self.focal_mm)
+
 
 def _positive(value: object) -> float | None:
     try:

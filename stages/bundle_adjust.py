@@ -153,17 +153,14 @@ def _known_intrinsics(
 
 
 def _camera_keys(ctx: StageContext[BundleAdjustParams], image_ids: np.ndarray) -> np.ndarray:
-    """[N] physical-camera identity of each image (its EXIF make, model and focal length; all
-    equal without EXIF), for ``shared_intrinsics: auto``."""
+    """[N] physical-camera key of each image (:attr:`ExifCamera.identity`, numbered), for
+    ``shared_intrinsics: auto``."""
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.imageio import exif_camera
 
     paths = image_paths(ctx.inputs["embed"])
-    names: dict[tuple[Any, Any], int] = {}
-    keys = []
-    for i in image_ids:
-        exif = exif_camera(paths[int(i)])
-        keys.append(names.setdefault((exif.make_model, exif.focal_mm), len(names)))
+    ids: dict[tuple[Any, Any], int] = {}
+    keys = [ids.setdefault(exif_camera(paths[int(i)]).identity, len(ids)) for i in image_ids]
     return np.asarray(keys, np.int64)
 
 

@@ -289,7 +289,7 @@ class Backend:
         use_gpu = bool(device and device.startswith("cuda") and pycolmap.has_cuda)
         same_size = bool(np.all(sfm_sizes == sfm_sizes[0]))
         exif = [exif_camera(p) for p in subset.paths]
-        one_camera = same_size and len({(e.make_model, e.focal_mm) for e in exif}) == 1
+        one_camera = same_size and len({e.identity for e in exif}) == 1
         # one camera only because nothing says otherwise (no EXIF): if mapping then builds no
         # model, each image gets its own camera and mapping runs again, as COLMAP's own
         # CameraMode.AUTO would have started (6 consecutive views of a 12-frame orbit: 0

@@ -86,6 +86,14 @@ def _model_intrinsics(
     return focal, np.stack([K[:, 0, 2], K[:, 1, 2]], axis=1), k
 
 
+def _group_median(values: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Per group the median of its members' ``values`` [N, ...] -> [G, ...] (``group`` [N]:
+    0..G-1, each used)."""
+    order = np.argsort(group, kind="stable")
+    bounds = np.cumsum(np.bincount(group))[:-1]
+    return np.stack([np.median(part, axis=0) for part in np.split(values[order], bounds)])
+
+
 def initial_state(
     problem: BAProblem, options: BAOptions, known: KnownIntrinsics | None = None
 ) -> CameraState:
@@ -109,10 +117,7 @@ def initial_state(
         rank = np.empty(len(first), np.int64)
         rank[np.argsort(first)] = np.arange(len(first))
         group = rank[inverse.reshape(n)]  # groups numbered in the order of their first image
-        g = int(group.max()) + 1 if n else 0
-        focal = np.stack([np.median(focal[group == j], 0) for j in range(g)]).reshape(g, -1)
-        principal = np.stack([np.median(principal[group == j], 0) for j in range(g)]).reshape(g, 2)
-        k = np.array([np.median(k[group == j]) for j in range(g)])
+        focal, principal, k = (_group_median(v, group) for v in (focal, principal, k))
     elif options.shared_intrinsics is True and n:
         sizes = set(zip(problem.width.tolist(), problem.height.tolist(), strict=True))
         if len(sizes) > 1:
@@ -122,8 +127,7 @@ def initial_state(
                 "use per-image intrinsics (--shared-intrinsics false) or one per camera (auto)"
             )
         group = np.zeros(n, np.int64)
-        focal, principal = np.median(focal, 0)[None], np.median(principal, 0)[None]
-        k = np.median(k, keepdims=True)
+        focal, principal, k = (_group_median(v, group) for v in (focal, principal, k))
     else:
         group = np.arange(n, dtype=np.int64)
     return CameraState(

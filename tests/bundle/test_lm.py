@@ -188,3 +188,36 @@ def test_square_pixels_keep_the_focal_ratio(syn: SyntheticBA, solver: str) -> No
         assert np.abs(Kf[:, 0, 0] / Kf[:, 1, 1] - 1).max() > 1e-4
         opts = BAOptions()
         assert _objective(free, syn, opts) < _objective(square, syn, opts)
+
+
+def test_auto_takes_adam_above_the_lm_memory_limit(
+    syn: SyntheticBA, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``solver: auto`` is lm up to LM_MAX_OBSERVATIONS kept observations and adam beyond; an
+    unresolved auto has no iteration count."""
+    from merg3r_flow.bundle import options as options_module
+
+    auto = BAOptions()
+    with pytest.raises(ValueError, match="resolve solver 'auto'"):
+        _ = auto.max_iterations
+    limit = options_module.LM_MAX_OBSERVATIONS
+    assert auto.resolved(limit).solver == "lm" and auto.resolved(limit + 1).solver == "adam"
+    assert BAOptions(solver="ceres").resolved(limit + 1).solver == "ceres"
+    kept = syn.problem.num_observations
+    monkeypatch.setattr(options_module, "LM_MAX_OBSERVATIONS", kept - 1)
+    r = bundle_adjust(syn.problem, BAOptions(iterations=5))
+    assert r.solver == "adam" and r.iterations == 5
+
+
+def test_a_non_finite_start_is_a_one_line_input_error(syn: SyntheticBA) -> None:
+    from merg3r_flow.errors import InputError
+
+    points = syn.problem.points.copy()
+    points[0] = np.inf
+    bad = replace(syn.problem, points=points)
+    state = initial_state(bad, BAOptions())
+    p = bad
+    obs = Observations(camera=p.obs_camera, point=p.obs_point, xy=p.obs_xy,
+                       weight=p.point_weight[p.obs_point])  # fmt: skip
+    with pytest.raises(InputError, match="not finite at the start"):
+        lm_module.solve_lm(state, obs, BAOptions(solver="lm"))

@@ -143,9 +143,44 @@ def _png_bit_depth(im: Image.Image) -> int | None:
     return None
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_exif_chunk(path: str | Path) -> bytes | None:
+    """The payload of a PNG file's eXIf chunk, wherever it lies (None: none), read from the
+    chunk headers: no pixel data is inflated."""
+    with open(path, "rb") as f:
+        if f.read(8) != _PNG_SIGNATURE:
+            return None
+        while len(head := f.read(8)) == 8:
+            length, kind = int.from_bytes(head[:4], "big"), head[4:]
+            if kind == b"eXIf":
+                data = f.read(length)
+                return data if len(data) == length else None
+            if kind == b"IEND":
+                return None
+            f.seek(length + 4, 1)  # the data and its CRC
+    return None
+
+
+def _exif(im: Image.Image) -> Image.Exif:
+    """The EXIF block of an opened image, without decoding its pixels.
+
+    Pillow's ``getexif`` decodes a whole PNG whose header holds no eXIf chunk, to find one
+    written after the pixels (a 640x480 PNG: about 14 ms, several times per image in a run);
+    here the chunk list is walked instead and the generic reader used.
+    """
+    if im.format == "PNG" and "exif" not in im.info and getattr(im, "filename", None):
+        data = _png_exif_chunk(im.filename)  # type: ignore[arg-type]
+        if data is not None:
+            im.info["exif"] = data
+        return Image.Image.getexif(im)
+    return im.getexif()
+
+
 def _orientation(im: Image.Image) -> int:
     try:
-        value = im.getexif().get(_ORIENTATION_TAG, 1)
+        value = _exif(im).get(_ORIENTATION_TAG, 1)
     except Exception:  # a malformed EXIF block must not make the image unreadable
         return 1
     try:
@@ -470,7 +505,7 @@ def exif_camera(path: Path | str) -> ExifCamera:
     cannot be read: EXIF is a hint, never a reason to fail)."""
     try:
         with Image.open(path) as im:
-            exif = im.getexif()
+            exif = _exif(im)
             sub = exif.get_ifd(_EXIF_IFD)
     except (OSError, ValueError, SyntaxError):
         return ExifCamera(None, None, None)

@@ -92,37 +92,60 @@ def extract_in_processes(
     options: FeatureOptions,
     workers: int,
     load: Callable[[Path], np.ndarray],
+    local: Callable[[Path], Features] | None = None,
 ) -> Iterator[Features]:
-    """Each image's features, in ``paths`` order, extracted by ``workers`` spawned processes
-    (each builds its extractor once); at most two images per worker are in flight, so memory
-    stays bounded whatever N. ``load`` must be picklable (a module-level function). An error in
-    a worker is raised here, for the image it happened on."""
+    """Each image's features, in ``paths`` order, extracted by ``workers`` at once.
+
+    With ``local`` (this process's own extractor: image file -> features) this process is one
+    of the ``workers`` and ``workers - 1`` processes are spawned: it extracts an image itself
+    whenever each spawned one has two queued, so no core waits while they start (each imports
+    pycolmap and numpy before its first image: about 0.7 s). Without it, ``workers`` processes
+    are spawned. Each builds its extractor once; at most ``2 * workers`` images are in flight,
+    so memory stays bounded whatever N. ``load`` must be picklable (a module-level function).
+    An error in a worker is raised here, for the image it happened on."""
     import multiprocessing
     from concurrent.futures import Future, ProcessPoolExecutor
 
+    spawned = workers - 1 if local is not None else workers
+    if spawned < 1:
+        if local is None:
+            raise ValueError("extract_in_processes: no worker")
+        yield from (local(p) for p in paths)
+        return
     pool = ProcessPoolExecutor(
-        workers,
+        spawned,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_worker,
         initargs=(options, load),
     )
-    pending: deque[Future[Features]] = deque()
+    slots: deque[Future[Features] | Features] = deque()
+
+    def ready(slot: Future[Features] | Features) -> bool:
+        return not isinstance(slot, Future) or slot.done()
+
+    def value(slot: Future[Features] | Features) -> Features:
+        return slot.result() if isinstance(slot, Future) else slot
+
     todo = iter(paths)
     try:
         # the pool starts a process on each of the first submits: they start with SIGINT and
         # SIGTERM blocked (the mask is inherited through exec), so a Ctrl-C while a worker is
         # still importing prints nothing there; the parent handles one as soon as they exist
         with _signals_held():
-            for path in itertools.islice(todo, workers):
-                pending.append(pool.submit(_extract_one, path))
+            for path in itertools.islice(todo, spawned):
+                slots.append(pool.submit(_extract_one, path))
         for path in todo:
-            pending.append(pool.submit(_extract_one, path))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
+            queued = sum(1 for s in slots if isinstance(s, Future) and not s.done())
+            if local is None or queued < 2 * spawned:
+                slots.append(pool.submit(_extract_one, path))
+            else:
+                slots.append(local(path))
+            while slots and (ready(slots[0]) or len(slots) >= 2 * workers):
+                yield value(slots.popleft())
+        while slots:
+            yield value(slots.popleft())
     finally:
-        pool.shutdown(wait=not pending, cancel_futures=True)
+        pool.shutdown(wait=not slots, cancel_futures=True)
 
 
 def write_features(
@@ -144,9 +167,9 @@ def write_features(
         progress: called as ``progress(done, total)`` after each image.
         load: image file -> RGB uint8 [H, W, 3] (default: EXIF-oriented, alpha composited);
             with ``workers`` > 1 it must be picklable.
-        workers: processes extracting at once, for an extractor that gains from them
-            (``parallel_processes``: SIFT, one thread per image); the features are the same
-            whatever the count.
+        workers: images extracted at once, for an extractor that gains from processes
+            (``parallel_processes``: SIFT, one thread per image): this process and
+            ``workers - 1`` spawned ones; the features are the same whatever the count.
 
     Returns:
         (total keypoints, device the extractor ran on).
@@ -187,7 +210,11 @@ def write_features(
 
         if workers > 1 and len(items) > 1 and getattr(extractor, "parallel_processes", False):
             extracted: Iterator[Features] = extract_in_processes(
-                [p for _, p in items], options, min(workers, len(items)), load
+                [p for _, p in items],
+                options,
+                min(workers, len(items)),
+                load,
+                local=lambda p: extractor.extract(load(p)),
             )
         else:
             extracted = (extractor.extract(load(p)) for _, p in items)
@@ -206,11 +233,19 @@ def write_features(
     return int(offsets[-1]), str(getattr(extractor, "device", "cpu"))
 
 
+#: a store whose arrays take at most this many bytes on disk is read whole when opened (one
+#: read per array: about 0.1 s for 16 images, against 20 ms per image read image by image)
+PRELOAD_MAX_BYTES = 64 << 20
+
+
 class FeatureStore:
     """Reads one image's :class:`~merg3r_flow.features.Features` from ``features.zarr``
-    through an LRU cache of ``cache`` images."""
+    through an LRU cache of ``cache`` images; a small store (at most ``preload_max_bytes`` of
+    keypoints, descriptors and scores) is read whole on opening instead."""
 
-    def __init__(self, path: Path, cache: int = 64) -> None:
+    def __init__(
+        self, path: Path, cache: int = 64, preload_max_bytes: int = PRELOAD_MAX_BYTES
+    ) -> None:
         from merg3r_flow.schemas.matching import FeaturesGroup
         from merg3r_flow.store import open_zarr
 
@@ -221,18 +256,27 @@ class FeatureStore:
         self.sizes = np.asarray(self.group["sizes"][:], np.int64)
         self.row = {int(i): n for n, i in enumerate(self.image_ids)}
         self._cache: LRU[Any] = LRU(self._load, cache)
+        names = ("keypoints", "descriptors", "scores")
+        arrays = {name: self.group[name] for name in names}
+        size = sum(int(np.prod(a.shape)) * a.dtype.itemsize for a in arrays.values())
+        self._whole: dict[str, np.ndarray] | None = (
+            {name: a[:] for name, a in arrays.items()} if size <= preload_max_bytes else None
+        )
 
     def __contains__(self, image_id: int) -> bool:
         return int(image_id) in self.row
 
-    def _load(self, image_id: int) -> Features:
-        n = self.row[image_id]
+    def _rows(self, name: str, image_id: int) -> Any:
+        n = self.row[int(image_id)]
         a, b = int(self.offsets[n]), int(self.offsets[n + 1])
-        w, h = (int(v) for v in self.sizes[n])
+        return (self._whole[name] if self._whole is not None else self.group[name])[a:b]
+
+    def _load(self, image_id: int) -> Features:
+        w, h = (int(v) for v in self.sizes[self.row[image_id]])
         return Features(
-            np.asarray(self.group["keypoints"][a:b], np.float32),
-            np.asarray(self.group["descriptors"][a:b], np.float32),
-            np.asarray(self.group["scores"][a:b], np.float32),
+            np.asarray(self._rows("keypoints", image_id), np.float32),
+            np.asarray(self._rows("descriptors", image_id), np.float32),
+            np.asarray(self._rows("scores", image_id), np.float32),
             (w, h),
         )
 
@@ -242,11 +286,8 @@ class FeatureStore:
 
     def keypoints(self, image_id: int) -> np.ndarray:
         """[K, 2] keypoints of an image (uncached read)."""
-        n = self.row[int(image_id)]
-        return np.asarray(self.group["keypoints"][self.offsets[n] : self.offsets[n + 1]])
+        return np.asarray(self._rows("keypoints", image_id), np.float32)
 
     def descriptors(self, image_id: int) -> np.ndarray:
         """[K, D] descriptors of an image (uncached read)."""
-        n = self.row[int(image_id)]
-        rows = self.group["descriptors"][self.offsets[n] : self.offsets[n + 1]]
-        return np.asarray(rows, np.float32)
+        return np.asarray(self._rows("descriptors", image_id), np.float32)

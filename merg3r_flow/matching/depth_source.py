@@ -36,12 +36,16 @@ class DepthSource:
         self.scale = {r["subset_id"]: r["scale"] for r in subsets if r["aligned"]}
         self.groups: dict[int, Any] = {}
         self.frame: dict[int, dict[int, int]] = {}
+        self.pred_from_orig: dict[int, np.ndarray] = {}  # [T, 2, 3] per subset, read once
         for unit_dir in unit_dirs(infer_dir, "infer-subset"):
             prediction = artifact_path(unit_dir, "infer-subset", "prediction")
             group, attrs = open_zarr(prediction, SubsetPredictionGroup)
             self.groups[attrs.subset_id] = group
             ids = np.asarray(group["image_ids"][:], np.int64)
             self.frame[attrs.subset_id] = {int(i): t for t, i in enumerate(ids)}
+            self.pred_from_orig[attrs.subset_id] = np.asarray(
+                group["pred_from_orig"][:], np.float64
+            )
         self.primary = {
             int(i): int(s) for i, s in zip(images.image_ids, images.primary_subset, strict=True)
         }
@@ -62,7 +66,7 @@ class DepthSource:
             return None  # a sparse-depth backend without depth here: epipolar verification
         return DepthView(
             depth=depth,
-            pred_from_orig=np.asarray(group["pred_from_orig"][t], np.float64),
+            pred_from_orig=self.pred_from_orig[s][t],
             depth_scale=float(self.scale[s]),
             confidence=np.asarray(group["confidence"][t], np.float32),
         )

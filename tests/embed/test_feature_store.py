@@ -10,7 +10,7 @@ from PIL import Image
 
 from merg3r_flow.config import execution_only, params_dict
 from merg3r_flow.errors import InputError
-from merg3r_flow.features import FeatureOptions
+from merg3r_flow.features import FeatureOptions, Features
 from merg3r_flow.features.store import FeatureStore, write_features
 
 pytest.importorskip("pycolmap")
@@ -50,6 +50,33 @@ def test_processes_write_the_features_of_one_process(tmp_path: Path) -> None:
         assert fa.image_size == fb.image_size == (256, 192)
 
 
+def test_this_process_extracts_while_the_spawned_ones_are_busy(tmp_path: Path) -> None:
+    """With ``local``, 3 workers = this process and 2 spawned: each image once, in order, the
+    features of one process; this process takes some images (the spawned ones take the first
+    two: it works while they import)."""
+    from merg3r_flow.features.registry import make_extractor
+    from merg3r_flow.features.store import extract_in_processes
+    from merg3r_flow.imageio import load_rgb
+
+    items = _images(tmp_path, 8)
+    options = FeatureOptions(name="sift", max_keypoints=300)
+    extractor = make_extractor(options)
+    mine: list[Path] = []
+
+    def local(path: Path) -> Features:
+        mine.append(path)
+        return extractor.extract(load_rgb(path))
+
+    paths = [p for _, p in items]
+    got = list(extract_in_processes(paths, options, 3, load_rgb, local=local))
+    assert 1 <= len(mine) <= 6 and paths[0] not in mine and paths[1] not in mine
+    assert len(got) == len(paths)
+    for path, feats in zip(paths, got, strict=True):
+        want = extractor.extract(load_rgb(path))
+        np.testing.assert_array_equal(feats.keypoints, want.keypoints)
+        np.testing.assert_array_equal(feats.descriptors, want.descriptors)
+
+
 def test_an_error_in_a_worker_is_raised_and_nothing_is_written(tmp_path: Path) -> None:
     items = _images(tmp_path, 3)
     items.insert(1, (99, tmp_path / "gone.png"))
@@ -67,3 +94,20 @@ def test_execution_only_parameters_are_not_recorded_or_hashed() -> None:
     assert params_dict(EmbedParams(num_workers=3)) == params_dict(EmbedParams())
     assert "num_workers" not in params_dict(EmbedParams())
     assert params_dict(EmbedParams(max_keypoints=100)) != params_dict(EmbedParams())
+
+
+def test_a_small_store_read_whole_gives_what_per_image_reads_give(tmp_path: Path) -> None:
+    items = _images(tmp_path, 3)
+    write_features(tmp_path / "f.zarr", items, FeatureOptions(name="sift", max_keypoints=200))
+    whole = FeatureStore(tmp_path / "f.zarr")
+    by_image = FeatureStore(tmp_path / "f.zarr", preload_max_bytes=0)
+    assert whole._whole is not None and by_image._whole is None
+    for image_id, _ in items:
+        a, b = whole.features(image_id), by_image.features(image_id)
+        assert len(a) > 0 and a.image_size == b.image_size
+        for x, y in ((a.keypoints, b.keypoints), (a.descriptors, b.descriptors)):
+            assert x.dtype == y.dtype == np.float32
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(a.scores, b.scores)
+        np.testing.assert_array_equal(whole.keypoints(image_id), by_image.keypoints(image_id))
+        np.testing.assert_array_equal(whole.descriptors(image_id), by_image.descriptors(image_id))

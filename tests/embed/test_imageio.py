@@ -38,6 +38,47 @@ def test_orientation_matches_pillow(tmp_path: Path, orientation: int) -> None:
     assert info.orientation == orientation
 
 
+def _png_with_late_exif(path: Path, image: np.ndarray, orientation: int) -> None:
+    """A PNG whose eXIf chunk comes after the pixel data (allowed by old writers)."""
+    import struct
+    import zlib
+
+    Image.fromarray(image).save(path)
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    payload = exif.tobytes()
+    data = path.read_bytes()
+    iend = data.rindex(b"IEND") - 4
+    chunk = struct.pack(">I", len(payload)) + b"eXIf" + payload
+    chunk += struct.pack(">I", zlib.crc32(chunk[4:]) & 0xFFFFFFFF)
+    path.write_bytes(data[:iend] + chunk + data[iend:])
+
+
+def test_png_exif_after_the_pixels_is_read_without_decoding(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from PIL import PngImagePlugin
+
+    from merg3r_flow.imageio import exif_camera
+
+    path = tmp_path / "late.png"
+    _png_with_late_exif(path, _rand(4, 7), 6)
+    expected = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"))
+    assert expected.shape[:2] == (7, 4)  # Pillow (decoding) finds the late chunk too
+    assert np.array_equal(load_rgb(path), expected)
+
+    def no_decode(self: object) -> None:
+        raise AssertionError("probing decoded the pixels")
+
+    monkeypatch.setattr(PngImagePlugin.PngImageFile, "load", no_decode)
+    info = probe_image(path)
+    assert (info.orientation, info.width, info.height) == (6, 4, 7)
+    assert exif_camera(path).make_model is None
+    plain = tmp_path / "plain.png"
+    Image.fromarray(_rand(4, 7)).save(plain)
+    assert probe_image(plain).orientation == 1
+
+
 def test_jpeg_exif_rotation_size_and_pixels(tmp_path: Path) -> None:
     # Stored 40 wide x 20 high, left half red, right half blue; orientation 6 = rotate 90 CW.
     a = np.zeros((20, 40, 3), np.uint8)

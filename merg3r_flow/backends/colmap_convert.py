@@ -178,7 +178,8 @@ class SparseModel:
         k1: [T] radial distortion of SIMPLE_RADIAL cameras (0 otherwise, NaN unregistered).
         points: [P, 3] triangulated points (world units of the reconstruction).
         point_conf: [P] confidence of each point (:func:`point_confidence`).
-        obs_frame: [M] subset position of each observation; ``obs_point`` [M] its point row.
+        obs_frame: [M] subset position of each observation; ``obs_point`` [M] its point row;
+            ``obs_keypoint`` [M] its keypoint index in the image (COLMAP's point2D index).
         mean_reprojection_error: mean reprojection error of the points (px).
     """
 
@@ -190,6 +191,7 @@ class SparseModel:
     point_conf: np.ndarray
     obs_frame: np.ndarray
     obs_point: np.ndarray
+    obs_keypoint: np.ndarray
     mean_reprojection_error: float
 
 
@@ -219,20 +221,23 @@ def read_sparse_model(
     errors: list[float] = []
     obs_frame: list[int] = []
     obs_point: list[int] = []
+    obs_keypoint: list[int] = []
     for point in rec.points3D.values():
-        frames = [
-            frame_of_image[el.image_id]
+        seen = [
+            (frame_of_image[el.image_id], int(el.point2D_idx))
             for el in point.track.elements
             if el.image_id in frame_of_image
         ]
-        if not frames:
+        if not seen:
             continue
+        frames = [f for f, _ in seen]
         row = len(xyz)
         xyz.append(np.asarray(point.xyz, np.float64))
         lengths.append(point.track.length())
         errors.append(float(point.error))
         obs_frame.extend(frames)
         obs_point.extend([row] * len(frames))
+        obs_keypoint.extend(k for _, k in seen)
     err = np.asarray(errors, np.float64)
     return SparseModel(
         registered=registered,
@@ -243,6 +248,7 @@ def read_sparse_model(
         point_conf=point_confidence(np.asarray(lengths), err, sigma_px),
         obs_frame=np.asarray(obs_frame, np.int64),
         obs_point=np.asarray(obs_point, np.int64),
+        obs_keypoint=np.asarray(obs_keypoint, np.int64),
         mean_reprojection_error=float(err.mean()) if len(err) else float("nan"),
     )
 

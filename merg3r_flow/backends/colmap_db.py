@@ -159,6 +159,25 @@ def write_pair_matches(
         db.close()
 
 
+def database_images(pycolmap: ModuleType, database: Path, names: Sequence[str]) -> DatabaseImages:
+    """The ids of the images named ``names`` (subset position order) in a database that
+    COLMAP's own extraction wrote."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        by_name = {im.name: im for im in db.read_all_images()}
+    finally:
+        db.close()
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise ValueError(f"database_images: {missing[:3]} are not in {database}")
+    rows = [by_name[n] for n in names]
+    return DatabaseImages(
+        list(names),
+        np.asarray([int(im.image_id) for im in rows], np.int64),
+        np.asarray([int(im.camera_id) for im in rows], np.int64),
+    )
+
+
 def read_verified_matches(
     pycolmap: ModuleType, database: Path, images: DatabaseImages, min_inliers: int
 ) -> dict[tuple[int, int], np.ndarray]:

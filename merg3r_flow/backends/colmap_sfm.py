@@ -13,8 +13,10 @@ a rerun sweeps what a killed run left):
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
    or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
 4. incremental or global (GLOMAP) mapping (``auto``, the default: incremental, then global
-   too if incremental left images out, see :func:`mapping_plan`);
-   the reconstruction with most registered images wins, images outside it are unregistered;
+   too if incremental left images out, see :func:`mapping_plan`); when a mapping splits the
+   subset into several models, those that the subset's verified matches tie to the largest by
+   a Sim(3) are joined to it (:mod:`merg3r_flow.backends.colmap_merge`); the joined model with
+   most registered images wins, images outside it are unregistered;
 5. conversion (:mod:`merg3r_flow.backends.colmap_convert`): poses, pinhole intrinsics at the
    prediction resolution and sparse z-depth/confidence maps from the triangulated points
    (each point observed by a frame is projected into its nearest pixel, the nearest depth wins;
@@ -34,6 +36,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Literal
@@ -49,6 +52,7 @@ from merg3r_flow.backends.base import (
     resize_crop_affine,
 )
 from merg3r_flow.backends.colmap_convert import (
+    SparseModel,
     compose_affine,
     invert_affine,
     prediction_layout,
@@ -59,11 +63,13 @@ from merg3r_flow.backends.colmap_convert import (
 )
 from merg3r_flow.backends.colmap_db import (
     DatabaseImages,
+    database_images,
     read_verified_matches,
     split_shared_camera,
     write_feature_database,
     write_pair_matches,
 )
+from merg3r_flow.backends.colmap_merge import MergeOptions, MergeRecord, merge_models
 from merg3r_flow.backends.colmap_pairs import select_pairs, write_pairs_file
 from merg3r_flow.errors import UserError
 from merg3r_flow.features.base import Features
@@ -149,6 +155,11 @@ class Options(BaseModel):
         description="reprojection error (px) at which a point's confidence drops to "
         "exp(-1/2) of that of an error-free point",
     )
+    merge: MergeOptions = Field(
+        default_factory=MergeOptions,
+        description="join the models a subset's mapping splits into, through the subset's "
+        "verified matches (merge.enabled; options of merg3r_flow.backends.colmap_merge)",
+    )
     dense: MvsOptions = Field(
         default_factory=MvsOptions,
         description="dense depth by CPU plane-sweep stereo between the sparse points "
@@ -201,8 +212,28 @@ def mapping_plan(option: str) -> tuple[tuple[str, ...], bool]:
     return ("incremental", "global"), True
 
 
-def _model_rank(rec: pycolmap.Reconstruction) -> tuple[int, int]:
-    return rec.num_reg_images(), rec.num_points3D()
+def describe_merge(mapper: str, records: list[MergeRecord], enabled: bool) -> str:
+    """One line on the models a mapping split a subset into and which of them were joined."""
+    sizes = ", ".join(str(r.images) for r in records)
+    head = f"{mapper} mapping built {len(records)} models ({sizes} images)"
+    if not enabled:
+        return f"{head}; the largest kept (merge.enabled: false)"
+    joined = [r for r in records if r.merged and r.correspondences]
+    left = [r for r in records if not r.merged]
+    parts = []
+    if joined:
+        parts.append(
+            f"{len(joined)} joined to the largest ("
+            + ", ".join(f"{r.inliers}/{r.correspondences}" for r in joined)
+            + " matched points agreeing)"
+        )
+    if left:
+        parts.append(
+            f"{len(left)} left out ("
+            + ", ".join(f"{r.inliers}/{r.correspondences}" for r in left)
+            + " agreeing; a frame of theirs stays unregistered here)"
+        )
+    return f"{head}: " + "; ".join(parts)
 
 
 def _pycolmap() -> ModuleType:
@@ -385,24 +416,44 @@ class Backend:
             f"{mappers[0]} mapping"
         )
         min_size = min(opt.min_model_size, t)  # two images are a model of a 2-image scene
-        rec, mapper = self._map_best(
-            pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset
-        )
-        if rec is None and single and guessed and opt.shared_camera == "auto" and t > 1:
+        index_of_name = {name: i for i, name in enumerate(names)}
+        merge_matches = verified
+
+        def assemble(
+            models: list[pycolmap.Reconstruction], mapper: str
+        ) -> tuple[SparseModel, list[MergeRecord]]:
+            nonlocal merge_matches
+            sparse = [
+                read_sparse_model(r, index_of_name, t, opt.confidence_sigma_px) for r in models
+            ]
+            if len(sparse) > 1 and opt.merge.enabled and merge_matches is None:
+                merge_matches = read_verified_matches(
+                    pycolmap, database, database_images(pycolmap, database, names),
+                    opt.min_num_inliers,
+                )  # fmt: skip
+            joined, records = merge_models(pycolmap, sparse, merge_matches or {}, opt.merge)
+            if len(records) > 1:
+                subset.say(describe_merge(mapper, records, opt.merge.enabled))
+            return joined, records
+
+        sparse, mapper, records = self._map_best(
+            pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset,
+            assemble,
+        )  # fmt: skip
+        if sparse is None and single and guessed and opt.shared_camera == "auto" and t > 1:
             subset.say("no model with one shared camera; one camera per image")
             split_shared_camera(pycolmap, database)
             single = False
-            rec, mapper = self._map_best(
-                pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset
-            )
+            sparse, mapper, records = self._map_best(
+                pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset,
+                assemble,
+            )  # fmt: skip
             mapper = f"{mapper}, per-image cameras"
-        if rec is None:
+        if sparse is None:
             reason = f"{mapper} mapping built no model of {min_size} or more images"
             empty = self._empty(t, h, w, pred_from_orig, reason)
             empty.matches = handed_on
             return empty
-        index_of_name = {name: i for i, name in enumerate(names)}
-        sparse = read_sparse_model(rec, index_of_name, t, opt.confidence_sigma_px)
         reg = sparse.registered
         pred_from_sfm = compose_affine(pred_from_orig, invert_affine(sfm_from_orig))
         K_pred = np.full((t, 3, 3), np.nan)
@@ -452,6 +503,8 @@ class Backend:
                 "cameras": 1 if single else t,
                 "exif_focal_priors": int(num_priors),
                 "mapper": mapper,
+                "models_built": len(records),
+                "models_joined": sum(r.merged for r in records) - 1,
                 "features": extractor,
                 "k1_max_abs": float(np.max(np.abs(k1))),
                 "k1_max_disp_px": float(np.max(disp_px)),
@@ -473,27 +526,35 @@ class Backend:
         until_complete: bool,
         min_size: int,
         subset: SubsetInput,
-    ) -> tuple[pycolmap.Reconstruction | None, str]:
-        """Run ``mappers`` in order (see :func:`mapping_plan`) and keep the model with the most
-        registered images (then points; the earlier mapper on a tie). The next mapper runs when
-        none built a model of ``min_size`` images, or, with ``until_complete``, while the best
-        one leaves images of the subset unregistered.
+        assemble: Callable[
+            [list[pycolmap.Reconstruction], str], tuple[SparseModel, list[MergeRecord]]
+        ],
+    ) -> tuple[SparseModel | None, str, list[MergeRecord]]:
+        """Run ``mappers`` in order (see :func:`mapping_plan`); each run's models of
+        ``min_size`` images or more are joined by ``assemble`` (see
+        :mod:`~merg3r_flow.backends.colmap_merge`), and the joined model with the most
+        registered images is kept (then points; the earlier mapper on a tie). The next mapper
+        runs when none built a model, or, with ``until_complete``, while the best one leaves
+        images of the subset unregistered.
 
         Returns:
-            the model (None: none of ``min_size`` images) and what built it ("incremental",
-            "global", "global, after incremental" when an earlier mapper's model was worse).
+            the model (None: none of ``min_size`` images), what built it ("incremental",
+            "global", "global, after incremental" when an earlier mapper's model was worse),
+            and the fate of each model that run built.
         """
         t = len(subset)
-        best: pycolmap.Reconstruction | None = None
+        best: SparseModel | None = None
+        best_rank = (0, 0)
+        records: list[MergeRecord] = []
         label = " then ".join(mappers)  # what was tried, if nothing is built
         for k, mapper in enumerate(mappers):
-            if best is not None and (not until_complete or best.num_reg_images() >= t):
+            if best is not None and (not until_complete or best_rank[0] >= t):
                 break
             if k > 0:
                 subset.say(
                     f"{mappers[k - 1]} mapping built no model; {mapper} mapping"
                     if best is None
-                    else f"{mappers[k - 1]} mapping registered {best.num_reg_images()} of {t} "
+                    else f"{mappers[k - 1]} mapping registered {best_rank[0]} of {t} "
                     f"images; {mapper} mapping too"
                 )
             shutil.rmtree(out_dir, ignore_errors=True)
@@ -502,11 +563,12 @@ class Backend:
             built = [r for r in models.values() if r.num_reg_images() >= min_size]
             if not built:
                 continue
-            candidate = max(built, key=_model_rank)
-            if best is None or _model_rank(candidate) > _model_rank(best):
-                best = candidate
+            candidate, fates = assemble(built, mapper)
+            rank = (int(candidate.registered.sum()), len(candidate.points))
+            if best is None or rank > best_rank:
+                best, best_rank, records = candidate, rank, fates
                 label = mapper if k == 0 else f"{mapper}, after {', '.join(mappers[:k])}"
-        return best, label
+        return best, label, records
 
     def _map(
         self,

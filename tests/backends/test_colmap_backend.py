@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,6 +28,7 @@ from merg3r_flow.backends.colmap_convert import (  # noqa: E402
     splat_sparse_depth,
     transfer_intrinsics,
 )
+from merg3r_flow.backends.colmap_merge import MergeRecord  # noqa: E402
 from merg3r_flow.backends.colmap_pairs import (  # noqa: E402
     exhaustive_pairs,
     retrieval_pairs,
@@ -247,7 +250,8 @@ def test_sparse_depth_lands_where_the_distorted_camera_sees_the_point() -> None:
     model = SparseModel(
         registered=np.array([True]), cam_from_world=np.eye(3, 4)[None], K_sfm=K[None],
         k1=np.array([0.4]), points=np.repeat(X, 1, axis=0), point_conf=np.array([0.5]),
-        obs_frame=np.array([0]), obs_point=np.array([0]), mean_reprojection_error=0.1,
+        obs_frame=np.array([0]), obs_point=np.array([0]), obs_keypoint=np.array([0]),
+        mean_reprojection_error=0.1,
     )  # fmt: skip
     depth, _conf = sparse_depth_maps(model, K[None], 80, 100)
     d = 1 + 0.4 * 0.0325
@@ -493,15 +497,24 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
         spec = built[mapper]
         return {} if spec is None else {0: _FakeModel(*spec), 1: _FakeModel(2, 10_000)}
 
+    def assemble(models: list[_FakeModel], mapper: str) -> tuple[Any, list[MergeRecord]]:
+        assert all(m.registered >= 3 for m in models)  # min_size: the 2-image one never comes
+        best = max(models, key=lambda m: (m.registered, m.points))
+        reg = np.arange(10) < best.registered
+        joined = SimpleNamespace(registered=reg, points=np.zeros((best.points, 3)))
+        return joined, [MergeRecord(m.registered, 0, 0, m is best) for m in models]
+
     backend = Backend(Options(mapper=option))
     mappers, until_complete = mapping_plan(option)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Backend, "_map", fake_map)
-        rec, mapper = backend._map_best(
-            None, tmp_path / "db", tmp_path, tmp_path / "out", mappers, until_complete, 3, subset
-        )
+        rec, mapper, records = backend._map_best(
+            None, tmp_path / "db", tmp_path, tmp_path / "out", mappers, until_complete, 3, subset,
+            assemble,
+        )  # fmt: skip
     assert calls == ran
-    assert (None if rec is None else rec.num_points3D()) == kept
+    assert (None if rec is None else len(rec.points)) == kept
+    assert len(records) == (0 if rec is None else 1)
     assert mapper == label
     assert len(said) == len(ran) - 1  # one line for each mapper after the first
 

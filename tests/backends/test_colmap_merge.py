@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -151,3 +153,30 @@ def test_an_image_registered_in_both_models_links_them_and_keeps_the_first_pose(
         assert _pose_error(joined.cam_from_world[k], cams[k]) < 1e-6
     assert len(joined.obs_point) == 9 * 400
     assert join(a, b, identity).registered.sum() == T
+
+
+def test_database_images_reads_back_what_was_written(tmp_path: Path) -> None:
+    """The ids by name that the merge reads from a database COLMAP filled itself (features:
+    sift), checked on one the feature import wrote."""
+    from merg3r_flow.backends.colmap_db import database_images, write_feature_database
+    from merg3r_flow.features.base import Features
+
+    rng = np.random.default_rng(0)
+    feats = [
+        Features(
+            rng.uniform(0, 60, (20, 2)).astype(np.float32),
+            rng.uniform(0, 1, (20, 128)).astype(np.float32),
+            np.ones(20, np.float32),
+            (64, 48),
+        )
+        for _ in range(3)
+    ]
+    db = tmp_path / "database.db"
+    written = write_feature_database(pycolmap, db, feats, "SIMPLE_RADIAL", False, True)
+    names = written.names[::-1]
+    read = database_images(pycolmap, db, names)
+    assert read.names == names
+    np.testing.assert_array_equal(read.image_ids, written.image_ids[::-1])
+    np.testing.assert_array_equal(read.camera_ids, written.camera_ids[::-1])
+    with pytest.raises(ValueError, match="not in"):
+        database_images(pycolmap, db, ["missing.png"])

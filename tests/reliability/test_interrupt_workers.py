@@ -47,11 +47,11 @@ def _processes_tagged(tag: str) -> list[int]:
 
 @pytest.fixture(scope="module")
 def images(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """40 noise images at 640 x 480: SIFT keeps its full budget, about 0.5 s each."""
+    """20 noise images at 640 x 480: SIFT keeps its full budget, about 1.5 s each."""
     root = tmp_path_factory.mktemp("noise") / "images"
     root.mkdir()
     rng = np.random.default_rng(0)
-    for i in range(40):
+    for i in range(20):
         small = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
         Image.fromarray(small).resize((640, 480), Image.BILINEAR).save(root / f"{i:03d}.png")
     return root
@@ -67,16 +67,18 @@ def test_interrupting_parallel_extraction(
     env = {**os.environ, "MERG3R_TEST_TAG": tag, "MERG3R_PROGRESS_SECONDS": "0.2"}
     argv = [
         str(EXE), "embed", str(ws), "--images", str(images), "--features", "sift",
-        "--descriptor", "histogram", "--num-workers", "2",
+        "--descriptor", "histogram", "--num-workers", "3",
     ]  # fmt: skip
     proc = subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         start_new_session=True, preexec_fn=_default_signals,
     )  # fmt: skip
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(_processes_tagged(tag)) < 3:
-        time.sleep(0.05)  # the run and its two extraction processes
-    assert len(_processes_tagged(tag)) >= 3, "the extraction processes never started"
+    # 3 workers: the run extracts too, with two spawned extraction processes (and
+    # multiprocessing's resource tracker)
+    while time.monotonic() < deadline and len(_processes_tagged(tag)) < 4:
+        time.sleep(0.05)
+    assert len(_processes_tagged(tag)) >= 4, "the extraction processes never started"
     time.sleep(wait)  # 0: the workers are still importing; 1 s: inside the extraction
     os.killpg(proc.pid, sig)  # the whole group: a terminal's Ctrl-C, SLURM's SIGTERM
     out, err = proc.communicate(timeout=60)

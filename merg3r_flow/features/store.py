@@ -92,60 +92,37 @@ def extract_in_processes(
     options: FeatureOptions,
     workers: int,
     load: Callable[[Path], np.ndarray],
-    local: Callable[[Path], Features] | None = None,
 ) -> Iterator[Features]:
-    """Each image's features, in ``paths`` order, extracted by ``workers`` at once.
-
-    With ``local`` (this process's own extractor: image file -> features) this process is one
-    of the ``workers`` and ``workers - 1`` processes are spawned: it extracts an image itself
-    whenever each spawned one has two queued, so no core waits while they start (each imports
-    pycolmap and numpy before its first image: about 0.7 s). Without it, ``workers`` processes
-    are spawned. Each builds its extractor once; at most ``2 * workers`` images are in flight,
-    so memory stays bounded whatever N. ``load`` must be picklable (a module-level function).
-    An error in a worker is raised here, for the image it happened on."""
+    """Each image's features, in ``paths`` order, extracted by ``workers`` spawned processes
+    (each builds its extractor once); at most two images per worker are in flight, so memory
+    stays bounded whatever N. ``load`` must be picklable (a module-level function). An error in
+    a worker is raised here, for the image it happened on."""
     import multiprocessing
     from concurrent.futures import Future, ProcessPoolExecutor
 
-    spawned = workers - 1 if local is not None else workers
-    if spawned < 1:
-        if local is None:
-            raise ValueError("extract_in_processes: no worker")
-        yield from (local(p) for p in paths)
-        return
     pool = ProcessPoolExecutor(
-        spawned,
+        workers,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_worker,
         initargs=(options, load),
     )
-    slots: deque[Future[Features] | Features] = deque()
-
-    def ready(slot: Future[Features] | Features) -> bool:
-        return not isinstance(slot, Future) or slot.done()
-
-    def value(slot: Future[Features] | Features) -> Features:
-        return slot.result() if isinstance(slot, Future) else slot
-
+    pending: deque[Future[Features]] = deque()
     todo = iter(paths)
     try:
         # the pool starts a process on each of the first submits: they start with SIGINT and
         # SIGTERM blocked (the mask is inherited through exec), so a Ctrl-C while a worker is
         # still importing prints nothing there; the parent handles one as soon as they exist
         with _signals_held():
-            for path in itertools.islice(todo, spawned):
-                slots.append(pool.submit(_extract_one, path))
+            for path in itertools.islice(todo, workers):
+                pending.append(pool.submit(_extract_one, path))
         for path in todo:
-            queued = sum(1 for s in slots if isinstance(s, Future) and not s.done())
-            if local is None or queued < 2 * spawned:
-                slots.append(pool.submit(_extract_one, path))
-            else:
-                slots.append(local(path))
-            while slots and (ready(slots[0]) or len(slots) >= 2 * workers):
-                yield value(slots.popleft())
-        while slots:
-            yield value(slots.popleft())
+            pending.append(pool.submit(_extract_one, path))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
     finally:
-        pool.shutdown(wait=not slots, cancel_futures=True)
+        pool.shutdown(wait=not pending, cancel_futures=True)
 
 
 def write_features(
@@ -167,9 +144,12 @@ def write_features(
         progress: called as ``progress(done, total)`` after each image.
         load: image file -> RGB uint8 [H, W, 3] (default: EXIF-oriented, alpha composited);
             with ``workers`` > 1 it must be picklable.
-        workers: images extracted at once, for an extractor that gains from processes
-            (``parallel_processes``: SIFT, one thread per image): this process and
-            ``workers - 1`` spawned ones; the features are the same whatever the count.
+        workers: processes extracting at once, for an extractor that gains from them
+            (``parallel_processes``: SIFT, one thread per image); the features are the same
+            whatever the count. This process only waits meanwhile: its extracting too was
+            tried and starved the spawned ones (COLMAP's SIFT holds the GIL, so the pool's
+            threads could neither feed a worker nor take its result; fountain_p11's embed
+            went from 17 to 24 s).
 
     Returns:
         (total keypoints, device the extractor ran on).
@@ -210,11 +190,7 @@ def write_features(
 
         if workers > 1 and len(items) > 1 and getattr(extractor, "parallel_processes", False):
             extracted: Iterator[Features] = extract_in_processes(
-                [p for _, p in items],
-                options,
-                min(workers, len(items)),
-                load,
-                local=lambda p: extractor.extract(load(p)),
+                [p for _, p in items], options, min(workers, len(items)), load
             )
         else:
             extracted = (extractor.extract(load(p)) for _, p in items)

@@ -10,7 +10,7 @@ from PIL import Image
 
 from merg3r_flow.config import execution_only, params_dict
 from merg3r_flow.errors import InputError
-from merg3r_flow.features import FeatureOptions, Features
+from merg3r_flow.features import FeatureOptions
 from merg3r_flow.features.store import FeatureStore, write_features
 
 pytest.importorskip("pycolmap")
@@ -48,33 +48,6 @@ def test_processes_write_the_features_of_one_process(tmp_path: Path) -> None:
         np.testing.assert_array_equal(fa.keypoints, fb.keypoints)
         np.testing.assert_array_equal(fa.descriptors, fb.descriptors)
         assert fa.image_size == fb.image_size == (256, 192)
-
-
-def test_this_process_extracts_while_the_spawned_ones_are_busy(tmp_path: Path) -> None:
-    """With ``local``, 3 workers = this process and 2 spawned: each image once, in order, the
-    features of one process; this process takes some images (the spawned ones take the first
-    two: it works while they import)."""
-    from merg3r_flow.features.registry import make_extractor
-    from merg3r_flow.features.store import extract_in_processes
-    from merg3r_flow.imageio import load_rgb
-
-    items = _images(tmp_path, 8)
-    options = FeatureOptions(name="sift", max_keypoints=300)
-    extractor = make_extractor(options)
-    mine: list[Path] = []
-
-    def local(path: Path) -> Features:
-        mine.append(path)
-        return extractor.extract(load_rgb(path))
-
-    paths = [p for _, p in items]
-    got = list(extract_in_processes(paths, options, 3, load_rgb, local=local))
-    assert 1 <= len(mine) <= 6 and paths[0] not in mine and paths[1] not in mine
-    assert len(got) == len(paths)
-    for path, feats in zip(paths, got, strict=True):
-        want = extractor.extract(load_rgb(path))
-        np.testing.assert_array_equal(feats.keypoints, want.keypoints)
-        np.testing.assert_array_equal(feats.descriptors, want.descriptors)
 
 
 def test_an_error_in_a_worker_is_raised_and_nothing_is_written(tmp_path: Path) -> None:

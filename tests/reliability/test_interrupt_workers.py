@@ -67,18 +67,16 @@ def test_interrupting_parallel_extraction(
     env = {**os.environ, "MERG3R_TEST_TAG": tag, "MERG3R_PROGRESS_SECONDS": "0.2"}
     argv = [
         str(EXE), "embed", str(ws), "--images", str(images), "--features", "sift",
-        "--descriptor", "histogram", "--num-workers", "3",
+        "--descriptor", "histogram", "--num-workers", "2",
     ]  # fmt: skip
     proc = subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         start_new_session=True, preexec_fn=_default_signals,
     )  # fmt: skip
     deadline = time.monotonic() + 60
-    # 3 workers: the run extracts too, with two spawned extraction processes (and
-    # multiprocessing's resource tracker)
-    while time.monotonic() < deadline and len(_processes_tagged(tag)) < 4:
-        time.sleep(0.05)
-    assert len(_processes_tagged(tag)) >= 4, "the extraction processes never started"
+    while time.monotonic() < deadline and len(_processes_tagged(tag)) < 3:
+        time.sleep(0.05)  # the run and its two extraction processes
+    assert len(_processes_tagged(tag)) >= 3, "the extraction processes never started"
     time.sleep(wait)  # 0: the workers are still importing; 1 s: inside the extraction
     os.killpg(proc.pid, sig)  # the whole group: a terminal's Ctrl-C, SLURM's SIGTERM
     out, err = proc.communicate(timeout=60)

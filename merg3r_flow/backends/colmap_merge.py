@@ -121,8 +121,19 @@ def correspondences(
         ``(X_a, X_b)``, each [C, 3]: one row per distinct pair of points (a's, b's) joined by
         at least one match, or by one keypoint of an image that both registered.
     """
-    fi, ki, fj, kj = _all_matches(matches)
-    seen_a, seen_b = _observed(a), _observed(b)
+    return _correspondences(a, _observed(a), b, _all_matches(matches))
+
+
+def _correspondences(
+    a: SparseModel,
+    seen_a: tuple[np.ndarray, np.ndarray],
+    b: SparseModel,
+    flat: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`correspondences` from ``a``'s :func:`_observed` and the :func:`_all_matches`
+    (both computed once by :func:`merge_models` for all the candidates of a round)."""
+    fi, ki, fj, kj = flat
+    seen_b = _observed(b)
     ra = np.concatenate(
         [
             _point_of(seen_a, fi, ki),
@@ -199,6 +210,11 @@ def join(a: SparseModel, b: SparseModel, a_from_b: Sim3) -> SparseModel:
     )
 
 
+def model_rank(model: SparseModel) -> tuple[int, int]:
+    """How models compare: registered images, then points (the larger is the better)."""
+    return int(model.registered.sum()), len(model.points)
+
+
 def merge_models(
     pycolmap: ModuleType,
     models: Sequence[SparseModel],
@@ -214,15 +230,17 @@ def merge_models(
     if not models:
         raise ValueError("merge_models: no model")
     sizes = [int(m.registered.sum()) for m in models]
-    first = max(range(len(models)), key=lambda k: (sizes[k], len(models[k].points)))
+    first = max(range(len(models)), key=lambda k: model_rank(models[k]))
     joined = models[first]
     records: dict[int, MergeRecord] = {first: MergeRecord(sizes[first], 0, 0, True)}
     left = [k for k in range(len(models)) if k != first]
-    while left and options.enabled:
+    flat = _all_matches(matches) if left and options.enabled else None
+    while left and flat is not None:
         unit = typical_distance(joined)
+        seen = _observed(joined)
         tried: list[tuple[int, int, int, Sim3 | None]] = []
         for k in left:
-            X_a, X_b = correspondences(joined, models[k], matches)
+            X_a, X_b = _correspondences(joined, seen, models[k], flat)
             sim, inliers = (
                 fit_a_from_b(pycolmap, X_a, X_b, options.max_error * unit)
                 if unit > 0

@@ -69,7 +69,12 @@ from merg3r_flow.backends.colmap_db import (
     write_feature_database,
     write_pair_matches,
 )
-from merg3r_flow.backends.colmap_merge import MergeOptions, MergeRecord, merge_models
+from merg3r_flow.backends.colmap_merge import (
+    MergeOptions,
+    MergeRecord,
+    merge_models,
+    model_rank,
+)
 from merg3r_flow.backends.colmap_pairs import select_pairs, write_pairs_file
 from merg3r_flow.errors import UserError
 from merg3r_flow.features.base import Features
@@ -564,7 +569,7 @@ class Backend:
             if not built:
                 continue
             candidate, fates = assemble(built, mapper)
-            rank = (int(candidate.registered.sum()), len(candidate.points))
+            rank = model_rank(candidate)
             if best is None or rank > best_rank:
                 best, best_rank, records = candidate, rank, fates
                 label = mapper if k == 0 else f"{mapper}, after {', '.join(mappers[:k])}"

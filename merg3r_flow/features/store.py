@@ -245,7 +245,9 @@ class FeatureStore:
     def _rows(self, name: str, image_id: int) -> Any:
         n = self.row[int(image_id)]
         a, b = int(self.offsets[n]), int(self.offsets[n + 1])
-        return (self._whole[name] if self._whole is not None else self.group[name])[a:b]
+        if self._whole is None:
+            return self.group[name][a:b]
+        return self._whole[name][a:b].copy()  # the caller's own, as a zarr read is
 
     def _load(self, image_id: int) -> Features:
         w, h = (int(v) for v in self.sizes[self.row[image_id]])

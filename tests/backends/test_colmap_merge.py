@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -180,3 +181,35 @@ def test_database_images_reads_back_what_was_written(tmp_path: Path) -> None:
     np.testing.assert_array_equal(read.camera_ids, written.camera_ids[::-1])
     with pytest.raises(ValueError, match="not in"):
         database_images(pycolmap, db, ["missing.png"])
+
+
+def test_max_error_is_relative_to_the_joined_models_distances() -> None:
+    """Correspondences 1% of the scene off: inliers at the default 2%, none at 0.1%."""
+    cams, points = _scene(4)
+    identity = (1.0, np.eye(3), np.zeros(3))
+    a = _model(cams, points, [0, 1, 2, 3, 4], identity)
+    b = _model(cams, points, [5, 6, 7], identity)
+    unit = typical_distance(a)
+    noise = np.random.default_rng(1).normal(size=b.points.shape)
+    b = replace(b, points=b.points + 0.01 * unit * noise / np.linalg.norm(noise, axis=1)[:, None])
+    matches = _matches([(4, 5)], 300)
+    _, records = merge_models(pycolmap, [a, b], matches, MergeOptions())
+    assert records[1].merged and records[1].inliers >= 0.9 * 300
+    _, records = merge_models(pycolmap, [a, b], matches, MergeOptions(max_error=0.001))
+    assert not records[1].merged
+
+
+def test_the_merge_line_says_what_joined_and_what_was_left() -> None:
+    from merg3r_flow.backends.colmap_merge import MergeRecord
+    from merg3r_flow.backends.colmap_sfm import describe_merge
+
+    records = [
+        MergeRecord(15, 0, 0, True),
+        MergeRecord(4, 23, 23, True),
+        MergeRecord(3, 2, 0, False),
+    ]
+    line = describe_merge("incremental", records, True)
+    assert line.startswith("incremental mapping built 3 models (15, 4, 3 images): ")
+    assert "1 joined to the largest (23/23" in line and "1 left out (0/2" in line
+    off = describe_merge("global", records[:1] + records[2:], False)
+    assert off.endswith("the largest kept (merge.enabled: false)")

@@ -16,6 +16,14 @@ For every scene, in this one script (so the numbers are ratios from one run on o
 - ``colmap-incremental``: the same features and matches, ``pycolmap.incremental_mapping``.
 - ``colmap-global-ourpairs``: COLMAP SIFT and global mapping, but matching only the candidate
   pairs of our ``match`` stage (``W/match/pairs.parquet`` of the ``ours`` run, so it needs it).
+- optional ``colmap-bound``: a lower bound on the time of both COLMAP pipelines above, for
+  scenes where their exhaustive matching does not fit a session (about 75 ms per pair of
+  8,192-feature 640x480 images on 2 cores: 2.6 hours at 500 images): SIFT extraction of every
+  image (measured), plus exhaustive matching of ``--colmap-sample-images`` images drawn at
+  random (measured, the same ``match_exhaustive`` call) scaled by the ratio of the scene's pairs
+  to the sample's; no mapping (its time counts as zero). Random images give on average the
+  scene's share of overlapping pairs, so the matching part is an estimate and the whole a lower
+  bound of what COLMAP global or incremental would take. No accuracy: nothing is mapped.
 - optional ``ours-split``: ours with ``subset_size = max(8, min(100, N // 3 + 4))`` (the
   rule of ``merg3r demo``), so that small scenes are split too and align runs across subsets;
   a scene spec ending in ``@T`` (``fox@25``) sets that subset size instead.
@@ -66,7 +74,7 @@ RESULTS = REPO / "benchmarks" / "results" / "bench_peers.json"
 MIB = 2**20
 PEERS = ["ours", "colmap-global", "colmap-incremental", "colmap-global-ourpairs"]
 #: optional: ours with the demo's subset rule (small scenes split into about three subsets)
-EXTRA_PEERS = ["ours-split"]
+EXTRA_PEERS = ["ours-split", "colmap-bound"]
 QUICK_SCENES = ["temple_ring", "fountain_p11", "synth:room:100:160x120"]
 FULL_SCENES = [
     "temple_ring",
@@ -251,9 +259,11 @@ def run_colmap(
     variants: list[str],
     threads: int,
     pairs: list[tuple[str, str]] | None,
+    sample_images: int = 64,
 ) -> list[dict[str, Any]]:
     """The COLMAP ``variants`` of one scene in one fresh worker process, each scored by
-    ``merg3r eval``; one row per variant.
+    ``merg3r eval``; one row per variant (``colmap-bound``: a time only, see the module
+    docstring; ``sample_images``: the size of its random sample).
 
     SIFT extraction runs once; exhaustive matching once for ``colmap-global`` and
     ``colmap-incremental`` (on a copy of the database holding the features), matching of our
@@ -268,6 +278,7 @@ def run_colmap(
         "variants": variants,
         "threads": threads,
         "pairs": pairs,
+        "sample_images": sample_images,
     }
     (out / "job.json").write_text(json.dumps(job))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out / "job.json")]
@@ -277,6 +288,19 @@ def run_colmap(
     for variant in variants:
         v = res["variants"][variant]
         stages = {k: res["stages"][k] for k in v["stages"]}
+        if variant == "colmap-bound":
+            rows.append(
+                {
+                    "method": variant,
+                    "bound": True,
+                    "settings": {"num_threads": threads, **v["sample"]},
+                    "total_s": v["total_s"],
+                    "peak_mib": max(st["peak_mib"] for st in stages.values()),
+                    "worker_peak_mib": round(peak / MIB, 1),
+                    "stages": stages,
+                }
+            )
+            continue
         row: dict[str, Any] = {
             "method": variant,
             "settings": {
@@ -376,7 +400,19 @@ def colmap_worker(job_path: Path) -> None:
         record("match-ourpairs", mon)
         databases["ourpairs"] = (db, len(job["pairs"]))
     result: dict[str, Any] = {"stages": stages, "variants": {}}
-    for variant in variants:
+    if "colmap-bound" in variants:
+        result["variants"]["colmap-bound"] = _colmap_bound(
+            out,
+            image_dir,
+            names,
+            int(job["sample_images"]),
+            extraction,
+            matching,
+            verification,
+            stages,
+            record,
+        )
+    for variant in (v for v in variants if v != "colmap-bound"):
         mapper = "incremental" if variant == "colmap-incremental" else "global"
         matched = "ourpairs" if variant == "colmap-global-ourpairs" else "exhaustive"
         db, num_pairs = databases[matched]
@@ -424,6 +460,61 @@ def colmap_worker(job_path: Path) -> None:
     (out / "result.json").write_text(json.dumps(result, indent=1))
 
 
+def _colmap_bound(
+    out: Path,
+    image_dir: Path,
+    names: list[str],
+    sample_images: int,
+    extraction: Any,
+    matching: Any,
+    verification: Any,
+    stages: dict[str, dict[str, float]],
+    record: Any,
+) -> dict[str, Any]:
+    """``colmap-bound`` (see the module docstring): exhaustive matching of a random sample of
+    the images (their features extracted again, untimed, into a database of their own), its
+    time scaled to all pairs, plus the measured extraction of every image."""
+    import numpy as np
+    import pycolmap
+
+    from merg3r_flow.resources import ResourceMonitor
+
+    m = min(len(names), sample_images)
+    rng = np.random.default_rng(0)
+    sample = sorted(names[i] for i in rng.choice(len(names), m, replace=False))
+    db = out / "sample.db"
+    db.unlink(missing_ok=True)
+    pycolmap.extract_features(
+        db,
+        image_dir,
+        image_names=sample,
+        camera_mode=pycolmap.CameraMode.AUTO,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    with ResourceMonitor() as mon:
+        pycolmap.match_exhaustive(
+            db,
+            matching_options=matching,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
+    record("match-exhaustive-sample", mon)
+    sample_pairs = m * (m - 1) // 2
+    all_pairs = len(names) * (len(names) - 1) // 2
+    match_s = stages["match-exhaustive-sample"]["s"] * all_pairs / max(sample_pairs, 1)
+    return {
+        "stages": ["extract", "match-exhaustive-sample"],
+        "sample": {
+            "sample_images": m,
+            "sample_pairs": sample_pairs,
+            "num_pairs": all_pairs,
+            "match_exhaustive_estimate_s": round(match_s, 1),
+        },
+        "total_s": round(stages["extract"]["s"] + match_s, 1),
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # tables
 
@@ -444,9 +535,13 @@ def run_scene(
     peers: list[str],
     threads: int,
     size: int | None = None,
+    sample_images: int = 64,
+    save: Any = None,
 ) -> list[dict[str, Any]]:
     """Every requested peer on one scene; failures become rows with an ``error``.
-    ``size``: the subset size of ``ours-split`` (None: the demo's rule)."""
+    ``size``: the subset size of ``ours-split`` (None: the demo's rule); ``sample_images``: that
+    of ``colmap-bound``; ``save(rows)`` is called after each of our runs (a long scene keeps
+    them when the COLMAP worker after them is stopped)."""
     base: dict[str, Any] = {"scene": label, "images": n}
     rows: list[dict[str, Any]] = []
     pairs = None
@@ -458,6 +553,8 @@ def run_scene(
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
             rows.append({**base, "method": "ours", "error": str(exc).splitlines()[0]})
+        if save is not None:
+            save(rows)
     if "ours-split" in peers:
         ws = root / "ours-split"
         try:
@@ -466,13 +563,18 @@ def run_scene(
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
             rows.append({**base, "method": "ours-split", "error": str(exc).splitlines()[0]})
+        if save is not None:
+            save(rows)
     variants = [p for p in peers if p not in ("ours", "ours-split")]
     if pairs is None and "colmap-global-ourpairs" in variants:
         variants.remove("colmap-global-ourpairs")
         rows.append({**base, "method": "colmap-global-ourpairs", "error": "needs the 'ours' run"})
     if variants:
         try:
-            rows.extend({**base, **r} for r in run_colmap(data, root, variants, threads, pairs))
+            rows.extend(
+                {**base, **r}
+                for r in run_colmap(data, root, variants, threads, pairs, sample_images)
+            )
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
             rows.extend({**base, "method": v, "error": str(exc).splitlines()[0]} for v in variants)
@@ -489,12 +591,27 @@ def print_tables(rows: list[dict[str, Any]]) -> str:
         "| total s | peak MiB | s vs COLMAP global |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    # the time to divide by: COLMAP global's, else its lower bound (the ratio is then a bound)
+    bound = {r["scene"]: r["total_s"] for r in rows if r.get("bound") and "error" not in r}
     glob = {r["scene"]: r["total_s"] for r in rows if r["method"] == "colmap-global"}
     for r in rows:
         if "error" in r:
             lines.append(f"| {r['scene']} | {r['method']} | failed: {r['error'][:80]} |")
             continue
-        ratio = r["total_s"] / glob[r["scene"]] if r["scene"] in glob else None
+        if r.get("bound"):
+            st = r["settings"]
+            lines.append(
+                f"| {r['scene']} | {r['method']} | - (no mapping) | - | - | - | - | - | "
+                f">= {r['total_s']:.1f} (matching estimated from {st['sample_pairs']:,} of "
+                f"{st['num_pairs']:,} pairs) | {r['peak_mib']:.0f} | - |"
+            )
+            continue
+        if r["scene"] in glob:
+            ratio: Any = r["total_s"] / glob[r["scene"]]
+        elif r["scene"] in bound:
+            ratio = f"<= {r['total_s'] / bound[r['scene']]:.3g} (bound)"
+        else:
+            ratio = None
         pts = (
             f"{_fmt(r.get('accuracy'), 3)} / {_fmt(r.get('completion'), 3)}"
             if r.get("accuracy") is not None
@@ -526,6 +643,12 @@ def main() -> None:
     parser.add_argument(
         "--colmap-threads", type=int, default=-1, help="COLMAP num_threads (-1: all cores)"
     )
+    parser.add_argument(
+        "--colmap-sample-images",
+        type=int,
+        default=64,
+        help="colmap-bound: images drawn at random and matched exhaustively (default 64)",
+    )
     parser.add_argument("--keep", type=Path, default=None, help="keep workspaces in DIR")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument(
@@ -556,14 +679,30 @@ def main() -> None:
                 continue
             key = full_spec.replace(":", "_").replace("/", "_").replace("@", "_T")
             load = [round(v, 2) for v in os.getloadavg()]
-            new = run_scene(label, data, n, root / key, todo, args.colmap_threads, size)
-            for r in new:
-                r["load_at_start"] = load  # 1, 5, 15 min load averages when the scene began
-                if size is not None and r["method"] == "ours-split":
-                    r["subset_size"] = size
+
+            def save(
+                new: list[dict[str, Any]], load: list[float] = load, size: int | None = size
+            ) -> None:
+                # after every run: a crash or a stop keeps what finished (rerun with --resume)
+                for r in new:
+                    r["load_at_start"] = load  # 1, 5, 15 min load averages at the scene's start
+                    if size is not None and r["method"] == "ours-split":
+                        r["subset_size"] = size
+                write_results(args.out, args, skip=("worker",), rows=rows + new, table="")
+
+            new = run_scene(
+                label,
+                data,
+                n,
+                root / key,
+                todo,
+                args.colmap_threads,
+                size,
+                args.colmap_sample_images,
+                save,
+            )
+            save(new)
             rows.extend(new)
-            # after every scene: a crash or a stop keeps what finished (rerun with --resume)
-            write_results(args.out, args, skip=("worker",), rows=rows, table="")
             for r in new:
                 print(
                     f"    {r['method']}: registered {r.get('registered', '-')}/{n} AUC@30 "

@@ -16,6 +16,9 @@ For every scene, in this one script (so the numbers are ratios from one run on o
 - ``colmap-incremental``: the same features and matches, ``pycolmap.incremental_mapping``.
 - ``colmap-global-ourpairs``: COLMAP SIFT and global mapping, but matching only the candidate
   pairs of our ``match`` stage (``W/match/pairs.parquet`` of the ``ours`` run, so it needs it).
+- optional ``colmap-hierarchical-ourpairs``: the same matches, ``pycolmap.hierarchical_mapping``
+  (COLMAP's own divide and conquer: the scene clustered, each cluster mapped incrementally,
+  the clusters merged).
 - optional ``colmap-bound``: a lower bound on the time of both COLMAP pipelines above, for
   scenes where their exhaustive matching does not fit a session (about 75 ms per pair of
   8,192-feature 640x480 images on 2 cores: 2.6 hours at 500 images): SIFT extraction of every
@@ -74,7 +77,7 @@ RESULTS = REPO / "benchmarks" / "results" / "bench_peers.json"
 MIB = 2**20
 PEERS = ["ours", "colmap-global", "colmap-incremental", "colmap-global-ourpairs"]
 #: optional: ours with the demo's subset rule (small scenes split into about three subsets)
-EXTRA_PEERS = ["ours-split", "colmap-bound"]
+EXTRA_PEERS = ["ours-split", "colmap-bound", "colmap-hierarchical-ourpairs"]
 QUICK_SCENES = ["temple_ring", "fountain_p11", "synth:room:100:160x120"]
 FULL_SCENES = [
     "temple_ring",
@@ -260,10 +263,12 @@ def run_colmap(
     threads: int,
     pairs: list[tuple[str, str]] | None,
     sample_images: int = 64,
+    resume: bool = False,
 ) -> list[dict[str, Any]]:
     """The COLMAP ``variants`` of one scene in one fresh worker process, each scored by
     ``merg3r eval``; one row per variant (``colmap-bound``: a time only, see the module
-    docstring; ``sample_images``: the size of its random sample).
+    docstring; ``sample_images``: the size of its random sample). ``resume``: keep the stages
+    that an earlier worker in ``out`` finished (see :func:`colmap_worker`).
 
     SIFT extraction runs once; exhaustive matching once for ``colmap-global`` and
     ``colmap-incremental`` (on a copy of the database holding the features), matching of our
@@ -279,6 +284,7 @@ def run_colmap(
         "threads": threads,
         "pairs": pairs,
         "sample_images": sample_images,
+        "resume": resume,
     }
     (out / "job.json").write_text(json.dumps(job))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out / "job.json")]
@@ -326,11 +332,15 @@ def run_colmap(
 
 def colmap_worker(job_path: Path) -> None:
     """COLMAP SIFT, matching and mapping of every requested variant in this process; writes
-    ``result.json`` (per stage seconds and peak MiB, per variant its model)."""
-    import numpy as np
+    ``result.json`` (per stage seconds and peak MiB, per variant its model).
+
+    With ``job["resume"]``, a stage that an earlier worker of the same job finished (listed in
+    ``progress.json`` with its database or model still there) is not run again and keeps its
+    recorded time: a long scene can be completed in several sittings. A stage stopped midway
+    starts over.
+    """
     import pycolmap
 
-    from merg3r_flow.io.ply import write_ply
     from merg3r_flow.resources import ResourceMonitor
 
     job = json.loads(job_path.read_text())
@@ -341,29 +351,50 @@ def colmap_worker(job_path: Path) -> None:
     pycolmap.set_random_seed(0)
     pycolmap.logging.minloglevel = 2
     names = sorted(p.name for p in image_dir.iterdir() if p.is_file())
-    stages: dict[str, dict[str, float]] = {}
+    key = {k: job[k] for k in ("images", "threads", "pairs", "sample_images")}
+    progress_path = out / "progress.json"
+    progress: dict[str, Any] = {"job": key, "stages": {}, "variants": {}}
+    if job.get("resume") and progress_path.is_file():
+        earlier = json.loads(progress_path.read_text())
+        if earlier.get("job") == key:
+            progress = earlier
+    stages: dict[str, dict[str, float]] = progress["stages"]
+
+    def save() -> None:
+        tmp = progress_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(progress, indent=1))
+        tmp.replace(progress_path)
 
     def record(stage: str, mon: ResourceMonitor) -> None:
         stages[stage] = {
             "s": round(mon.wall_time_s, 2),
             "peak_mib": round(mon.peak_rss_bytes / MIB, 1),
         }
+        save()
 
+    def done(stage: str, path: Path) -> bool:
+        if stage in stages and path.exists():
+            print(f"{stage}: done in an earlier sitting ({stages[stage]['s']} s)", flush=True)
+            return True
+        stages.pop(stage, None)
+        return False
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    extraction.use_gpu = False
     features_db = out / "features.db"
-    features_db.unlink(missing_ok=True)
-    with ResourceMonitor() as mon:
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = threads
-        extraction.use_gpu = False
-        pycolmap.extract_features(
-            features_db,
-            image_dir,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.AUTO,
-            extraction_options=extraction,
-            device=pycolmap.Device.cpu,
-        )
-    record("extract", mon)
+    if not done("extract", features_db):
+        features_db.unlink(missing_ok=True)
+        with ResourceMonitor() as mon:
+            pycolmap.extract_features(
+                features_db,
+                image_dir,
+                image_names=names,
+                camera_mode=pycolmap.CameraMode.AUTO,
+                extraction_options=extraction,
+                device=pycolmap.Device.cpu,
+            )
+        record("extract", mon)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     matching.use_gpu = False
@@ -372,34 +403,36 @@ def colmap_worker(job_path: Path) -> None:
     databases: dict[str, tuple[Path, int]] = {}
     if any(v in variants for v in ("colmap-global", "colmap-incremental")):
         db = out / "exhaustive.db"
-        shutil.copyfile(features_db, db)
-        with ResourceMonitor() as mon:
-            pycolmap.match_exhaustive(
-                db,
-                matching_options=matching,
-                verification_options=verification,
-                device=pycolmap.Device.cpu,
-            )
-        record("match-exhaustive", mon)
+        if not done("match-exhaustive", db):
+            shutil.copyfile(features_db, db)
+            with ResourceMonitor() as mon:
+                pycolmap.match_exhaustive(
+                    db,
+                    matching_options=matching,
+                    verification_options=verification,
+                    device=pycolmap.Device.cpu,
+                )
+            record("match-exhaustive", mon)
         databases["exhaustive"] = (db, len(names) * (len(names) - 1) // 2)
-    if "colmap-global-ourpairs" in variants:
+    if any(VARIANTS[v][1] == "ourpairs" for v in variants if v in VARIANTS):
         db = out / "ourpairs.db"
-        shutil.copyfile(features_db, db)
-        pairs_file = out / "pairs.txt"
-        pairs_file.write_text("".join(f"{a} {b}\n" for a, b in job["pairs"]))
-        imported = pycolmap.ImportedPairingOptions()
-        imported.match_list_path = str(pairs_file)
-        with ResourceMonitor() as mon:
-            pycolmap.match_image_pairs(
-                db,
-                matching_options=matching,
-                pairing_options=imported,
-                verification_options=verification,
-                device=pycolmap.Device.cpu,
-            )
-        record("match-ourpairs", mon)
+        if not done("match-ourpairs", db):
+            shutil.copyfile(features_db, db)
+            pairs_file = out / "pairs.txt"
+            pairs_file.write_text("".join(f"{a} {b}\n" for a, b in job["pairs"]))
+            imported = pycolmap.ImportedPairingOptions()
+            imported.match_list_path = str(pairs_file)
+            with ResourceMonitor() as mon:
+                pycolmap.match_image_pairs(
+                    db,
+                    matching_options=matching,
+                    pairing_options=imported,
+                    verification_options=verification,
+                    device=pycolmap.Device.cpu,
+                )
+            record("match-ourpairs", mon)
         databases["ourpairs"] = (db, len(job["pairs"]))
-    result: dict[str, Any] = {"stages": stages, "variants": {}}
+    result: dict[str, Any] = {"stages": stages, "variants": progress["variants"]}
     if "colmap-bound" in variants:
         result["variants"]["colmap-bound"] = _colmap_bound(
             out,
@@ -413,51 +446,91 @@ def colmap_worker(job_path: Path) -> None:
             record,
         )
     for variant in (v for v in variants if v != "colmap-bound"):
-        mapper = "incremental" if variant == "colmap-incremental" else "global"
-        matched = "ourpairs" if variant == "colmap-global-ourpairs" else "exhaustive"
+        mapper, matched = VARIANTS[variant]
         db, num_pairs = databases[matched]
-        sparse = out / variant / "sparse"
-        shutil.rmtree(sparse, ignore_errors=True)
-        sparse.mkdir(parents=True)
-        with ResourceMonitor() as mon:
-            if mapper == "global":
-                gopts = pycolmap.GlobalPipelineOptions()
-                gopts.num_threads = threads
-                gopts.random_seed = 0
-                gopts.mapper.num_threads = threads
-                gopts.mapper.random_seed = 0
-                gopts.mapper.global_positioning.use_gpu = False
-                gopts.mapper.bundle_adjustment.ceres.use_gpu = False
-                models = pycolmap.global_mapping(db, image_dir, sparse, options=gopts)
-            else:
-                iopts = pycolmap.IncrementalPipelineOptions()
-                iopts.num_threads = threads
-                iopts.random_seed = 0
-                iopts.mapper.num_threads = threads
-                iopts.mapper.random_seed = 0
-                models = pycolmap.incremental_mapping(db, image_dir, sparse, options=iopts)
         map_stage = f"{mapper}-mapping-{matched}"
-        record(map_stage, mon)
-        entry: dict[str, Any] = {
-            "mapper": mapper,
-            "matching": matched,
-            "num_pairs": num_pairs,
-            "stages": ["extract", f"match-{matched}", map_stage],
-            "num_models": len(models),
-            "model": None,
-            "points": None,
-        }
-        if models:
-            rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
-            model_dir = out / variant / "best"
-            shutil.rmtree(model_dir, ignore_errors=True)
-            model_dir.mkdir()
-            rec.write(model_dir)
-            xyz = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
-            write_ply(out / variant / "points.ply", xyz)
-            entry.update({"model": str(model_dir), "points": str(out / variant / "points.ply")})
-        result["variants"][variant] = entry
+        entry = progress["variants"].get(variant)
+        model_dir = out / variant / "best"
+        if entry is not None and done(map_stage, model_dir if entry["model"] else db):
+            continue
+        progress["variants"][variant] = _colmap_map(
+            out / variant, db, image_dir, mapper, threads, map_stage, record
+        )
+        progress["variants"][variant].update(
+            {
+                "matching": matched,
+                "num_pairs": num_pairs,
+                "stages": ["extract", f"match-{matched}", map_stage],
+            }
+        )
+        save()
     (out / "result.json").write_text(json.dumps(result, indent=1))
+
+
+#: variant -> (mapper, matching) of the COLMAP peers that map
+VARIANTS = {
+    "colmap-global": ("global", "exhaustive"),
+    "colmap-incremental": ("incremental", "exhaustive"),
+    "colmap-global-ourpairs": ("global", "ourpairs"),
+    "colmap-hierarchical-ourpairs": ("hierarchical", "ourpairs"),
+}
+
+
+def _colmap_map(
+    out: Path, db: Path, image_dir: Path, mapper: str, threads: int, stage: str, record: Any
+) -> dict[str, Any]:
+    """One COLMAP mapping (``global``, ``incremental`` or ``hierarchical``) of database ``db``;
+    the largest model written to ``out/best`` with its points in ``out/points.ply``."""
+    import numpy as np
+    import pycolmap
+
+    from merg3r_flow.io.ply import write_ply
+    from merg3r_flow.resources import ResourceMonitor
+
+    sparse = out / "sparse"
+    shutil.rmtree(sparse, ignore_errors=True)
+    sparse.mkdir(parents=True)
+    with ResourceMonitor() as mon:
+        if mapper == "global":
+            gopts = pycolmap.GlobalPipelineOptions()
+            gopts.num_threads = threads
+            gopts.random_seed = 0
+            gopts.mapper.num_threads = threads
+            gopts.mapper.random_seed = 0
+            gopts.mapper.global_positioning.use_gpu = False
+            gopts.mapper.bundle_adjustment.ceres.use_gpu = False
+            models = pycolmap.global_mapping(db, image_dir, sparse, options=gopts)
+        elif mapper == "incremental":
+            iopts = pycolmap.IncrementalPipelineOptions()
+            iopts.num_threads = threads
+            iopts.random_seed = 0
+            iopts.mapper.num_threads = threads
+            iopts.mapper.random_seed = 0
+            models = pycolmap.incremental_mapping(db, image_dir, sparse, options=iopts)
+        else:  # COLMAP's own divide and conquer: clusters mapped incrementally, then merged
+            hopts = pycolmap.HierarchicalPipelineOptions()
+            hopts.num_threads = threads
+            hopts.num_workers = 1  # one cluster at a time; each mapping uses every thread
+            hopts.incremental_options.num_threads = threads
+            hopts.incremental_options.random_seed = 0
+            models = pycolmap.hierarchical_mapping(db, image_dir, sparse, options=hopts)
+    record(stage, mon)
+    entry: dict[str, Any] = {
+        "mapper": mapper,
+        "num_models": len(models),
+        "model": None,
+        "points": None,
+    }
+    if models:
+        rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+        model_dir = out / "best"
+        shutil.rmtree(model_dir, ignore_errors=True)
+        model_dir.mkdir()
+        rec.write(model_dir)
+        xyz = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+        write_ply(out / "points.ply", xyz)
+        entry.update({"model": str(model_dir), "points": str(out / "points.ply")})
+    return entry
 
 
 def _colmap_bound(
@@ -537,11 +610,13 @@ def run_scene(
     size: int | None = None,
     sample_images: int = 64,
     save: Any = None,
+    resume: bool = False,
 ) -> list[dict[str, Any]]:
     """Every requested peer on one scene; failures become rows with an ``error``.
     ``size``: the subset size of ``ours-split`` (None: the demo's rule); ``sample_images``: that
     of ``colmap-bound``; ``save(rows)`` is called after each of our runs (a long scene keeps
-    them when the COLMAP worker after them is stopped)."""
+    them when the COLMAP worker after them is stopped); ``resume``: the COLMAP worker keeps the
+    stages an earlier one finished in ``root``."""
     base: dict[str, Any] = {"scene": label, "images": n}
     rows: list[dict[str, Any]] = []
     pairs = None
@@ -566,14 +641,16 @@ def run_scene(
         if save is not None:
             save(rows)
     variants = [p for p in peers if p not in ("ours", "ours-split")]
-    if pairs is None and "colmap-global-ourpairs" in variants:
-        variants.remove("colmap-global-ourpairs")
-        rows.append({**base, "method": "colmap-global-ourpairs", "error": "needs the 'ours' run"})
+    if pairs is None and (root / "ours" / "match" / "pairs.parquet").is_file():
+        pairs = our_pairs(root / "ours")  # resumed: the 'ours' run of an earlier sitting
+    for v in [v for v in variants if v.endswith("-ourpairs")] if pairs is None else []:
+        variants.remove(v)
+        rows.append({**base, "method": v, "error": "needs the 'ours' run"})
     if variants:
         try:
             rows.extend(
                 {**base, **r}
-                for r in run_colmap(data, root, variants, threads, pairs, sample_images)
+                for r in run_colmap(data, root, variants, threads, pairs, sample_images, resume)
             )
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
@@ -698,8 +775,9 @@ def main() -> None:
                 todo,
                 args.colmap_threads,
                 size,
-                args.colmap_sample_images,
-                save,
+                sample_images=args.colmap_sample_images,
+                save=save,
+                resume=args.resume,
             )
             save(new)
             rows.extend(new)

@@ -207,6 +207,7 @@ def evaluate(ws: Path, data: Path, model: Path | None, points: Path | None) -> d
         "rra30": round(cam["rra"]["RRA@30"], 2),
         "rta30": round(cam["rta"]["RTA@30"], 2),
         "rra5": round(cam["rra"]["RRA@5"], 2),
+        "rta5": round(cam["rta"]["RTA@5"], 2),
         "auc30": round(cam["auc"]["AUC@30"], 2),
         "ate": traj.get("ate"),
         "rre_deg": traj.get("rre"),

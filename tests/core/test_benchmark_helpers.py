@@ -38,3 +38,53 @@ def test_scaling_merge_adds_missing_sizes_only(bench_path: None, tmp_path: Path)
         (1000, "now", None),
         (5000, "a", "a.json"),
     ]
+
+
+def _manifest(path: Path, started: str, finished: str, wall: float, peak_mib: float) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        json.dumps(
+            {
+                "started_at": started,
+                "finished_at": finished,
+                "wall_time_s": wall,
+                "peak_rss_bytes": int(peak_mib * 2**20),
+            }
+        )
+    )
+
+
+def test_scale_real_resumed_stage_counts_earlier_units(bench_path: None, tmp_path: Path) -> None:
+    """infer-subset stopped after unit 0 and rerun: unit 0's time (finished before the rerun
+    began) is added to the rerun's; a no-op rerun keeps the entry recorded when it ran."""
+    from bench_scale_real import stage_entry
+
+    stage = tmp_path / "infer-subset"
+    _manifest(stage / "subset_0000" / "manifest.json", "T10:00:00Z", "T10:05:00Z", 300.0, 900)
+    _manifest(stage / "subset_0001" / "manifest.json", "T11:00:10Z", "T11:04:10Z", 240.0, 950)
+    _manifest(stage / "manifest.json", "T11:00:00Z", "T11:04:20Z", 260.0, 1000)
+    for p in stage.rglob("manifest.json"):  # the same day for every stamp
+        p.write_text(p.read_text().replace('"T', '"2026-12-23T'))
+    entry = stage_entry(tmp_path, "infer-subset", None, wall=262.0, peak_bytes=2**30)
+    assert entry["s"] == 560.0  # 260 s of the last sitting + unit 0's 300 s
+    assert entry["units"] == 2 and entry["units_from_earlier_sittings"] == 1
+    assert entry["unit_median_s"] == 300.0 and entry["unit_peak_mib"] == 950.0
+    assert entry["process_s"] == 262.0 and entry["process_peak_mib"] == 1024.0
+    # rerun while fresh: the process took 2 s, the recorded numbers stay
+    assert stage_entry(tmp_path, "infer-subset", entry, wall=2.0, peak_bytes=2**27) is entry
+    # rerun with both units fresh (skipped): a new stage manifest, both units' times counted
+    _manifest(stage / "manifest.json", "2026-12-23T12:00:00Z", "2026-12-23T12:00:09Z", 9.0, 990)
+    again = stage_entry(tmp_path, "infer-subset", entry, wall=10.0, peak_bytes=2**30)
+    assert again["s"] == 549.0 and again["units_from_earlier_sittings"] == 2
+
+
+def test_scale_real_slopes(bench_path: None) -> None:
+    from bench_scale_real import slopes
+    from common import STAGES
+
+    def row(n: int, t: float) -> dict:
+        return {"n": n, "stages": {s: {"s": t * (n if s != "order" else n * n)} for s in STAGES}}
+
+    got = slopes([row(4000, 1.0), row(1000, 1.0)])
+    assert got["embed"] == 1.0 and got["order"] == 2.0
+    assert slopes([row(1000, 1.0)]) == {}

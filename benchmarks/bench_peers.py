@@ -387,14 +387,7 @@ def colmap_worker(job_path: Path) -> None:
     if not done("extract", features_db):
         features_db.unlink(missing_ok=True)
         with ResourceMonitor() as mon:
-            pycolmap.extract_features(
-                features_db,
-                image_dir,
-                image_names=names,
-                camera_mode=pycolmap.CameraMode.AUTO,
-                extraction_options=extraction,
-                device=pycolmap.Device.cpu,
-            )
+            _extract(features_db, image_dir, names, extraction)
         record("extract", mon)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
@@ -407,12 +400,7 @@ def colmap_worker(job_path: Path) -> None:
         if not done("match-exhaustive", db):
             shutil.copyfile(features_db, db)
             with ResourceMonitor() as mon:
-                pycolmap.match_exhaustive(
-                    db,
-                    matching_options=matching,
-                    verification_options=verification,
-                    device=pycolmap.Device.cpu,
-                )
+                _match_exhaustive(db, matching, verification)
             record("match-exhaustive", mon)
         databases["exhaustive"] = (db, len(names) * (len(names) - 1) // 2)
     if any(VARIANTS[v][1] == "ourpairs" for v in variants if v in VARIANTS):
@@ -534,6 +522,29 @@ def _colmap_map(
     return entry
 
 
+def _extract(db: Path, image_dir: Path, names: list[str], extraction: Any) -> None:
+    """COLMAP SIFT of ``names`` into database ``db`` (one camera per image size, CPU)."""
+    import pycolmap
+
+    pycolmap.extract_features(
+        db,
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.AUTO,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+
+
+def _match_exhaustive(db: Path, matching: Any, verification: Any) -> None:
+    """COLMAP's exhaustive matching and two-view verification of every pair in ``db`` (CPU)."""
+    import pycolmap
+
+    pycolmap.match_exhaustive(
+        db, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+    )
+
+
 def _colmap_bound(
     out: Path,
     image_dir: Path,
@@ -549,7 +560,6 @@ def _colmap_bound(
     the images (their features extracted again, untimed, into a database of their own), its
     time scaled to all pairs, plus the measured extraction of every image."""
     import numpy as np
-    import pycolmap
 
     from merg3r_flow.resources import ResourceMonitor
 
@@ -558,21 +568,9 @@ def _colmap_bound(
     sample = sorted(names[i] for i in rng.choice(len(names), m, replace=False))
     db = out / "sample.db"
     db.unlink(missing_ok=True)
-    pycolmap.extract_features(
-        db,
-        image_dir,
-        image_names=sample,
-        camera_mode=pycolmap.CameraMode.AUTO,
-        extraction_options=extraction,
-        device=pycolmap.Device.cpu,
-    )
+    _extract(db, image_dir, sample, extraction)
     with ResourceMonitor() as mon:
-        pycolmap.match_exhaustive(
-            db,
-            matching_options=matching,
-            verification_options=verification,
-            device=pycolmap.Device.cpu,
-        )
+        _match_exhaustive(db, matching, verification)
     record("match-exhaustive-sample", mon)
     sample_pairs = m * (m - 1) // 2
     all_pairs = len(names) * (len(names) - 1) // 2

@@ -51,7 +51,7 @@ from typing import Any
 from bench_peers import evaluate, our_pairs, prepare_scene, run_colmap, run_measured
 from bench_scaling import plot
 from bench_scaling import table as stage_table
-from common import STAGES, merg3r, write_results
+from common import STAGES, infer_units, merg3r, unit_stats, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "bench_scale_real.json"
@@ -94,17 +94,12 @@ def stage_entry(
         "finished_at": m["finished_at"],
     }
     if stage == "infer-subset":
-        units = [json.loads(p.read_text()) for p in sorted((ws / stage).glob("*/manifest.json"))]
+        units = infer_units(ws)
         began = _time(m["started_at"])
         before = [u for u in units if _time(u["finished_at"]) < began]
         entry["s"] = round(entry["s"] + sum(float(u["wall_time_s"]) for u in before), 2)
         entry["units_from_earlier_sittings"] = len(before)
-        entry["units"] = len(units)
-        times = sorted(float(u["wall_time_s"]) for u in units)
-        entry["unit_median_s"] = round(times[len(times) // 2], 2) if times else 0.0
-        entry["unit_peak_mib"] = round(
-            max((float(u["peak_rss_bytes"]) for u in units), default=0.0) / MIB, 1
-        )
+        entry.update(unit_stats(units))
     return entry
 
 
@@ -142,16 +137,10 @@ def slopes(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 def run_ours(row: dict[str, Any], data: Path, ws: Path, save: Any) -> None:
     """Every stage in its own process (fresh ones are no-ops), then the evaluation."""
-    log = ws.parent / "ours.log"
     ws.mkdir(parents=True, exist_ok=True)
-    for stage in STAGES:
+    for stage in STAGES:  # each stage's output in its own log beside the workspace
         extra = ["--images", str(data / "images")] if stage == "embed" else []
-        with log.open("a") as fh:
-            fh.write(f"$ merg3r {stage} {ws} {' '.join(extra)}\n")
-        stage_log = ws.parent / f"{stage}.log"
-        wall, peak = run_measured([*merg3r(), stage, str(ws), *extra], stage_log)
-        with log.open("a") as fh:
-            fh.write(stage_log.read_text())
+        wall, peak = run_measured([*merg3r(), stage, str(ws), *extra], ws.parent / f"{stage}.log")
         entry = stage_entry(ws, stage, row["stages"].get(stage), wall, peak)
         row["stages"][stage] = entry
         print(

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import STAGES, merg3r, write_results
+from common import STAGES, infer_units, merg3r, unit_stats, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "bench_scaling.json"
@@ -94,15 +94,7 @@ def measure(n: int, root: Path, args: argparse.Namespace) -> dict[str, Any]:
             "peak_mib": round(float(m["peak_rss_bytes"]) / MIB, 1),
         }
         if stage == "infer-subset":
-            units = [
-                json.loads(p.read_text())
-                for p in sorted((ws / stage).glob("subset_*/manifest.json"))
-            ]
-            entry["units"] = len(units)
-            entry["unit_peak_mib"] = round(max(u["peak_rss_bytes"] for u in units) / MIB, 1)
-            entry["unit_median_s"] = round(
-                sorted(u["wall_time_s"] for u in units)[len(units) // 2], 3
-            )
+            entry.update(unit_stats(infer_units(ws)))
         row["stages"][stage] = entry
         print(f"  N={n} {stage}: {entry}", flush=True)
     shutil.rmtree(data, ignore_errors=True)

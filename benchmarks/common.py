@@ -49,3 +49,21 @@ def write_results(
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(document, indent=1) + "\n")
     os.replace(tmp, out)
+
+
+def infer_units(ws: Path) -> list[dict[str, Any]]:
+    """The manifests of ``W/infer-subset``'s units (one per subset), in subset order."""
+    return [
+        json.loads(p.read_text()) for p in sorted((ws / "infer-subset").glob("*/manifest.json"))
+    ]
+
+
+def unit_stats(units: list[dict[str, Any]]) -> dict[str, Any]:
+    """``units``, ``unit_median_s`` and ``unit_peak_mib`` (the largest) of unit manifests."""
+    times = sorted(float(u["wall_time_s"]) for u in units)
+    peak = max((float(u["peak_rss_bytes"]) for u in units), default=0.0)
+    return {
+        "units": len(units),
+        "unit_median_s": round(times[len(times) // 2], 3) if times else 0.0,
+        "unit_peak_mib": round(peak / 2**20, 1),
+    }

@@ -88,3 +88,26 @@ def test_scale_real_slopes(bench_path: None) -> None:
     got = slopes([row(4000, 1.0), row(1000, 1.0)])
     assert got["embed"] == 1.0 and got["order"] == 2.0
     assert slopes([row(1000, 1.0)]) == {}
+
+
+def test_peers_table_divides_by_the_bound_without_colmap_global(
+    bench_path: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With only the exhaustive-COLMAP bound, our ratio is printed as an upper bound; with
+    COLMAP global present, its time is the divisor."""
+    from bench_peers import print_tables
+
+    ours = {"scene": "s", "images": 10, "method": "ours", "total_s": 50.0, "peak_mib": 1.0}
+    bound = {
+        "scene": "s",
+        "images": 10,
+        "method": "colmap-bound",
+        "bound": True,
+        "total_s": 200.0,
+        "peak_mib": 1.0,
+        "settings": {"sample_pairs": 6, "num_pairs": 45},
+    }
+    text = print_tables([ours, bound])
+    assert "<= 0.25 (bound)" in text and ">= 200.0" in text
+    glob = {**bound, "method": "colmap-global", "bound": False, "total_s": 100.0}
+    assert "| 0.5 |" in print_tables([ours, glob])

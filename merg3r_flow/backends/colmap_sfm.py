@@ -11,7 +11,8 @@ a rerun sweeps what a killed run left):
    written as PNG and COLMAP extracts its own SIFT;
 2. one shared camera when all images have the same size and EXIF camera, else one per image;
 3. matching and two-view geometric verification of all pairs (``T <= exhaustive_max_images``)
-   or of likely pairs along the subset order (:mod:`merg3r_flow.backends.colmap_pairs`);
+   or of each image with its most similar ones by global descriptor
+   (:mod:`merg3r_flow.backends.colmap_pairs`);
 4. incremental or global (GLOMAP) mapping (``auto``, the default: incremental, then global
    too if incremental left images out, see :func:`mapping_plan`); when a mapping splits the
    subset into several models, those that the subset's verified matches tie to the largest by
@@ -130,7 +131,11 @@ class Options(BaseModel):
         "exhaustive up to exhaustive_max_images, retrieval above",
     )
     exhaustive_max_images: int = Field(
-        100, ge=2, description="auto pairing matches all pairs up to this many images"
+        70,
+        ge=2,
+        description="auto pairing matches all pairs up to this many images (2,415 pairs), "
+        "retrieval above: an 88-frame walk-through subset matched 1,724 retrieval pairs "
+        "instead of 3,828 and mapped as accurately (BENCHMARKS.md, In-subset pairs and mapping)",
     )
     retrieval_k: int = Field(
         30, ge=1, description="retrieval pairing: partners chosen per image by similarity"
@@ -147,6 +152,13 @@ class Options(BaseModel):
         "incremental leaves images unregistered, keeping the model with more registered "
         "images. 'global': GLOMAP, incremental where it builds no model. 'incremental': "
         "incremental only (measurements in BENCHMARKS.md)",
+    )
+    ba_ignore_redundant_points: bool = Field(
+        True,
+        description="incremental mapping: global bundle adjustments leave out the points that "
+        "add no coverage of any frame (COLMAP's ba_global_ignore_redundant_points3D, off in "
+        "COLMAP itself); an 88-frame walk-through subset mapped in 218 s instead of 336 s, "
+        "equally accurate (BENCHMARKS.md, In-subset pairs and mapping)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"
@@ -606,6 +618,7 @@ class Backend:
         options.mapper.num_threads = _threads(opt.num_threads)
         options.mapper.random_seed = opt.seed
         options.triangulation.random_seed = opt.seed
+        options.mapper.ba_global_ignore_redundant_points3D = opt.ba_ignore_redundant_points
         if opt.max_runtime_seconds is not None:
             options.max_runtime_seconds = opt.max_runtime_seconds
         return pycolmap.incremental_mapping(database, image_dir, out_dir, options=options)

@@ -267,7 +267,7 @@ def test_sparse_depth_lands_where_the_distorted_camera_sees_the_point() -> None:
 
 def test_options_are_validated() -> None:
     assert Options().camera_model == "SIMPLE_RADIAL"
-    assert Options().pairing == "auto" and Options().exhaustive_max_images == 100
+    assert Options().pairing == "auto" and Options().exhaustive_max_images == 70
     with pytest.raises(ValueError):
         Options(unknown=1)  # type: ignore[call-arg]
     with pytest.raises(ValueError):
@@ -517,6 +517,25 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
     assert len(records) == (0 if rec is None else 1)
     assert mapper == label
     assert len(said) == len(ran) - 1  # one line for each mapper after the first
+
+
+@pytest.mark.parametrize("ignore", [True, False])
+def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ignore: bool) -> None:
+    seen: list[Any] = []
+
+    def fake_incremental(database, image_dir, out_dir, options):
+        seen.append(options)
+        return {}
+
+    module = SimpleNamespace(
+        IncrementalPipelineOptions=pycolmap.IncrementalPipelineOptions,
+        incremental_mapping=fake_incremental,
+    )
+    options = Options() if ignore else Options(ba_ignore_redundant_points=False)
+    assert Backend(options)._map(module, tmp_path, tmp_path, tmp_path, "incremental", 3) == {}
+    (got,) = seen
+    assert got.mapper.ba_global_ignore_redundant_points3D is ignore
+    assert got.min_model_size == 3 and got.extract_colors is False
 
 
 def test_room_auto_mapper(room: RoomCase) -> None:

@@ -111,3 +111,27 @@ def test_peers_table_divides_by_the_bound_without_colmap_global(
     assert "<= 0.25 (bound)" in text and ">= 200.0" in text
     glob = {**bound, "method": "colmap-global", "bound": False, "total_s": 100.0}
     assert "| 0.5 |" in print_tables([ours, glob])
+
+
+def test_subset_pair_variants_parse_and_select(bench_path: None) -> None:
+    np = pytest.importorskip("numpy")
+    pytest.importorskip("pycolmap")
+    from bench_subset_pairs import parse_variant, variant_pairs
+
+    assert parse_variant("mapper=global,ignore=0") == {
+        "mapper": "global", "ignore": False, "k": None, "w": None,
+    }  # fmt: skip
+    v = parse_variant("k=2,w=1")
+    assert v["mapper"] == "incremental" and v["ignore"] is True and (v["k"], v["w"]) == (2, 1)
+    with pytest.raises(SystemExit, match="terms are"):
+        parse_variant("pairs=all")
+    with pytest.raises(SystemExit, match="incremental or global"):
+        parse_variant("mapper=hierarchical")
+    # 6 images on two clusters of descriptors: retrieval stays inside each cluster, the window
+    # along the order adds the neighbours (and its long-range steps)
+    d = np.array([[1, 0], [1, 0.1], [1, 0.2], [0, 1], [0.1, 1], [0.2, 1]], float)
+    assert len(variant_pairs(parse_variant("mapper=incremental"), d)) == 15
+    retrieval = {tuple(p) for p in variant_pairs(parse_variant("k=2"), d).tolist()}
+    assert retrieval == {(0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5)}
+    both = {tuple(p) for p in variant_pairs(parse_variant("k=2,w=1"), d).tolist()}
+    assert both - retrieval == {(2, 3), (1, 3), (2, 4), (0, 4), (1, 5)}  # steps 1, 2 and 4

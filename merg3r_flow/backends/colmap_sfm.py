@@ -135,7 +135,8 @@ class Options(BaseModel):
         ge=2,
         description="auto pairing matches all pairs up to this many images (2,415 pairs), "
         "retrieval above: an 88-frame walk-through subset matched 1,724 retrieval pairs "
-        "instead of 3,828 and mapped as accurately (BENCHMARKS.md, In-subset pairs and mapping)",
+        "instead of 3,828 and mapped as accurately (BENCHMARKS.md, A 500-frame walk-through with "
+        "retrieval pairs)",
     )
     retrieval_k: int = Field(
         30, ge=1, description="retrieval pairing: partners chosen per image by similarity"
@@ -156,9 +157,9 @@ class Options(BaseModel):
     ba_ignore_redundant_points: bool = Field(
         True,
         description="incremental mapping: global bundle adjustments leave out the points that "
-        "add no coverage of any frame (COLMAP's ba_global_ignore_redundant_points3D, off in "
-        "COLMAP itself); an 88-frame walk-through subset mapped in 218 s instead of 336 s, "
-        "equally accurate (BENCHMARKS.md, In-subset pairs and mapping)",
+        "add little to their frames' coverage (COLMAP's ba_global_ignore_redundant_points3D, "
+        "off in COLMAP itself); an 88-frame walk-through subset mapped in 218 s instead of "
+        "336 s, equally accurate (BENCHMARKS.md, A 500-frame walk-through with retrieval pairs)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from common import write_results
 
+from merg3r_flow.backends.colmap_db import database_images, position_name
 from merg3r_flow.backends.colmap_pairs import exhaustive_pairs, retrieval_pairs, window_pairs
 from merg3r_flow.backends.colmap_sfm import Backend, Options
 
@@ -91,13 +92,13 @@ def variant_pairs(variant: dict[str, Any], descriptors: np.ndarray) -> np.ndarra
     return np.unique(np.concatenate(parts), axis=0).reshape(-1, 2)
 
 
-def keep_only(pycolmap: Any, database: Path, pairs: np.ndarray) -> None:
-    """Delete from ``database`` the matches and verified geometry of every pair not in ``pairs``
-    (subset positions: the backend names image ``i`` of the subset ``{i:06d}.png``)."""
+def keep_only(pycolmap: Any, database: Path, pairs: np.ndarray, t: int) -> None:
+    """Delete from ``database`` (of ``t`` images) the matches and verified geometry of every
+    pair not in ``pairs`` (subset positions)."""
+    ids = database_images(pycolmap, database, [position_name(i) for i in range(t)]).image_ids
+    keep = {tuple(sorted((int(ids[i]), int(ids[j])))) for i, j in pairs.tolist()}
     db = pycolmap.Database.open(str(database))
     try:
-        ids = {int(Path(im.name).stem): int(im.image_id) for im in db.read_all_images()}
-        keep = {(min(ids[i], ids[j]), max(ids[i], ids[j])) for i, j in pairs.tolist()}
         pair_ids, _geometries = db.read_two_view_geometries()
         for pair_id in pair_ids:
             a, b = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pair_id)))
@@ -108,22 +109,29 @@ def keep_only(pycolmap: Any, database: Path, pairs: np.ndarray) -> None:
         db.close()
 
 
-def score(model: Any, names: list[str], reference: Path) -> dict[str, Any]:
-    """AUC@30, RRA@5 and ATE of ``model`` (positions' names mapped back to the subset's)."""
+def score(model: Any, names: list[str], reference: Any) -> dict[str, Any]:
+    """AUC@30, RRA@5 and ATE of ``model`` against ``reference`` (a :class:`Reference` of the
+    subset's images; the database's position names are mapped back to the subset's)."""
     from merg3r_flow.eval.evaluate import evaluate
     from merg3r_flow.io.colmap import cameras_from_reconstruction
-    from merg3r_flow.io.reference import load_reference
 
+    subset_name = {position_name(i): n for i, n in enumerate(names)}
     for image in model.images.values():
-        image.name = names[int(Path(image.name).stem)]
-    ref = load_reference(reference)
-    ref = dataclasses.replace(ref, cameras=ref.cameras.select(sorted(names)), video_order=None)
-    cam = evaluate(ref, cameras_from_reconstruction(model)).cameras
+        image.name = subset_name[image.name]
+    cam = evaluate(reference, cameras_from_reconstruction(model)).cameras
     return {
         "auc30": round(cam.auc["AUC@30"], 2),
         "rra5": round(cam.rra["RRA@5"], 2),
         "ate": cam.trajectory.ate if cam.trajectory is not None else None,
     }
+
+
+def subset_reference(reference: Path, names: list[str]) -> Any:
+    """The reference at ``reference`` restricted to the subset's images (read once)."""
+    from merg3r_flow.io.reference import load_reference
+
+    ref = load_reference(reference)
+    return dataclasses.replace(ref, cameras=ref.cameras.select(sorted(names)), video_order=None)
 
 
 def match_once(workspace: Path, subset_id: int, root: Path) -> dict[str, Any]:
@@ -171,7 +179,7 @@ def match_once(workspace: Path, subset_id: int, root: Path) -> dict[str, Any]:
     return info
 
 
-def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Path) -> dict[str, Any]:
+def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Any) -> dict[str, Any]:
     """Step 2 for one variant: its row."""
     import pycolmap
 
@@ -182,7 +190,7 @@ def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Path) ->
     database = work / "database.db"
     shutil.copy(root / "exhaustive.db", database)
     pairs = variant_pairs(variant, np.load(root / "descriptors.npy"))
-    keep_only(pycolmap, database, pairs)
+    keep_only(pycolmap, database, pairs, len(info["names"]))
     backend = Backend(
         Options(mapper=variant["mapper"], ba_ignore_redundant_points=variant["ignore"])
     )
@@ -241,6 +249,7 @@ def main() -> None:
     args = parser.parse_args()
     root = args.root or args.workspace.parent / f"subset_pairs_{args.subset}"
     info = match_once(args.workspace, args.subset, root)
+    reference = subset_reference(args.reference, info["names"])
     print(table([], info), flush=True)
     kept: dict[str, dict[str, Any]] = {}
     if args.out.is_file():
@@ -249,7 +258,7 @@ def main() -> None:
             kept = {r["variant"]: r for r in old.get("rows", [])}
     rows: list[dict[str, Any]] = []
     for spec in args.variants:
-        row = kept.get(spec) or map_variant(spec, root, info, args.reference)
+        row = kept.get(spec) or map_variant(spec, root, info, reference)
         rows.append(row)
         print(table([row], info).splitlines()[-1], flush=True)
         write_results(args.out, args, rows=rows, matched=info)

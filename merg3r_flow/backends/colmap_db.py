@@ -75,6 +75,12 @@ def add_image(
     return image_id
 
 
+def position_name(i: int) -> str:
+    """The database name of the subset's image at position ``i`` (features imported from
+    ``embed``: no image file exists, the name only orders and identifies it)."""
+    return f"{i:06d}.png"
+
+
 @dataclass(frozen=True)
 class DatabaseImages:
     """What :func:`write_feature_database` wrote.
@@ -110,7 +116,7 @@ def write_feature_database(
         with_descriptors: also write the descriptors (SIFT only: COLMAP's uint8 form).
 
     Returns:
-        the names and ids written (names are ``000000.png`` ... by subset position).
+        the names (:func:`position_name` of each position) and ids written.
     """
     db = pycolmap.Database.open(str(database))
     names, image_ids, camera_ids = [], [], []
@@ -124,7 +130,7 @@ def write_feature_database(
                 )
                 shared, rig_id = add_camera(pycolmap, db, camera)
             camera_id = shared
-            name = f"{i:06d}.png"
+            name = position_name(i)
             image_id = add_image(
                 pycolmap, db, name, camera_id, rig_id, feats.keypoints,
                 feats.descriptors if with_descriptors else None,

@@ -7,6 +7,7 @@ Layout::
     W/<stage>/...            the stage's artifacts (Zarr groups, Parquet tables)
     W/<stage>/<unit>/...     fanned-out stages (infer-subset) keep one directory per unit
     W/.stamps/<stage>.stamp  parameter stamps for Make (rewritten only when they change)
+    W/.stamps/<stage>/<unit>.stamp   the stamp of one unit of a fanned-out stage
 """
 
 from __future__ import annotations
@@ -56,6 +57,13 @@ class Workspace:
     @property
     def stamps_dir(self) -> Path:
         return self.root / ".stamps"
+
+    def stamp_path(self, stage: str, unit: str | None = None) -> Path:
+        """The Make stamp of ``stage`` (of its unit named ``unit``); ``workflows/make`` names
+        the same files."""
+        if unit is None:
+            return self.stamps_dir / f"{stage}.stamp"
+        return self.stamps_dir / stage / f"{unit}.stamp"
 
     def config_path(self) -> Path | None:
         """The workspace's configuration file, if any (an error if there are several)."""

@@ -24,6 +24,7 @@ from merg3r_flow import __version__
 from merg3r_flow.cli.console import console, err_console, print_outcome
 from merg3r_flow.cli.eval import eval_command
 from merg3r_flow.cli.inspect_cmds import register as register_inspect_commands
+from merg3r_flow.cli.make_cmds import register as register_make_commands
 from merg3r_flow.cli.run_cmds import register as register_run_commands
 from merg3r_flow.cli.schemas_cmd import schemas_command
 from merg3r_flow.cli.slurm import build_slurm_app
@@ -117,6 +118,7 @@ def build_app(pipeline: Callable[[], Pipeline] = default_pipeline) -> typer.Type
         app.command(spec.name, help=spec.help)(make_stage_command(spec, pipeline, print_outcome))
     app.command("status")(_status_command(pipeline))
     register_run_commands(app, pipeline)
+    register_make_commands(app, pipeline)
     _register_tools(app, pipeline)
     app.add_typer(build_slurm_app(pipeline), name="slurm", help="Run a workspace on SLURM.")
     return app

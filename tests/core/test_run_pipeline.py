@@ -204,6 +204,72 @@ def test_demo_refuses_a_foreign_folder(tmp_path: Path, capsys: pytest.CaptureFix
     assert (tmp_path / "demo" / "data" / "mine.txt").is_file()
 
 
+def test_make_stamps_writes_what_each_stage_command_writes(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """One ``make-stamps`` process writes the stamps that ``STAGE W ARGS --write-stamp F``
+    writes one stage (or unit) at a time, byte for byte; it rewrites none of them when nothing
+    changed, and only the changed stage's when one option changes."""
+    from merg3r_flow.workspace import Workspace
+
+    w, alone = tmp_path / "w", tmp_path / "alone"
+    ws = Workspace(w)
+    embed = ["--images", dataset / "images", "--descriptor", "histogram", "--features", "sift"]
+    assert cli("embed", w, *embed) == 0
+    assert cli("order", w, "--k", "4") == 0
+    assert cli("partition", w, "--subset-size", "6", "--overlap", "2") == 0
+    groups = [
+        "::embed", *embed, "::order", "--k", "4", "::partition", "--subset-size", "6",
+        "--overlap", "2", "::infer-subset", "--backend", "simulated", "::align",
+    ]  # fmt: skip
+    assert cli("make-stamps", w, "--", *groups) == 0
+    assert cli("make-stamps", w, "--units", "--", "::infer-subset", "--backend", "simulated") == 0
+    alone.mkdir()
+    expected = {
+        "embed": ["embed", w, *embed],
+        "order": ["order", w, "--k", "4"],
+        "partition": ["partition", w, "--subset-size", "6", "--overlap", "2"],
+        "infer-subset": ["infer-subset", w, "--backend", "simulated"],
+        "align": ["align", w],
+    }
+    for stage, argv in expected.items():
+        assert cli(*argv, "--write-stamp", alone / f"{stage}.stamp") == 0
+        assert ws.stamp_path(stage).read_text() == (alone / f"{stage}.stamp").read_text(), stage
+    unit_stamps = sorted((ws.stamps_dir / "infer-subset").glob("*.stamp"))
+    assert len(unit_stamps) >= 2
+    for k, stamp in enumerate(unit_stamps):
+        one = alone / f"unit{k}.stamp"
+        assert (
+            cli("infer-subset", w, "--subset", k, "--backend", "simulated", "--write-stamp", one)
+            == 0
+        )
+        assert stamp.read_text() == one.read_text()
+
+    # the stages that ran with these options keep their stamps (a unit that has not run is
+    # rewritten each time, by design: see write_unit_stamp)
+    stamps = [ws.stamp_path(s) for s in ("embed", "order", "partition")]
+    before = {p: p.stat().st_mtime_ns for p in stamps}
+    assert cli("make-stamps", w, "--", *groups) == 0
+    assert {p: p.stat().st_mtime_ns for p in stamps} == before
+    changed = [g if g != "4" else "5" for g in groups]
+    assert cli("make-stamps", w, "--", *changed) == 0
+    after = {p for p in stamps if p.stat().st_mtime_ns != before[p]}
+    assert after == {ws.stamp_path("order")}
+    assert '"k":5' in ws.stamp_path("order").read_text().replace(" ", "")
+
+    capsys.readouterr()
+    assert cli("make-stamps", w, "--", "::ordr") == 2
+    assert "unknown stage 'ordr'" in capsys.readouterr().err
+    assert cli("make-stamps", w, "--", "--k", "4", "::order") == 2
+    assert "before the first '::STAGE'" in capsys.readouterr().err
+    assert cli("make-stamps", w, "--", "::order", "::order") == 2
+    assert "named twice" in capsys.readouterr().err
+    assert cli("make-stamps", w, "--", "::order", "--kk", "4") == 2  # the stage's own parser
+    assert "--kk" in capsys.readouterr().err
+    assert cli("make-stamps", w, "--units", "--", "::order") == 2
+    assert "has no units" in capsys.readouterr().err
+
+
 def test_make_units_and_unit_stamps_refuse_bad_requests(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -6,6 +6,13 @@
 # `make -j4` runs four subsets at once, each on a device of DEVICES (round-robin). A subset's
 # stamp holds the parameters and its images' content hashes: a changed image reruns exactly the
 # subsets that hold it, and what follows.
+#
+# The stamps of all stages are written by one `merg3r make-stamps` process per Make invocation
+# (and those of a fanned stage's units by one more, after its upstream stages), not one process
+# per stamp: a Make run with nothing to do starts two processes instead of one per stage and
+# subset. Each stamp has an empty recipe after the writer, so Make reads its modification time
+# again and reruns a stage only when its stamp really changed. The stamp paths are those of
+# `Workspace.stamp_path`: $(WORK)/.stamps/STAGE.stamp and $(WORK)/.stamps/STAGE/UNIT.stamp.
 
 STAMPS := $(WORK)/.stamps
 comma := ,
@@ -14,10 +21,15 @@ DEVICE_LIST := $(subst $(comma), ,$(DEVICES))
 .PHONY: FORCE all
 FORCE:
 
+# every stage's stamp arguments, "::STAGE OPTIONS", for the one make-stamps process
+MERG3R_STAMP_GROUPS :=
+
+$(STAMPS)/.write-stamps: FORCE
+	@$(MERG3R) make-stamps $(WORK) -- $(MERG3R_STAMP_GROUPS)
+
 define merg3r_stage
-$(STAMPS)/$(1).stamp: FORCE
-	@mkdir -p $(STAMPS)
-	@$(MERG3R) $(1) $(WORK) $(3) --write-stamp $$@
+MERG3R_STAMP_GROUPS += ::$(1) $(3)
+$(STAMPS)/$(1).stamp: $(STAMPS)/.write-stamps ;
 
 $(WORK)/$(1)/manifest.json: $(STAMPS)/$(1).stamp $(foreach u,$(2),$(WORK)/$(u)/manifest.json)
 	$(MERG3R) $(1) $(WORK) $(3)
@@ -31,9 +43,7 @@ merg3r_device = $(if $(DEVICE_LIST),--device $(word $(shell echo $$(( $(1) % $(w
 
 # $(call merg3r_unit,STAGE,UPSTREAM STAGES,OPTIONS,INDEX,NAME): one unit of a fanned-out stage
 define merg3r_unit
-$(STAMPS)/$(1)/$(5).stamp: FORCE $(foreach u,$(2),$(WORK)/$(u)/manifest.json)
-	@mkdir -p $(STAMPS)/$(1)
-	@$(MERG3R) $(1) $(WORK) --subset $(4) $(3) --write-stamp $$@
+$(STAMPS)/$(1)/$(5).stamp: $(STAMPS)/$(1)/.write-stamps ;
 
 $(WORK)/$(1)/$(5)/manifest.json: $(STAMPS)/$(1)/$(5).stamp
 	$(MERG3R) $(1) $(WORK) --subset $(4) $(3) $(call merg3r_device,$(4))
@@ -44,9 +54,11 @@ define merg3r_fanned
 $(WORK)/.make/$(1).units.mk: $(foreach u,$(2),$(WORK)/$(u)/manifest.json)
 	@$(MERG3R) make-units $(WORK) $(1) --out $$@
 
-$(STAMPS)/$(1).stamp: FORCE
-	@mkdir -p $(STAMPS)
-	@$(MERG3R) $(1) $(WORK) $(3) --write-stamp $$@
+MERG3R_STAMP_GROUPS += ::$(1) $(3)
+$(STAMPS)/$(1).stamp: $(STAMPS)/.write-stamps ;
+
+$(STAMPS)/$(1)/.write-stamps: FORCE $(foreach u,$(2),$(WORK)/$(u)/manifest.json)
+	@$(MERG3R) make-stamps $(WORK) --units -- ::$(1) $(3)
 
 $(foreach u,$(merg3r_units_$(1)),$(eval $(call merg3r_unit,$(1),$(2),$(3),$(word 1,$(subst :, ,$(u))),$(word 2,$(subst :, ,$(u))))))
 

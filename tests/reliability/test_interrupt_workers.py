@@ -47,11 +47,12 @@ def _processes_tagged(tag: str) -> list[int]:
 
 @pytest.fixture(scope="module")
 def images(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """20 noise images at 640 x 480: SIFT keeps its full budget, about 1.5 s each."""
+    """8 noise images at 640 x 480: SIFT keeps its full budget, about 1.5 s each, so the two
+    extraction processes are still busy a second after they start (and the rerun is short)."""
     root = tmp_path_factory.mktemp("noise") / "images"
     root.mkdir()
     rng = np.random.default_rng(0)
-    for i in range(20):
+    for i in range(8):
         small = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
         Image.fromarray(small).resize((640, 480), Image.BILINEAR).save(root / f"{i:03d}.png")
     return root

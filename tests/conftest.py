@@ -2,12 +2,28 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+@contextlib.contextmanager
+def apt_lock() -> Iterator[None]:
+    """Held around a test's ``apt-get`` install: the test processes of a parallel run (pytest
+    -n) take turns instead of failing on dpkg's lock."""
+    with open(Path(tempfile.gettempdir()) / "merg3r-tests-apt.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 @pytest.fixture(scope="session")

@@ -13,6 +13,7 @@ import pytest
 
 from benchmarks.bench_crash import FAST  # the project's tiny, fast pipeline settings
 from merg3r_flow.cli.app import build_app, run_cli
+from tests.conftest import apt_lock
 
 FRAMES = 12
 
@@ -58,14 +59,17 @@ def _install_chromium() -> str | None:
     if shutil.which("apt-get") is None:
         return "chromium is missing and there is no apt-get (install Debian's chromium)"
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
-        try:
-            done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            return f"could not install chromium ({' '.join(cmd)}: {exc})"
-        if done.returncode != 0:
-            tail = " ".join(done.stderr.split()[-20:])
-            return f"could not install chromium ({' '.join(cmd)} failed: {tail})"
+    with apt_lock():
+        if shutil.which("chromium") is not None:  # another test process installed it
+            return None
+        for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
+            try:
+                done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+            except (OSError, subprocess.TimeoutExpired) as exc:
+                return f"could not install chromium ({' '.join(cmd)}: {exc})"
+            if done.returncode != 0:
+                tail = " ".join(done.stderr.split()[-20:])
+                return f"could not install chromium ({' '.join(cmd)} failed: {tail})"
     return None
 
 

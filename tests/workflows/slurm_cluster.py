@@ -55,18 +55,23 @@ def ensure_installed(timeout: float = 900) -> float:
         raise ClusterUnavailableError("slurm-wlm is not installed and installing it needs root")
     if shutil.which("apt-get") is None:
         raise ClusterUnavailableError("slurm-wlm is not installed and apt-get is not available")
+    from tests.conftest import apt_lock
+
     start = time.monotonic()
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for argv in (["apt-get", "update"], ["apt-get", "install", "-y", *PACKAGES]):
-        try:
-            proc = _run(argv, timeout=timeout, env=env)
-        except subprocess.TimeoutExpired:
-            raise ClusterUnavailableError(
-                f"`{' '.join(argv)}` timed out after {timeout} s"
-            ) from None
-        if proc.returncode != 0:
-            tail = " ".join((proc.stdout + proc.stderr).split()[-40:])
-            raise ClusterUnavailableError(f"`{' '.join(argv)}` failed: {tail}")
+    with apt_lock():
+        for argv in (["apt-get", "update"], ["apt-get", "install", "-y", *PACKAGES]):
+            if installed():  # another test process installed them meanwhile
+                break
+            try:
+                proc = _run(argv, timeout=timeout, env=env)
+            except subprocess.TimeoutExpired:
+                raise ClusterUnavailableError(
+                    f"`{' '.join(argv)}` timed out after {timeout} s"
+                ) from None
+            if proc.returncode != 0:
+                tail = " ".join((proc.stdout + proc.stderr).split()[-40:])
+                raise ClusterUnavailableError(f"`{' '.join(argv)}` failed: {tail}")
     if not installed():
         raise ClusterUnavailableError("apt-get installed slurm-wlm and munge but a tool is missing")
     return time.monotonic() - start

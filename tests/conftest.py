@@ -65,3 +65,33 @@ def tiny_turntable(out: Path) -> Path:
     )  # fmt: skip
     generate(options, out)
     return out
+
+
+#: test files that take minutes (measured: `pytest --durations`), scheduled first so that the
+#: parallel run does not end with one of them alone on a core; only the order changes, so a
+#: stale entry costs nothing
+HEAVY_FIRST = (
+    "tests/core/test_make.py",
+    "tests/reliability/test_interrupt_workers.py",
+    "tests/reliability/test_bad_inputs.py",
+    "tests/stages/test_shared_features.py",
+    "tests/stages/test_align_stage.py",
+    "tests/workflows/test_slurm.py",
+    "tests/mvs/test_dense_cli.py",
+    "tests/reliability/test_crash_resume.py",
+    "tests/core/test_run_pipeline.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+
+    def key(item: pytest.Item) -> int:
+        path = Path(str(item.path)).resolve()
+        try:
+            rel = path.relative_to(REPO_ROOT).as_posix()
+        except ValueError:
+            return len(rank)
+        return rank.get(rel, len(rank))
+
+    items.sort(key=key)  # stable: the rest keep their order

@@ -270,14 +270,14 @@ def build_demo_command(pipeline: Callable[[], Pipeline]) -> Callable[..., None]:
         )
         _reports_table(result.reports, f"merg3r demo {result.workspace}", result.workspace)
         print_result_table(result.metrics)
-        console = Console(highlight=False)
-        console.print(f"images and ground truth: {result.data}")
-        console.print(f"workspace:               {result.workspace}")
+        console = Console(highlight=False)  # paths printed whole (soft_wrap), never folded
+        console.print(f"images and ground truth: {result.data}", soft_wrap=True)
+        console.print(f"workspace:               {result.workspace}", soft_wrap=True)
         if result.model_dir is not None:
-            console.print(f"COLMAP model:            {result.model_dir}")
+            console.print(f"COLMAP model:            {result.model_dir}", soft_wrap=True)
         if result.dense_ply is not None:
-            console.print(f"dense point cloud:       {result.dense_ply}")
-        console.print(f"metrics:                 {result.metrics_path}")
+            console.print(f"dense point cloud:       {result.dense_ply}", soft_wrap=True)
+        console.print(f"metrics:                 {result.metrics_path}", soft_wrap=True)
 
     return demo
 

@@ -236,19 +236,171 @@ def to_table(schema: type[TableSchema], columns: Mapping[str, Any] | pa.Table) -
             f"table '{schema.SCHEMA_NAME}': columns {sorted(given ^ expected)} do not match the "
             f"schema (expected {sorted(expected)})"
         )
-    arrays = []
-    for field in target:
-        values = columns[field.name]
-        if isinstance(values, np.ndarray) and values.ndim > 1:
-            values = list(values)
-        arrays.append(
-            pa.array(values, type=field.type)
-            if not isinstance(values, pa.ChunkedArray)
-            else values.cast(field.type)
-        )
+    arrays = [arrow_array(columns[field.name], field.type) for field in target]
     table = pa.Table.from_arrays(arrays, schema=target)
     _check_nulls(schema, table, "<new table>")
     return table
+
+
+# pyarrow's own conversions (``pa.array`` of a list or an array, ``Array.to_numpy``) ask its
+# pandas shim first, and the shim's first question imports pandas: half a second in every
+# process that writes or reads a table, for a library that none of this code uses. The column
+# types of the contracts (numbers, bools, strings, lists of numbers) are built from and read
+# into numpy through their buffers instead; anything else takes pyarrow's own path.
+
+_NUMPY_DTYPES: dict[pa.DataType, np.dtype] = {
+    t: np.dtype(d)
+    for t, d in [
+        (pa.int8(), "int8"), (pa.int16(), "int16"), (pa.int32(), "int32"), (pa.int64(), "int64"),
+        (pa.uint8(), "uint8"), (pa.uint16(), "uint16"), (pa.uint32(), "uint32"),
+        (pa.uint64(), "uint64"), (pa.float32(), "float32"), (pa.float64(), "float64"),
+    ]
+}  # fmt: skip
+
+
+def _validity(valid: np.ndarray) -> tuple[pa.Buffer | None, int]:
+    nulls = int(valid.size - np.count_nonzero(valid))
+    return (pa.py_buffer(np.packbits(valid, bitorder="little")) if nulls else None), nulls
+
+
+def _cast_exact(values: np.ndarray, dtype: np.dtype, type_: pa.DataType) -> np.ndarray:
+    """``values`` as ``dtype``, refusing what ``pa.array(..., safe=True)`` refuses: a fraction,
+    a non-finite value or an out-of-range value into an integer or bool column."""
+    if values.dtype == dtype:
+        return values
+    if values.dtype.kind not in "biuf":
+        raise pa.ArrowInvalid(f"cannot convert values of dtype {values.dtype} to {type_}")
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = values.astype(dtype)
+        if dtype.kind in "biu" and not np.array_equal(out.astype(values.dtype), values):
+            raise pa.ArrowInvalid(f"values do not fit {type_} exactly")
+    return out
+
+
+def _primitive(values: Any, type_: pa.DataType) -> pa.Array | None:
+    is_bool = pa.types.is_boolean(type_)
+    dtype = np.dtype(bool) if is_bool else _NUMPY_DTYPES.get(type_)
+    if dtype is None:
+        return None
+    if isinstance(values, np.ndarray) and values.dtype != object:
+        if values.ndim != 1:
+            return None
+        data, valid = values, np.ones(values.shape[0], bool)
+    else:
+        seq = list(values)
+        valid = np.fromiter((v is not None for v in seq), bool, len(seq))
+        data = np.asarray(seq if valid.all() else [0 if v is None else v for v in seq])
+        if data.ndim != 1 or data.dtype == object:
+            return None
+        if data.size == 0:
+            data = data.astype(dtype)
+    data = np.ascontiguousarray(_cast_exact(data, dtype, type_))
+    validity, nulls = _validity(valid)
+    buffer = pa.py_buffer(np.packbits(data, bitorder="little") if is_bool else data)
+    return pa.Array.from_buffers(type_, data.shape[0], [validity, buffer], null_count=nulls)
+
+
+def _strings(values: Any) -> pa.Array | None:
+    seq = list(values)
+    if not all(v is None or isinstance(v, str) for v in seq):
+        return None
+    encoded = [b"" if v is None else v.encode("utf-8") for v in seq]
+    offsets = np.zeros(len(seq) + 1, np.int64)
+    np.cumsum([len(e) for e in encoded], out=offsets[1:])
+    if offsets[-1] >= 2**31:
+        return None
+    validity, nulls = _validity(np.fromiter((v is not None for v in seq), bool, len(seq)))
+    buffers = [validity, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(b"".join(encoded))]
+    return pa.Array.from_buffers(pa.string(), len(seq), buffers, null_count=nulls)
+
+
+def _lists(values: Any, type_: pa.ListType) -> pa.Array | None:
+    if isinstance(values, np.ndarray) and values.ndim == 2 and values.dtype != object:
+        n, k = values.shape
+        valid = np.ones(n, bool)
+        offsets = np.arange(n + 1, dtype=np.int64) * k
+        flat = values.reshape(-1)
+    else:
+        rows = list(values)
+        n = len(rows)
+        valid = np.fromiter((r is not None for r in rows), bool, n)
+        parts = [np.asarray(r) for r in rows if r is not None]
+        if any(part.ndim != 1 for part in parts):
+            return None
+        sizes = np.zeros(n, np.int64)
+        sizes[valid] = [part.size for part in parts]
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        flat = np.concatenate(parts) if parts else np.zeros(0, np.float64)
+    if offsets[-1] >= 2**31:
+        return None
+    child = _primitive(flat, type_.value_type)
+    if child is None:
+        return None
+    validity, nulls = _validity(valid)
+    return pa.Array.from_buffers(
+        type_, n, [validity, pa.py_buffer(offsets.astype(np.int32))], null_count=nulls,
+        children=[child],
+    )  # fmt: skip
+
+
+def arrow_array(values: Any, type_: pa.DataType) -> pa.Array | pa.ChunkedArray:
+    """``values`` (a list, a numpy array, or an Arrow array) as an Arrow array of ``type_``.
+
+    Numbers, bools, strings and lists of numbers, with ``None`` for a null, are built from
+    their buffers (no pandas import); an integer or bool column refuses a value it cannot hold
+    exactly, as ``pa.array`` does. Anything else goes to ``pa.array``.
+    """
+    if isinstance(values, pa.ChunkedArray | pa.Array):
+        return values if values.type.equals(type_) else values.cast(type_)
+    if pa.types.is_list(type_):
+        built = _lists(values, type_)
+    elif pa.types.is_string(type_):
+        built = _strings(values)
+    else:
+        built = _primitive(values, type_)
+    if built is not None:
+        return built
+    if isinstance(values, np.ndarray) and values.ndim > 1:
+        values = list(values)
+    return pa.array(values, type=type_)
+
+
+def column_numpy(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """A column as numpy, as ``column.to_numpy(zero_copy_only=False)`` gives it, but numbers and
+    bools without nulls straight from the buffers (no pandas import). Numbers with nulls
+    become float64 with NaN; strings and lists an object array (``None`` for a null, a numpy
+    array per list)."""
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    type_, n = arr.type, len(arr)
+    dtype = _NUMPY_DTYPES.get(type_)
+    if n == 0 and (dtype is not None or pa.types.is_boolean(type_)):
+        return np.zeros(0, dtype if dtype is not None else bool)
+    if dtype is not None or (pa.types.is_boolean(type_) and not arr.null_count):
+        valid = None
+        if arr.null_count:
+            bits = np.frombuffer(arr.buffers()[0], np.uint8)
+            valid = np.unpackbits(bits, bitorder="little", count=arr.offset + n)[arr.offset :]
+            valid = valid.astype(bool)
+        if dtype is not None:
+            data = arr.buffers()[1]
+            out = np.frombuffer(data, dtype, count=n, offset=arr.offset * dtype.itemsize)
+        else:
+            bits = np.frombuffer(arr.buffers()[1], np.uint8)
+            out = np.unpackbits(bits, bitorder="little", count=arr.offset + n)[arr.offset :]
+            out = out.astype(bool)
+        if valid is None:
+            return out
+        out = out.astype(np.float64) if out.dtype.kind != "f" else out.copy()
+        out[~valid] = np.nan
+        return out
+    if pa.types.is_string(type_) or pa.types.is_list(type_):
+        values = arr.to_pylist()
+        out = np.empty(n, object)
+        is_list = pa.types.is_list(type_)
+        for i, v in enumerate(values):
+            out[i] = np.asarray(v) if is_list and v is not None else v
+        return out
+    return arr.to_numpy(zero_copy_only=False)
 
 
 def _check_nulls(schema: type[TableSchema], table: pa.Table, where: str) -> None:

@@ -55,7 +55,7 @@ from merg3r_flow.schemas.bundle import (
     BAPointRow,
     BAStats,
 )
-from merg3r_flow.store import float_list
+from merg3r_flow.store import column_numpy, float_list
 
 CAMERAS = ArtifactSpec(
     "cameras", "cameras.parquet", "table", BACameraRow,
@@ -178,8 +178,8 @@ def run(ctx: StageContext[BundleAdjustParams]) -> StageResult:
     obs_path = ctx.input_path("track", "observations")
     obs = read_table(obs_path, ObservationRow)
     tracks = read_table(ctx.input_path("track", "tracks"), TrackRow)
-    o = {k: obs.column(k).to_numpy() for k in obs.column_names}
-    t = {k: tracks.column(k).to_numpy() for k in tracks.column_names if k != "method"}
+    o = {k: column_numpy(obs.column(k)) for k in obs.column_names}
+    t = {k: column_numpy(tracks.column(k)) for k in tracks.column_names if k != "method"}
     images = read_registered(ctx.inputs["align"], ctx.inputs["track"])
     all_cams = read_table(ctx.input_path("align", "cameras"), AlignedCameraRow).to_pylist()
     if not len(o["track_id"]):

@@ -326,7 +326,7 @@ def _write_database(
     from merg3r_flow.export.database import write_database
     from merg3r_flow.features.store import FeatureStore, features_path
     from merg3r_flow.schemas.matching import MatchRow
-    from merg3r_flow.store import atomic_path, read_table, remove_path
+    from merg3r_flow.store import atomic_path, column_numpy, read_table, remove_path
 
     params = ctx.params
     final = DATABASE.at(ctx.out_dir)
@@ -337,7 +337,7 @@ def _write_database(
     table = read_table(
         ctx.input_path("match", "matches"), MatchRow, columns=("image_a", "kp_a", "image_b", "kp_b")
     )
-    matches = {k: table.column(k).to_numpy() for k in table.column_names}
+    matches = {k: column_numpy(table.column(k)) for k in table.column_names}
     with atomic_path(final) as tmp:
         counts = write_database(
             tmp, rec,

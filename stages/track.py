@@ -105,7 +105,7 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     from merg3r_flow.results import read_aligned
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
     from merg3r_flow.schemas.matching import MatchRow
-    from merg3r_flow.store import read_table, write_rows, write_table
+    from merg3r_flow.store import column_numpy, read_table, write_rows, write_table
     from merg3r_flow.tracks import build_tracks, locate_tracks
     from merg3r_flow.tracks.groups import recheck_groups
     from merg3r_flow.tracks.localise import localise_lost_images
@@ -115,10 +115,10 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
 
     params = ctx.params
     matches = read_table(ctx.input_path("match", "matches"), MatchRow)
-    col = {k: matches.column(k).to_numpy() for k in ("image_a", "kp_a", "image_b", "kp_b")}
+    col = {k: column_numpy(matches.column(k)) for k in ("image_a", "kp_a", "image_b", "kp_b")}
     graph = build_tracks(
         col["image_a"], col["kp_a"], col["image_b"], col["kp_b"],
-        matches.column("score").to_numpy().astype(np.float64),
+        column_numpy(matches.column("score")).astype(np.float64),
     )  # fmt: skip
     images = read_aligned(ctx.inputs["align"])
     aligned_rows = read_table(ctx.input_path("align", "cameras"), AlignedCameraRow)

@@ -242,11 +242,11 @@ def fate_counts(rows: Rows) -> dict[str, Any]:
 
 def _observation_counts(path: Path) -> dict[int, tuple[int, int]]:
     from merg3r_flow.schemas.bundle import BAObservationRow
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     table = read_table(path, BAObservationRow, columns=("image_id", "kept"))
-    image = np.asarray(table.column("image_id").to_numpy(), np.int64)
-    kept = np.asarray(table.column("kept").to_numpy(zero_copy_only=False), bool)
+    image = np.asarray(column_numpy(table.column("image_id")), np.int64)
+    kept = np.asarray(column_numpy(table.column("kept")), bool)
     if image.size == 0:
         return {}
     ids, inverse = np.unique(image, return_inverse=True)

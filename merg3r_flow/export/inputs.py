@@ -142,11 +142,11 @@ def read_cameras(ba_dir: Path) -> RefinedCameras:
 def read_points(ba_dir: Path) -> RefinedPoints:
     """The BA points, by ascending track id; InputError on non-finite positions."""
     from merg3r_flow.schemas.bundle import BAPointRow
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     path = artifact_path(ba_dir, "bundle-adjust", "points")
     t = read_table(path, BAPointRow)
-    col = {k: t.column(k).to_numpy() for k in t.column_names}
+    col = {k: column_numpy(t.column(k)) for k in t.column_names}
     order = np.argsort(col["track_id"], kind="stable")
     xyz = np.stack([col["x"], col["y"], col["z"]], axis=1)[order].astype(np.float64)
     if not np.all(np.isfinite(xyz)):
@@ -166,10 +166,10 @@ def read_points(ba_dir: Path) -> RefinedPoints:
 def read_observations(ba_dir: Path) -> KeptObservations:
     """The kept BA observations, sorted by (image, keypoint)."""
     from merg3r_flow.schemas.bundle import BAObservationRow
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     t = read_table(artifact_path(ba_dir, "bundle-adjust", "observations"), BAObservationRow)
-    col = {k: t.column(k).to_numpy(zero_copy_only=False) for k in t.column_names}
+    col = {k: column_numpy(t.column(k)) for k in t.column_names}
     keep = np.asarray(col["kept"], bool)
     image = col["image_id"][keep].astype(np.int64)
     keypoint = col["keypoint_id"][keep].astype(np.int64)

@@ -118,6 +118,8 @@ def _column_info(table: Any, name: str) -> dict[str, Any]:
     import pyarrow as pa
     import pyarrow.compute as pc
 
+    from merg3r_flow.store import column_numpy
+
     column = table.column(name)
     info: dict[str, Any] = {
         "name": name,
@@ -130,14 +132,14 @@ def _column_info(table: Any, name: str) -> dict[str, Any]:
     }
     values = column
     if pa.types.is_list(column.type):
-        lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
+        lengths = column_numpy(pc.list_value_length(column))
         lengths = lengths[~np.isnan(lengths.astype(float))] if lengths.size else lengths
         info["list_length"] = value_range(lengths.astype(np.int64)) if lengths.size else None
         values = pc.list_flatten(column)
     typ = values.type
     if pa.types.is_integer(typ) or pa.types.is_floating(typ) or pa.types.is_boolean(typ):
         arr = values.drop_null() if hasattr(values, "drop_null") else values
-        np_values = np.asarray(arr.to_numpy(zero_copy_only=False))
+        np_values = np.asarray(column_numpy(arr))
         info.update(value_range(np_values))
     elif pa.types.is_string(typ):
         distinct = pc.count_distinct(values).as_py()

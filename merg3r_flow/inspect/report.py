@@ -294,11 +294,13 @@ def _match_section(ws: Workspace) -> list[str]:
 
 
 def _points(path: Path, schema: Any) -> tuple[np.ndarray, np.ndarray]:
+    from merg3r_flow.store import column_numpy
+
     t = _read_columns(path, schema, ["x", "y", "z", "r", "g", "b"])
     idx = plots.subsample_indices(t.num_rows, MAX_PLOT_POINTS)
     t = t.take(idx)
-    xyz = np.stack([np.asarray(t.column(c).to_numpy(), np.float64) for c in "xyz"], axis=1)
-    rgb = np.stack([np.asarray(t.column(c).to_numpy(), np.uint8) for c in "rgb"], axis=1)
+    xyz = np.stack([np.asarray(column_numpy(t.column(c)), np.float64) for c in "xyz"], axis=1)
+    rgb = np.stack([np.asarray(column_numpy(t.column(c)), np.uint8) for c in "rgb"], axis=1)
     return xyz, rgb
 
 
@@ -339,11 +341,12 @@ def _primary_subsets(ws: Workspace) -> dict[int, int]:
 
 def _track_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.matching import TrackRow
+    from merg3r_flow.store import column_numpy
 
     path = ws.artifact("track", "tracks")
     t = _read_columns(path, TrackRow, ["length", "confidence", "method"])
-    length = np.asarray(t.column("length").to_numpy(), dtype=np.int64)
-    conf = np.asarray(t.column("confidence").to_numpy(), dtype=np.float64)
+    length = np.asarray(column_numpy(t.column("length")), dtype=np.int64)
+    conf = np.asarray(column_numpy(t.column("confidence")), dtype=np.float64)
     method = np.asarray(t.column("method").to_pylist(), dtype=object).astype(str)
     out = [_figure(plots.track_plot(length, conf, method), "Track statistics")]
     xyz, rgb = _points(path, TrackRow)
@@ -354,19 +357,19 @@ def _track_section(ws: Workspace) -> list[str]:
 
 def _ba_section(ws: Workspace) -> list[str]:
     from merg3r_flow.schemas.bundle import BAHistoryRow, BAObservationRow, BAPointRow
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     h = read_table(ws.artifact("bundle-adjust", "history"), BAHistoryRow)
 
     def col(t: Any, name: str) -> np.ndarray:
-        return np.asarray(t.column(name).to_numpy(), dtype=np.float64)
+        return np.asarray(column_numpy(t.column(name)), dtype=np.float64)
 
     obs = _read_columns(
         ws.artifact("bundle-adjust", "observations"),
         BAObservationRow,
         ["error_before", "error_after", "kept"],
     )
-    kept = np.flatnonzero(np.asarray(obs.column("kept").to_numpy(zero_copy_only=False)))
+    kept = np.flatnonzero(np.asarray(column_numpy(obs.column("kept"))))
     idx = kept[plots.subsample_indices(kept.size, MAX_OBSERVATIONS)]
     before = col(obs, "error_before")[idx]
     after = col(obs, "error_after")[idx]

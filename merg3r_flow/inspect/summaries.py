@@ -41,7 +41,9 @@ def _stats(values: np.ndarray) -> dict[str, Any]:
 
 def _column(table: Any, name: str) -> np.ndarray:
     """A column as numpy (nulls become NaN for numbers, None for objects)."""
-    return np.asarray(table.column(name).to_numpy(zero_copy_only=False))
+    from merg3r_flow.store import column_numpy
+
+    return np.asarray(column_numpy(table.column(name)))
 
 
 def _nullable_floats(table: Any, name: str) -> np.ndarray:

@@ -101,11 +101,11 @@ def load_cameras(ws: Workspace) -> tuple[dict[str, np.ndarray], str]:
 
 
 def _table_cloud(path: Path, schema: Any) -> tuple[np.ndarray, np.ndarray]:
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     t = read_table(path, schema)
-    xyz = np.stack([t.column(c).to_numpy() for c in "xyz"], axis=1).astype(np.float64)
-    rgb = np.stack([t.column(c).to_numpy() for c in "rgb"], axis=1).astype(np.uint8)
+    xyz = np.stack([column_numpy(t.column(c)) for c in "xyz"], axis=1).astype(np.float64)
+    rgb = np.stack([column_numpy(t.column(c)) for c in "rgb"], axis=1).astype(np.uint8)
     return xyz, rgb
 
 

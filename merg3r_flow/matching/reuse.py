@@ -29,7 +29,7 @@ def subset_matches(infer_dir: Path, wanted: np.ndarray) -> dict[tuple[int, int],
     """
     from merg3r_flow.artifacts import artifact_path, unit_dirs
     from merg3r_flow.schemas.matching import SubsetMatchRow, SubsetPairRow
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     want = np.unique(pair_keys(wanted))
     best: dict[tuple[int, int], np.ndarray] = {}
@@ -39,16 +39,18 @@ def subset_matches(infer_dir: Path, wanted: np.ndarray) -> dict[tuple[int, int],
             continue  # a backend that did not match on embed's features
         pairs = read_table(pairs_path, SubsetPairRow)
         keys = pair_keys(
-            np.stack([pairs.column("image_a").to_numpy(), pairs.column("image_b").to_numpy()], 1)
+            np.stack(
+                [column_numpy(pairs.column("image_a")), column_numpy(pairs.column("image_b"))], 1
+            )
         )
-        inliers = pairs.column("inliers").to_numpy()
+        inliers = column_numpy(pairs.column("inliers"))
         hit = np.isin(keys, want)
         if not hit.any():
             continue
         table = read_table(artifact_path(unit, "infer-subset", "matches"), SubsetMatchRow)
-        a = table.column("image_a").to_numpy().astype(np.int64)
-        b = table.column("image_b").to_numpy().astype(np.int64)
-        kp = np.stack([table.column("kp_a").to_numpy(), table.column("kp_b").to_numpy()], 1)
+        a = column_numpy(table.column("image_a")).astype(np.int64)
+        b = column_numpy(table.column("image_b")).astype(np.int64)
+        kp = np.stack([column_numpy(table.column("kp_a")), column_numpy(table.column("kp_b"))], 1)
         row_keys = (a << 32) | b
         keep = np.isin(row_keys, keys[hit])
         row_keys, kp = row_keys[keep], kp[keep].astype(np.int32)

@@ -119,11 +119,11 @@ def lost_images(partition_dir: Path, images: AlignedImages) -> np.ndarray:
     (those with a global descriptor)."""
     from merg3r_flow.artifacts import artifact_path
     from merg3r_flow.schemas.artifacts import SubsetRow
-    from merg3r_flow.store import read_table
+    from merg3r_flow.store import column_numpy, read_table
 
     subsets = artifact_path(partition_dir, "partition", "subsets")
     table = read_table(subsets, SubsetRow, columns=["image_id"])
-    given = np.unique(table.column("image_id").to_numpy()).astype(np.int64)
+    given = np.unique(column_numpy(table.column("image_id"))).astype(np.int64)
     return np.setdiff1d(given, images.image_ids).astype(np.int64)
 
 

@@ -302,3 +302,89 @@ def test_remove_path_removes_files_links_and_folders_and_survives_an_interrupted
     assert not folder.exists()
     monkeypatch.undo()
     assert len(clean_temporaries(tmp_path)) == 1 and list(tmp_path.iterdir()) == []
+
+
+COLUMN_CASES = [
+    ("int64", [3, -1, 0]),
+    ("int64", np.array([1, 2, 3], np.int32)),
+    ("int64", [1.0, 2.0]),  # whole floats fit an integer column
+    ("int64", [4, None, 5]),
+    ("int32", np.arange(5, dtype=np.int64)[::2]),  # a strided view
+    ("int8", [-3, 7]),
+    ("uint8", np.array([0, 255], np.uint8)),
+    ("float32", [0.5, 1.25]),
+    ("float64", np.linspace(0, 1, 4, dtype=np.float32)),
+    ("float64", [1.5, None]),
+    ("float64", []),
+    ("int64", []),
+    ("bool", [True, False, True, True, False, False, True, False, True]),
+    ("bool", np.array([False, True])),
+    ("bool", []),
+    ("string", ["a", "", "çé", "subset_0001"]),
+    ("string", np.array(["x", "yz"])),
+    ("string", ["n", None]),
+    ("string", []),
+    ("list<float64>", [[1.0, 2.0], [], [3.0]]),
+    ("list<float64>", np.arange(6, dtype=np.float64).reshape(2, 3)),
+    ("list<float64>", [np.eye(3).reshape(-1), None]),
+    ("list<int64>", [[1, 2], [3]]),
+    ("list<int64>", []),
+]
+
+
+@pytest.mark.parametrize(("name", "values"), COLUMN_CASES)
+def test_arrow_array_and_column_numpy_match_pyarrows_own_conversions(
+    name: str, values: object
+) -> None:
+    import pyarrow as pa
+
+    from merg3r_flow.store import _parse_arrow, arrow_array, column_numpy
+
+    type_ = _parse_arrow(name)
+    ours = arrow_array(values, type_)
+    theirs = pa.array(
+        list(values) if isinstance(values, np.ndarray) and values.ndim > 1 else values,
+        type=type_,
+    )
+    assert ours.type == type_ and ours.equals(theirs), (ours, theirs)
+    for column in (ours, pa.chunked_array([ours, ours]), ours.slice(1)):
+        got, want = column_numpy(column), column.to_numpy(zero_copy_only=False)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize(
+    ("name", "values"),
+    [("int64", [1.5]), ("int8", [300]), ("uint8", [-1]), ("bool", [2]), ("int64", [np.nan])],
+)
+def test_arrow_array_refuses_a_value_its_column_cannot_hold(name: str, values: list) -> None:
+    import pyarrow as pa
+
+    from merg3r_flow.store import _parse_arrow, arrow_array
+
+    with pytest.raises(pa.ArrowInvalid):
+        arrow_array(values, _parse_arrow(name))
+
+
+def test_tables_are_written_and_read_without_importing_pandas(tmp_path: Path) -> None:
+    """pyarrow imports pandas on its first list or ``to_numpy`` (half a second a process)."""
+    script = textwrap.dedent(
+        f"""
+        import sys
+        from pathlib import Path
+        from merg3r_flow.store import column_numpy, read_table, write_table
+        from tests.core.toy import SumRow
+        path = Path({str(tmp_path / "t.parquet")!r})
+        write_table(path, SumRow, {{"index": [0, 1], "value": [1.5, 2.0], "label": ["a", "b"]}})
+        table = read_table(path, SumRow)
+        assert column_numpy(table.column("value")).tolist() == [1.5, 2.0]
+        assert table.column("label").to_pylist() == ["a", "b"]
+        print("pandas" in sys.modules)
+        """
+    )
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=root, check=True
+    )
+    assert out.stdout.strip() == "False", out.stderr

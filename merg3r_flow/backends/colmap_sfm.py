@@ -161,6 +161,15 @@ class Options(BaseModel):
         "off in COLMAP itself); an 88-frame walk-through subset mapped in 218 s instead of "
         "336 s, equally accurate (BENCHMARKS.md, A 500-frame walk-through with retrieval pairs)",
     )
+    mapping_ba: Literal["light", "colmap"] = Field(
+        "light",
+        description="incremental mapping's own bundle adjustments: 'light' (default): fewer "
+        "and shorter ones (LIGHT_MAPPING_BA: a global adjustment after 32% growth instead of "
+        "10%, at most 2 refinement rounds and 20 iterations, local ones 12 iterations and 1 "
+        "round), since bundle-adjust refines every camera and point afterwards; a 96-frame "
+        "walk-through subset mapped in 154 s instead of 302 s, 96/96 at the same accuracy "
+        "(BENCHMARKS.md, Lighter bundle adjustment inside subsets); 'colmap': COLMAP's own",
+    )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"
     )
@@ -202,6 +211,19 @@ class Options(BaseModel):
     def reads_local_features(self) -> bool:
         """Whether the subset's result depends on embed's local features (see SubsetInput)."""
         return self.features == "embed"
+
+
+#: ``IncrementalPipelineOptions`` of ``mapping_ba='light'``: COLMAP's defaults are 1.1 (a global
+#: adjustment each time the model grew by 10% in frames or points), 5 global and 2 local
+#: refinement rounds, and no iteration limit of their own
+LIGHT_MAPPING_BA: dict[str, float | int] = {
+    "ba_global_frames_ratio": 1.32,
+    "ba_global_points_ratio": 1.32,
+    "ba_global_max_refinements": 2,
+    "ba_global_max_num_iterations": 20,
+    "ba_local_max_refinements": 1,
+    "ba_local_max_num_iterations": 12,
+}
 
 
 def _threads(requested: int) -> int:
@@ -620,6 +642,9 @@ class Backend:
         options.mapper.random_seed = opt.seed
         options.triangulation.random_seed = opt.seed
         options.mapper.ba_global_ignore_redundant_points3D = opt.ba_ignore_redundant_points
+        if opt.mapping_ba == "light":
+            for name, value in LIGHT_MAPPING_BA.items():
+                setattr(options, name, value)
         if opt.max_runtime_seconds is not None:
             options.max_runtime_seconds = opt.max_runtime_seconds
         return pycolmap.incremental_mapping(database, image_dir, out_dir, options=options)

@@ -538,6 +538,29 @@ def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ig
     assert got.min_model_size == 3 and got.extract_colors is False
 
 
+@pytest.mark.parametrize("effort", ["light", "colmap"])
+def test_incremental_mapping_gets_the_mapping_ba_effort(tmp_path: Path, effort: str) -> None:
+    from merg3r_flow.backends.colmap_sfm import LIGHT_MAPPING_BA
+
+    seen: list[Any] = []
+
+    def fake_incremental(database, image_dir, out_dir, options):
+        seen.append(options)
+        return {}
+
+    module = SimpleNamespace(
+        IncrementalPipelineOptions=pycolmap.IncrementalPipelineOptions,
+        incremental_mapping=fake_incremental,
+    )
+    Backend(Options(mapping_ba=effort))._map(module, tmp_path, tmp_path, tmp_path, "incremental", 3)
+    (got,) = seen
+    colmap = pycolmap.IncrementalPipelineOptions()
+    for name, value in LIGHT_MAPPING_BA.items():
+        want = value if effort == "light" else getattr(colmap, name)
+        assert getattr(got, name) == pytest.approx(want), name
+    assert Options().mapping_ba == "light"
+
+
 def test_room_auto_mapper(room: RoomCase) -> None:
     """The default (auto) mapper on a subset that shares no frame: incremental registers the
     whole orbit, so GLOMAP never runs."""

@@ -13,16 +13,19 @@ options cost, and at what accuracy. Two steps:
    restricted to the subset's images.
 
 A variant is ``key=value`` terms joined by commas: ``mapper`` (``incremental`` or ``global``),
-``ignore`` (1/0: ``ba_ignore_redundant_points``), ``k`` (retrieval partners per image by the
+``ignore`` (1/0: ``ba_ignore_redundant_points``), ``ba`` (``light`` or ``colmap``: the
+backend's ``mapping_ba``), ``k`` (retrieval partners per image by the
 subset's global descriptors; absent: every pair), ``w`` (also a window of ``w`` along the
 subset order, with its long-range steps). Reported: pairs kept, their matching time estimated
 at the exhaustive run's seconds per pair (retrieval pairs overlap more, so they cost more per
 pair than that average: on the house walk-through 98-116 ms against 89), mapping seconds,
-registered images per model, points, AUC@30, RRA@5 and ATE of the largest model.
+registered images per model, points, AUC@30, RRA@5 and ATE of the largest model. A term left
+out takes the backend's default (``mapper=incremental,ignore=1,ba=light``, every pair).
 
 Usage: ``python benchmarks/bench_subset_pairs.py --workspace W --subset 0 --reference DATA
 [--variants V ...] [--root DIR] [--out FILE]``. Rows print as they finish; a rerun keeps the
-rows of ``--out`` whose variant is unchanged and maps the rest.
+rows of ``--out`` whose variant, resolved with the defaults of this commit, is unchanged and
+maps the rest.
 """
 
 from __future__ import annotations
@@ -43,8 +46,9 @@ from merg3r_flow.backends.colmap_pairs import exhaustive_pairs, retrieval_pairs,
 from merg3r_flow.backends.colmap_sfm import Backend, Options
 
 DEFAULT_VARIANTS = [
-    "mapper=incremental,ignore=0",
-    "mapper=incremental,ignore=1",
+    "mapper=incremental,ignore=0,ba=colmap",
+    "mapper=incremental,ignore=1,ba=colmap",
+    "mapper=incremental,ignore=1,ba=light",
     "mapper=global",
     "mapper=incremental,ignore=1,k=30",
     "mapper=incremental,ignore=1,k=20,w=8",
@@ -69,15 +73,28 @@ class SavingBackend(Backend):
 
 
 def parse_variant(spec: str) -> dict[str, Any]:
-    """``mapper=incremental,ignore=1,k=30`` -> mapper, ignore (bool), k and w (int or None)."""
-    out: dict[str, Any] = {"mapper": "incremental", "ignore": True, "k": None, "w": None}
+    """``mapper=incremental,ignore=1,k=30`` -> mapper, ignore (bool), ba, k and w (int or None);
+    the terms left out take the backend's defaults."""
+    defaults = Options()
+    out: dict[str, Any] = {
+        "mapper": "incremental",
+        "ignore": defaults.ba_ignore_redundant_points,
+        "ba": defaults.mapping_ba,
+        "k": None,
+        "w": None,
+    }
     for term in spec.split(","):
         key, _, value = term.partition("=")
         if key not in out or not value:
-            raise SystemExit(f"--variants {spec!r}: terms are mapper=, ignore=, k=, w=")
-        out[key] = value if key == "mapper" else (value == "1" if key == "ignore" else int(value))
+            raise SystemExit(f"--variants {spec!r}: terms are mapper=, ignore=, ba=, k=, w=")
+        if key in ("mapper", "ba"):
+            out[key] = value
+        else:
+            out[key] = value == "1" if key == "ignore" else int(value)
     if out["mapper"] not in ("incremental", "global"):
         raise SystemExit(f"--variants {spec!r}: mapper is incremental or global")
+    if out["ba"] not in ("light", "colmap"):
+        raise SystemExit(f"--variants {spec!r}: ba is light or colmap")
     return out
 
 
@@ -192,7 +209,11 @@ def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Any) -> 
     pairs = variant_pairs(variant, np.load(root / "descriptors.npy"))
     keep_only(pycolmap, database, pairs, len(info["names"]))
     backend = Backend(
-        Options(mapper=variant["mapper"], ba_ignore_redundant_points=variant["ignore"])
+        Options(
+            mapper=variant["mapper"],
+            ba_ignore_redundant_points=variant["ignore"],
+            mapping_ba=variant["ba"],
+        )
     )
     previous = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 2
@@ -204,6 +225,7 @@ def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Any) -> 
     mapping_s = time.perf_counter() - start
     row: dict[str, Any] = {
         "variant": spec,
+        "resolved": variant,
         "pairs": len(pairs),
         "matching_s_est": round(len(pairs) * info["s_per_pair"], 1),
         "mapping_s": round(mapping_s, 1),
@@ -255,7 +277,11 @@ def main() -> None:
     if args.out.is_file():
         old = json.loads(args.out.read_text())
         if old.get("matched", {}).get("names") == info["names"]:
-            kept = {r["variant"]: r for r in old.get("rows", [])}
+            kept = {
+                r["variant"]: r
+                for r in old.get("rows", [])
+                if r.get("resolved") == parse_variant(r["variant"])
+            }
     rows: list[dict[str, Any]] = []
     for spec in args.variants:
         row = kept.get(spec) or map_variant(spec, root, info, reference)

@@ -118,13 +118,16 @@ def test_subset_pair_variants_parse_and_select(bench_path: None) -> None:
     pytest.importorskip("pycolmap")
     from bench_subset_pairs import parse_variant, variant_pairs
 
-    assert parse_variant("mapper=global,ignore=0") == {
-        "mapper": "global", "ignore": False, "k": None, "w": None,
+    assert parse_variant("mapper=global,ignore=0,ba=colmap") == {
+        "mapper": "global", "ignore": False, "ba": "colmap", "k": None, "w": None,
     }  # fmt: skip
-    v = parse_variant("k=2,w=1")
+    v = parse_variant("k=2,w=1")  # the rest from the backend's defaults
     assert v["mapper"] == "incremental" and v["ignore"] is True and (v["k"], v["w"]) == (2, 1)
+    assert v["ba"] == "light"
     with pytest.raises(SystemExit, match="terms are"):
         parse_variant("pairs=all")
+    with pytest.raises(SystemExit, match="light or colmap"):
+        parse_variant("ba=heavy")
     with pytest.raises(SystemExit, match="incremental or global"):
         parse_variant("mapper=hierarchical")
     # 6 images on two clusters of descriptors: retrieval stays inside each cluster, the window

@@ -184,7 +184,12 @@ def run(ctx: StageContext[EmbedParams]) -> StageResult:
     from merg3r_flow.descriptors.base import resolve_device
     from merg3r_flow.descriptors.driver import compute_descriptors
     from merg3r_flow.descriptors.registry import BACKENDS, backend_options, create_backend
-    from merg3r_flow.features.store import FeatureStore, features_path, write_features
+    from merg3r_flow.features.store import (
+        FeatureStore,
+        extractor_pool,
+        features_path,
+        write_features,
+    )
     from merg3r_flow.progress import progress_bar
     from merg3r_flow.store import write_table, zarr_writer
 
@@ -209,45 +214,50 @@ def run(ctx: StageContext[EmbedParams]) -> StageResult:
     outputs = [CATALOG.path, FEATURES.path, DESCRIPTORS.path]
     if is_video:
         outputs.append(FRAMES.path)
-    scan = catalog_input(source, frames_dir=frames_dir, options=options, fps=params.video_fps)
-    usable = scan.usable()
-    if not usable:
-        raise InputError(f"{source}: no usable image (found {len(scan.records)} image files)")
-    if len(usable) < 2:
-        raise InputError(
-            f"{source}: only 1 usable image ({usable[0].relpath}); a reconstruction needs at "
-            "least 2 overlapping images of the scene (3 or more with good parallax)"
-        )
-    usable_ids = {r.image_id for r in usable}
-    records = scan.records
-    write_table(
-        CATALOG.at(ctx.out_dir),
-        CatalogRow,
-        {
-            "image_id": [r.image_id for r in records],
-            "relpath": [r.relpath for r in records],
-            "width": [r.width for r in records],
-            "height": [r.height for r in records],
-            "channels": [r.channels for r in records],
-            "bit_depth": [r.bit_depth for r in records],
-            "size_bytes": [r.size_bytes for r in records],
-            "sha256": [r.sha256 for r in records],
-            "duplicate_of": [r.duplicate_of for r in records],
-            "status": [r.status for r in records],
-            "reason": [r.reason for r in records],
-            "usable": [r.image_id in usable_ids for r in records],
-        },
-    )
-    paths = [resolve_record_path(scan.root, r) for r in usable]
     fopts = feature_options(params, ctx.device)
-    with progress_bar("local features", len(paths)) as update:
-        keypoints, feature_device = write_features(
-            features_path(ctx.out_dir),
-            [(r.image_id, p) for r, p in zip(usable, paths, strict=True)],
-            fopts,
-            progress=update,
-            workers=params.num_workers or min(usable_cpus(), MAX_AUTO_WORKERS),
+    workers = params.num_workers or min(usable_cpus(), MAX_AUTO_WORKERS)
+    # SIFT's worker processes start now and get ready (imports, extractor) while this process
+    # catalogues the images: about half a second of a small scene's embed
+    with extractor_pool(fopts, workers) as pool:
+        scan = catalog_input(source, frames_dir=frames_dir, options=options, fps=params.video_fps)
+        usable = scan.usable()
+        if not usable:
+            raise InputError(f"{source}: no usable image (found {len(scan.records)} image files)")
+        if len(usable) < 2:
+            raise InputError(
+                f"{source}: only 1 usable image ({usable[0].relpath}); a reconstruction needs at "
+                "least 2 overlapping images of the scene (3 or more with good parallax)"
+            )
+        usable_ids = {r.image_id for r in usable}
+        records = scan.records
+        write_table(
+            CATALOG.at(ctx.out_dir),
+            CatalogRow,
+            {
+                "image_id": [r.image_id for r in records],
+                "relpath": [r.relpath for r in records],
+                "width": [r.width for r in records],
+                "height": [r.height for r in records],
+                "channels": [r.channels for r in records],
+                "bit_depth": [r.bit_depth for r in records],
+                "size_bytes": [r.size_bytes for r in records],
+                "sha256": [r.sha256 for r in records],
+                "duplicate_of": [r.duplicate_of for r in records],
+                "status": [r.status for r in records],
+                "reason": [r.reason for r in records],
+                "usable": [r.image_id in usable_ids for r in records],
+            },
         )
+        paths = [resolve_record_path(scan.root, r) for r in usable]
+        with progress_bar("local features", len(paths)) as update:
+            keypoints, feature_device = write_features(
+                features_path(ctx.out_dir),
+                [(r.image_id, p) for r, p in zip(usable, paths, strict=True)],
+                fopts,
+                progress=update,
+                workers=workers,
+                pool=pool,
+            )
     backend: Any = create_backend(params.descriptor, resolved_options)
     store = FeatureStore(features_path(ctx.out_dir)) if local else None
     dim = backend.dimension(store.attrs.descriptor_dim) if store else int(backend.dimension)

@@ -88,7 +88,15 @@ class LocalVladBackend:
                 f"{option_hint('embed', 'descriptor', 'histogram')}"
             )
         codebook = kmeans(samples, o.clusters, o.kmeans_iterations, o.seed)
-        for row, image_id in enumerate(ids):
-            out[row] = vlad(np.asarray(store.descriptors(image_id), np.float32), codebook)
-            if progress is not None:
-                progress(row + 1, len(ids))
+        # rows are written a block at a time: one Zarr write costs about 20 ms whatever its
+        # size (0.3 s of a 16-image scene's embed when written row by row)
+        block = max(1, min(len(ids), int(getattr(out, "chunks", (256,))[0])))
+        rows = np.zeros((block, expected[1]), np.float32)
+        for start in range(0, len(ids), block):
+            stop = min(start + block, len(ids))
+            for row in range(start, stop):
+                descriptors = np.asarray(store.descriptors(ids[row]), np.float32)
+                rows[row - start] = vlad(descriptors, codebook)
+                if progress is not None:
+                    progress(row + 1, len(ids))
+            out[start:stop] = rows[: stop - start]

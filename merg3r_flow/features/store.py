@@ -9,15 +9,18 @@ of the ORIGINAL image with OpenCV centres (the centre of the top-left pixel is (
 from __future__ import annotations
 
 import contextlib
-import itertools
+import os
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import numpy as np
 
 from merg3r_flow.features.base import FeatureOptions, Features
+
+if TYPE_CHECKING:
+    from concurrent.futures import Future
 
 V = TypeVar("V")
 
@@ -51,8 +54,9 @@ def features_path(embed_dir: Path) -> Path:
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray]) -> None:
+def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray], parent: int) -> None:
     import signal
+    import threading
 
     from merg3r_flow.features.registry import make_extractor
 
@@ -63,6 +67,19 @@ def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray]) ->
     # finishes its one image and exits with the pool, or when the parent is gone
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    threading.Thread(target=_exit_without, args=(parent,), daemon=True).start()
+
+
+def _exit_without(parent: int, every_s: float = 0.5) -> None:
+    """End this worker once ``parent`` is no longer its parent (killed, e.g. by SIGKILL or the
+    OOM killer): an idle worker waits on the task queue, which it holds both ends of, so it
+    would otherwise never see the parent go."""
+    import os
+    import time
+
+    while os.getppid() == parent:
+        time.sleep(every_s)
+    os._exit(1)
 
 
 @contextlib.contextmanager
@@ -87,42 +104,97 @@ def _extract_one(path: Path) -> Features:
     return _worker["extractor"].extract(_worker["load"](path))
 
 
+def _ready() -> None:
+    """A task that returns once its worker has started (imports, extractor built)."""
+
+
+class ExtractorPool:
+    """``workers`` spawned processes that extract features with ``options``, started at
+    construction (each imports and builds its extractor once) so that they get ready while the
+    caller does other work; :func:`extract_in_processes` then uses them. ``load`` must be
+    picklable (a module-level function)."""
+
+    def __init__(
+        self, options: FeatureOptions, workers: int, load: Callable[[Path], np.ndarray]
+    ) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.options, self.workers, self.load = options, workers, load
+        self.executor = ProcessPoolExecutor(
+            workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(options, load, os.getpid()),
+        )
+        # the pool starts a process on each of the first submits: they start with SIGINT and
+        # SIGTERM blocked (the mask is inherited through exec), so a Ctrl-C while a worker is
+        # still importing prints nothing there; the parent handles one as soon as they exist
+        with _signals_held():
+            for _ in range(workers):
+                self.executor.submit(_ready)
+
+    def close(self, wait: bool) -> None:
+        """Stop the workers (``wait``: after the images in flight; else cancel them)."""
+        self.executor.shutdown(wait=wait, cancel_futures=True)
+
+
+@contextlib.contextmanager
+def extractor_pool(
+    options: FeatureOptions, workers: int, load: Callable[[Path], np.ndarray] | None = None
+) -> Iterator[ExtractorPool | None]:
+    """An :class:`ExtractorPool` for the block, or None where processes would not help (one
+    worker, or an extractor without ``parallel_processes``: the learned ones run batched)."""
+    from merg3r_flow.features.registry import EXTRACTORS, make_extractor
+    from merg3r_flow.imageio import load_rgb
+
+    cls = EXTRACTORS.get(options.name)
+    if workers <= 1 or not getattr(cls, "parallel_processes", False):
+        yield None
+        return
+    # this process builds its extractor first, as write_features would: importing pycolmap
+    # here, before any worker exists, keeps the moment when glog's own SIGTERM handler is
+    # installed (until the CLI's replaces it) out of the time a Ctrl-C or SIGTERM to the
+    # whole group can come while the workers start
+    make_extractor(options)
+    pool = ExtractorPool(options, workers, load or load_rgb)
+    failed = True
+    try:
+        yield pool
+        failed = False
+    finally:
+        pool.close(wait=not failed)
+
+
 def extract_in_processes(
     paths: Sequence[Path],
     options: FeatureOptions,
     workers: int,
     load: Callable[[Path], np.ndarray],
+    pool: ExtractorPool | None = None,
 ) -> Iterator[Features]:
     """Each image's features, in ``paths`` order, extracted by ``workers`` spawned processes
-    (each builds its extractor once); at most two images per worker are in flight, so memory
-    stays bounded whatever N. ``load`` must be picklable (a module-level function). An error in
-    a worker is raised here, for the image it happened on."""
-    import multiprocessing
-    from concurrent.futures import Future, ProcessPoolExecutor
-
-    pool = ProcessPoolExecutor(
-        workers,
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_init_worker,
-        initargs=(options, load),
-    )
+    (each builds its extractor once), or by the workers of ``pool`` (started earlier with the
+    same options and loader; it stays open); at most two images per worker are in flight, so
+    memory stays bounded whatever N. An error in a worker is raised here, for the image it
+    happened on."""
+    own = pool is None
+    if pool is None:
+        pool = ExtractorPool(options, workers, load)
+    elif pool.options != options or pool.load is not load:
+        raise ValueError("extract_in_processes: the pool was started for other options")
+    workers = pool.workers
     pending: deque[Future[Features]] = deque()
-    todo = iter(paths)
     try:
-        # the pool starts a process on each of the first submits: they start with SIGINT and
-        # SIGTERM blocked (the mask is inherited through exec), so a Ctrl-C while a worker is
-        # still importing prints nothing there; the parent handles one as soon as they exist
-        with _signals_held():
-            for path in itertools.islice(todo, workers):
-                pending.append(pool.submit(_extract_one, path))
-        for path in todo:
-            pending.append(pool.submit(_extract_one, path))
+        for path in paths:
+            pending.append(pool.executor.submit(_extract_one, path))
             if len(pending) >= 2 * workers:
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
     finally:
-        pool.shutdown(wait=not pending, cancel_futures=True)
+        if own or pending:
+            pool.close(wait=not pending)
 
 
 def write_features(
@@ -132,6 +204,7 @@ def write_features(
     progress: Callable[[int, int], None] | None = None,
     load: Callable[[Path], np.ndarray] | None = None,
     workers: int = 1,
+    pool: ExtractorPool | None = None,
 ) -> tuple[int, str]:
     """Extract each image's features and append them to one ragged Zarr group at ``path``.
 
@@ -150,6 +223,8 @@ def write_features(
             tried and starved the spawned ones (COLMAP's SIFT holds the GIL, so the pool's
             threads could neither feed a worker nor take its result; fountain_p11's embed
             went from 17 to 24 s).
+        pool: workers started earlier by :func:`extractor_pool` (with these ``options`` and
+            ``load``), used instead of starting ``workers`` processes here.
 
     Returns:
         (total keypoints, device the extractor ran on).
@@ -159,7 +234,7 @@ def write_features(
     from merg3r_flow.schemas.matching import FeaturesGroup
     from merg3r_flow.store import zarr_writer
 
-    load = load or load_rgb
+    load = load or (pool.load if pool is not None else load_rgb)
     extractor = make_extractor(options)
     dim = int(extractor.descriptor_dim)
     attrs = FeaturesGroup(
@@ -188,8 +263,12 @@ def write_features(
                 sc.append(np.concatenate([f.scores for f in buffers]))
                 buffers.clear()
 
-        if workers > 1 and len(items) > 1 and getattr(extractor, "parallel_processes", False):
+        if pool is not None and len(items) > 1:
             extracted: Iterator[Features] = extract_in_processes(
+                [p for _, p in items], options, pool.workers, pool.load, pool
+            )
+        elif workers > 1 and len(items) > 1 and getattr(extractor, "parallel_processes", False):
+            extracted = extract_in_processes(
                 [p for _, p in items], options, min(workers, len(items)), load
             )
         else:

@@ -519,8 +519,8 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
     assert len(said) == len(ran) - 1  # one line for each mapper after the first
 
 
-@pytest.mark.parametrize("ignore", [True, False])
-def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ignore: bool) -> None:
+def _incremental_options(tmp_path: Path, options: Options) -> Any:
+    """The IncrementalPipelineOptions that the backend's incremental mapping is called with."""
     seen: list[Any] = []
 
     def fake_incremental(database, image_dir, out_dir, options):
@@ -531,9 +531,15 @@ def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ig
         IncrementalPipelineOptions=pycolmap.IncrementalPipelineOptions,
         incremental_mapping=fake_incremental,
     )
-    options = Options() if ignore else Options(ba_ignore_redundant_points=False)
     assert Backend(options)._map(module, tmp_path, tmp_path, tmp_path, "incremental", 3) == {}
     (got,) = seen
+    return got
+
+
+@pytest.mark.parametrize("ignore", [True, False])
+def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ignore: bool) -> None:
+    options = Options() if ignore else Options(ba_ignore_redundant_points=False)
+    got = _incremental_options(tmp_path, options)
     assert got.mapper.ba_global_ignore_redundant_points3D is ignore
     assert got.min_model_size == 3 and got.extract_colors is False
 
@@ -542,18 +548,7 @@ def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ig
 def test_incremental_mapping_gets_the_mapping_ba_effort(tmp_path: Path, effort: str) -> None:
     from merg3r_flow.backends.colmap_sfm import LIGHT_MAPPING_BA
 
-    seen: list[Any] = []
-
-    def fake_incremental(database, image_dir, out_dir, options):
-        seen.append(options)
-        return {}
-
-    module = SimpleNamespace(
-        IncrementalPipelineOptions=pycolmap.IncrementalPipelineOptions,
-        incremental_mapping=fake_incremental,
-    )
-    Backend(Options(mapping_ba=effort))._map(module, tmp_path, tmp_path, tmp_path, "incremental", 3)
-    (got,) = seen
+    got = _incremental_options(tmp_path, Options(mapping_ba=effort))
     colmap = pycolmap.IncrementalPipelineOptions()
     for name, value in LIGHT_MAPPING_BA.items():
         want = value if effort == "light" else getattr(colmap, name)

@@ -50,7 +50,7 @@ def features_path(embed_dir: Path) -> Path:
     return artifact_path(embed_dir, "embed", "features")
 
 
-#: in a worker process of :func:`extract_in_processes`: its extractor and image loader
+#: in a worker process of :class:`ExtractorPool`: its extractor and image loader
 _worker: dict[str, Any] = {}
 
 
@@ -74,7 +74,6 @@ def _exit_without(parent: int, every_s: float = 0.5) -> None:
     """End this worker once ``parent`` is no longer its parent (killed, e.g. by SIGKILL or the
     OOM killer): an idle worker waits on the task queue, which it holds both ends of, so it
     would otherwise never see the parent go."""
-    import os
     import time
 
     while os.getppid() == parent:
@@ -111,7 +110,7 @@ def _ready() -> None:
 class ExtractorPool:
     """``workers`` spawned processes that extract features with ``options``, started at
     construction (each imports and builds its extractor once) so that they get ready while the
-    caller does other work; :func:`extract_in_processes` then uses them. ``load`` must be
+    caller does other work; :meth:`extract` then uses them. ``load`` must be
     picklable (a module-level function)."""
 
     def __init__(
@@ -137,6 +136,22 @@ class ExtractorPool:
     def close(self, wait: bool) -> None:
         """Stop the workers (``wait``: after the images in flight; else cancel them)."""
         self.executor.shutdown(wait=wait, cancel_futures=True)
+
+    def extract(self, paths: Sequence[Path]) -> Iterator[Features]:
+        """Each image's features, in ``paths`` order; at most two images per worker are in
+        flight, so memory stays bounded whatever N. An error in a worker is raised here, for
+        the image it happened on (the pool is then stopped without waiting)."""
+        pending: deque[Future[Features]] = deque()
+        try:
+            for path in paths:
+                pending.append(self.executor.submit(_extract_one, path))
+                if len(pending) >= 2 * self.workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            if pending:
+                self.close(wait=False)
 
 
 @contextlib.contextmanager
@@ -164,37 +179,6 @@ def extractor_pool(
         failed = False
     finally:
         pool.close(wait=not failed)
-
-
-def extract_in_processes(
-    paths: Sequence[Path],
-    options: FeatureOptions,
-    workers: int,
-    load: Callable[[Path], np.ndarray],
-    pool: ExtractorPool | None = None,
-) -> Iterator[Features]:
-    """Each image's features, in ``paths`` order, extracted by ``workers`` spawned processes
-    (each builds its extractor once), or by the workers of ``pool`` (started earlier with the
-    same options and loader; it stays open); at most two images per worker are in flight, so
-    memory stays bounded whatever N. An error in a worker is raised here, for the image it
-    happened on."""
-    own = pool is None
-    if pool is None:
-        pool = ExtractorPool(options, workers, load)
-    elif pool.options != options or pool.load is not load:
-        raise ValueError("extract_in_processes: the pool was started for other options")
-    workers = pool.workers
-    pending: deque[Future[Features]] = deque()
-    try:
-        for path in paths:
-            pending.append(pool.executor.submit(_extract_one, path))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
-    finally:
-        if own or pending:
-            pool.close(wait=not pending)
 
 
 def write_features(
@@ -248,7 +232,7 @@ def write_features(
     chunk = 65536
     offsets = np.zeros(n + 1, np.int64)
     sizes = np.zeros((n, 2), np.int64)
-    with zarr_writer(path, FeaturesGroup, attrs) as group:
+    with contextlib.ExitStack() as stack, zarr_writer(path, FeaturesGroup, attrs) as group:
         kp = group.create_array("keypoints", shape=(0, 2), dtype="float32", chunks=(chunk, 2))
         desc = group.create_array(
             "descriptors", shape=(0, dim), dtype="float16", chunks=(max(1024, chunk // dim), dim)
@@ -263,14 +247,10 @@ def write_features(
                 sc.append(np.concatenate([f.scores for f in buffers]))
                 buffers.clear()
 
+        if pool is None and len(items) > 1:
+            pool = stack.enter_context(extractor_pool(options, min(workers, len(items)), load))
         if pool is not None and len(items) > 1:
-            extracted: Iterator[Features] = extract_in_processes(
-                [p for _, p in items], options, pool.workers, pool.load, pool
-            )
-        elif workers > 1 and len(items) > 1 and getattr(extractor, "parallel_processes", False):
-            extracted = extract_in_processes(
-                [p for _, p in items], options, min(workers, len(items)), load
-            )
+            extracted: Iterator[Features] = pool.extract([p for _, p in items])
         else:
             extracted = (extractor.extract(load(p)) for _, p in items)
         for i, feats in enumerate(extracted):

@@ -486,10 +486,12 @@ class ExifCamera:
         return self.focal_35mm * math.hypot(width, height) / math.hypot(36.0, 24.0)
 
     @property
-    def identity(self) -> tuple[str | None, float | None]:
+    def identity(self) -> tuple[str | None, float | None, float | None]:
         """What makes two images one physical camera (with one image size): the same make,
-        model and lens focal length; every image without EXIF has the same identity."""
-        return (self.make_model, self.focal_mm)
+        model and focal lengths (the lens's and the 35 mm equivalent: a phone often writes
+        only the latter, and a zoom changes both); every image without EXIF has the same
+        identity."""
+        return (self.make_model, self.focal_mm, self.focal_35mm)
 
 
 def _positive(value: object) -> float | None:

@@ -11,7 +11,8 @@ parameterisation of :mod:`merg3r_flow.bundle.params`) stops short of the optimum
 is far from it (a scene split into several subsets: lego at 30 per subset, AUC@30 98.50 with
 Adam, 100.00 with lm and one set of intrinsics, BENCHMARKS.md). Intrinsics: by default one set
 per physical camera (``--shared-intrinsics auto``: one image size and one EXIF make, model and
-focal length), with square pixels (one focal scale, fx / fy kept); ``true`` shares one set,
+focal lengths, split where the subsets' focal estimates differ by more than
+``auto_focal_spread``), with square pixels (one focal scale, fx / fy kept); ``true`` shares one set,
 ``false`` gives every image its own (its focal then trades against its depth).
 ``--solver ceres`` solves the same problem with pycolmap's
 Levenberg-Marquardt instead (no confidence weights, Cauchy in place of the power loss; see

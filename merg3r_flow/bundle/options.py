@@ -80,6 +80,14 @@ class BAOptions(BaseModel):
         "colmap backend maps as one camera); true: one set for all images (one size); false: "
         "one per image (a focal-depth freedom per camera that the scene must constrain)",
     )
+    auto_focal_spread: float = Field(
+        0.1,
+        ge=0.0,
+        description="'auto': images that size and EXIF call one camera share intrinsics only "
+        "when their starting focal lengths (their subsets' estimates) lie within this fraction "
+        "of the smallest; beyond it they get separate sets (a zoom without a focal tag, a "
+        "crop, or photos without EXIF that merely share a size)",
+    )
     refine_focal: bool = Field(True, description="refine the focal length(s)")
     refine_principal_point: bool = Field(False, description="refine the principal point")
     refine_distortion: bool = Field(True, description="refine k1 (SIMPLE_RADIAL only)")

@@ -3,7 +3,9 @@ re-anchoring, errors before and after.
 
 1. Start values: the problem's intrinsics (or the known ones) in the chosen camera model
    (SIMPLE_RADIAL starts at ``f = sqrt(fx fy)``); shared intrinsics start at the median of the
-   cameras' values.
+   cameras' values. ``shared_intrinsics: auto`` groups the images by size and camera key (and,
+   with known intrinsics, equal values), then splits a group whose start focal lengths spread
+   beyond ``auto_focal_spread``.
 2. Observations: the error of every observation at the start is measured; those behind their
    camera (infinite error) and, with ``prefilter_px``, those above it are dropped (both are
    counted as ``prefiltered``); tracks left with fewer than 2 observations are dropped with
@@ -94,6 +96,32 @@ def _group_median(values: np.ndarray, group: np.ndarray) -> np.ndarray:
     return np.stack([np.median(part, axis=0) for part in np.split(values[order], bounds)])
 
 
+def _split_by_focal(group: np.ndarray, focal: np.ndarray, spread: float) -> np.ndarray:
+    """[N] ``group`` (any labels) split where its members' focal lengths disagree, numbered
+    0..G-1 in the order of each group's first image.
+
+    Within a group, members sorted by focal length ``sqrt(fx fy)`` (``focal`` [N, 2], pixels)
+    form runs: a run ends before the first member whose focal exceeds the run's smallest by
+    more than the fraction ``spread`` (so a run spans at most ``1 + spread``).
+    """
+    f = np.sqrt(np.prod(np.maximum(focal, 1e-12), axis=1))
+    label = np.empty(len(group), np.int64)
+    count = 0
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        members = members[np.argsort(f[members], kind="stable")]
+        start = f[members[0]]
+        for i in members:
+            if f[i] > start * (1.0 + spread):
+                count, start = count + 1, f[i]
+            label[i] = count
+        count += 1
+    _, first, inverse = np.unique(label, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[inverse.reshape(-1)]
+
+
 def initial_state(
     problem: BAProblem, options: BAOptions, known: KnownIntrinsics | None = None
 ) -> CameraState:
@@ -111,12 +139,8 @@ def initial_state(
         if known is not None:  # known intrinsics: only images with equal ones share a set
             columns += [*focal.T, *principal.T, k]
         rows = np.stack(columns, axis=1).astype(np.float64)
-        _, first, inverse = np.unique(
-            rows.reshape(n, -1), axis=0, return_index=True, return_inverse=True
-        )
-        rank = np.empty(len(first), np.int64)
-        rank[np.argsort(first)] = np.arange(len(first))
-        group = rank[inverse.reshape(n)]  # groups numbered in the order of their first image
+        _, inverse = np.unique(rows.reshape(n, -1), axis=0, return_inverse=True)
+        group = _split_by_focal(inverse.reshape(n), focal, options.auto_focal_spread)
         focal, principal, k = (_group_median(v, group) for v in (focal, principal, k))
     elif options.shared_intrinsics is True and n:
         sizes = set(zip(problem.width.tolist(), problem.height.tolist(), strict=True))

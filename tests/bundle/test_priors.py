@@ -94,3 +94,16 @@ def test_exif_35mm_focal(tmp_path: Path) -> None:
     c = _jpeg(tmp_path / "c.jpg", (40, 30), None)
     with pytest.raises(InputError, match="1 of 2 images have no EXIF"):
         intrinsics_from_exif([a, c], np.array([60, 40]), np.array([40, 30]))
+
+
+def test_exif_identity_tells_zoom_settings_apart(tmp_path: Path) -> None:
+    """Two photos of one phone at different 35 mm focal lengths (phones often write only that
+    tag) are two cameras; the same setting, or no EXIF at all, is one."""
+    from merg3r_flow.imageio import exif_camera
+
+    wide, tele = (_jpeg(tmp_path / f"{n}.jpg", (60, 40), f) for n, f in (("w", 26), ("t", 52)))
+    again = _jpeg(tmp_path / "again.jpg", (60, 40), 26)
+    bare, bare2 = (_jpeg(tmp_path / f"{n}.jpg", (60, 40), None) for n in ("b", "b2"))
+    assert exif_camera(wide).identity != exif_camera(tele).identity
+    assert exif_camera(wide).identity == exif_camera(again).identity
+    assert exif_camera(bare).identity == exif_camera(bare2).identity

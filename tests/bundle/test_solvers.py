@@ -336,3 +336,29 @@ def test_auto_intrinsics_are_one_set_per_physical_camera() -> None:
     # one camera: the adjustment refines one focal
     result = bundle_adjust(p, BAOptions())
     assert result.state.num_groups == 1
+
+
+def test_auto_intrinsics_split_a_camera_whose_estimates_disagree() -> None:
+    """Images that size and EXIF call one camera but whose start focal lengths differ by more
+    than ``auto_focal_spread`` (a zoom lens, photos that merely share a size) get separate
+    sets; estimates of one camera from different subsets (a few percent apart) stay one."""
+    from dataclasses import replace
+
+    from merg3r_flow.bundle.solve import initial_state
+
+    p = synthetic_problem(6, 50, seed=2).problem
+    focal = np.array([500.0, 520.0, 560.0, 600.0, 700.0, 500.0])
+    K = p.K.copy()
+    K[:, 0, 0], K[:, 1, 1] = focal, focal
+    q = replace(p, K=K, camera_key=np.zeros(6, np.int64))
+    state = initial_state(q, BAOptions())
+    # runs within 10% of their smallest: {500, 500, 520}, {560, 600}, {700}
+    assert state.group.tolist() == [0, 0, 1, 1, 2, 0]
+    np.testing.assert_allclose(state.focal[:, 0], [500.0, 580.0, 700.0])
+    assert initial_state(q, BAOptions(auto_focal_spread=0.5)).group.tolist() == [0] * 6
+    assert initial_state(q, BAOptions(auto_focal_spread=0.0)).group.tolist() == [
+        0, 1, 2, 3, 4, 0]  # fmt: skip
+    # a size or key boundary is never crossed, whatever the focal lengths
+    key = np.array([0, 0, 0, 1, 1, 1])
+    wide = BAOptions(auto_focal_spread=1.0)
+    assert initial_state(replace(q, camera_key=key), wide).group.tolist() == [0, 0, 0, 1, 1, 1]

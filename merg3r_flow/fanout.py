@@ -133,8 +133,11 @@ def _run_one(
 _worker_device: dict[str, str | None] = {"device": None}
 
 
-def _init_worker(devices: Any) -> None:
+def _init_worker(devices: Any, parent: int) -> None:
+    from merg3r_flow.workers import exit_with_parent
+
     _worker_device["device"] = devices.get()
+    exit_with_parent(parent)
 
 
 def _run_in_worker(*args: Any) -> Manifest:
@@ -216,11 +219,16 @@ def run_fanned(
     with ResourceMonitor() as monitor:
         if devices and len(devices) > 1 and len(todo) > 1:
             ctx_mp = multiprocessing.get_context("spawn")
-            queue = ctx_mp.Manager().Queue()
+            # a plain queue, inherited by each worker at its start (a Manager's queue would
+            # leave its server process behind when this process is killed)
+            queue = ctx_mp.Queue()
             for dev in devices:
                 queue.put(dev)
             with ProcessPoolExecutor(
-                len(devices), mp_context=ctx_mp, initializer=_init_worker, initargs=(queue,)
+                len(devices),
+                mp_context=ctx_mp,
+                initializer=_init_worker,
+                initargs=(queue, os.getpid()),
             ) as pool:
                 futures = {
                     pool.submit(

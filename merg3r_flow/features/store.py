@@ -56,9 +56,9 @@ _worker: dict[str, Any] = {}
 
 def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray], parent: int) -> None:
     import signal
-    import threading
 
     from merg3r_flow.features.registry import make_extractor
+    from merg3r_flow.workers import exit_with_parent
 
     _worker["extractor"], _worker["load"] = make_extractor(options), load
     # after the extractor: importing pycolmap installs glog's own SIGTERM handler (a C stack
@@ -67,18 +67,7 @@ def _init_worker(options: FeatureOptions, load: Callable[[Path], np.ndarray], pa
     # finishes its one image and exits with the pool, or when the parent is gone
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    threading.Thread(target=_exit_without, args=(parent,), daemon=True).start()
-
-
-def _exit_without(parent: int, every_s: float = 0.5) -> None:
-    """End this worker once ``parent`` is no longer its parent (killed, e.g. by SIGKILL or the
-    OOM killer): an idle worker waits on the task queue, which it holds both ends of, so it
-    would otherwise never see the parent go."""
-    import time
-
-    while os.getppid() == parent:
-        time.sleep(every_s)
-    os._exit(1)
+    exit_with_parent(parent)
 
 
 @contextlib.contextmanager

@@ -109,3 +109,54 @@ def test_cli_selection_and_slurm_array_task(
     assert "expected K, K,L,... or 'all'" in capsys.readouterr().err
     assert run_cli(app, ["d", str(ws.root), "--part", "all"]) == 0
     assert _d_calls() == ["d0", "d1", "d2", "d3"]
+
+
+def test_worker_processes_end_with_a_killed_parent(tmp_path: Path) -> None:
+    """SIGKILL of the process that fans units out over devices (the OOM killer, a node's
+    scheduler) takes its worker processes with it, running or idle, instead of leaving them
+    computing for nobody or waiting forever on their task queue."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    log = tmp_path / "units.log"
+    script = (
+        "from pathlib import Path\n"
+        "from merg3r_flow.runner import run_stage\n"
+        "from merg3r_flow.workspace import Workspace\n"
+        "from tests.core import toy\n"
+        f"w = Workspace(Path({str(tmp_path / 'w')!r}))\n"
+        "run_stage(w, toy.fanned_pipeline(), 'a', {'n': 4})\n"
+        "run_stage(w, toy.fanned_pipeline(), 'd', devices=['cpu', 'cpu:1'])\n"
+    )
+    env = {**os.environ, "TOY_UNIT_LOG": str(log), "TOY_UNIT_SLEEP": "60"}
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=root, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if log.exists() and len(log.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.1)
+        workers = [int(line.split()[1]) for line in log.read_text().splitlines()]
+        assert len(workers) == 2 and parent.pid not in workers
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+
+    def alive(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split(") ")[-1][0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10  # well before the units' 60 s
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p in workers if alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"worker processes {left} outlived their killed parent"

@@ -122,6 +122,10 @@ def run_unit_d(ctx: StageContext, unit: Unit, out: Path) -> StageResult:
     if marker:
         with open(marker, "a") as f:
             f.write(f"{unit.index} {os.getpid()} {ctx.device}\n")
+    if os.environ.get("TOY_UNIT_SLEEP"):  # a long unit (tests of interrupted fan-outs)
+        import time
+
+        time.sleep(float(os.environ["TOY_UNIT_SLEEP"]))
     if unit.index == ctx.params.fail_unit:
         raise RuntimeError(f"injected failure in unit {unit.index}")
     (out / "value.txt").write_text(str(unit.payload * ctx.params.factor))

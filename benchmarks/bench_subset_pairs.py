@@ -13,14 +13,15 @@ options cost, and at what accuracy. Two steps:
    restricted to the subset's images.
 
 A variant is ``key=value`` terms joined by commas: ``mapper`` (``incremental`` or ``global``),
-``ignore`` (1/0: ``ba_ignore_redundant_points``), ``ba`` (``light`` or ``colmap``: the
+``ignore`` (1/0: ``ba_ignore_redundant_points``), ``ba`` (``auto``, ``light`` or ``colmap``: the
 backend's ``mapping_ba``), ``k`` (retrieval partners per image by the
 subset's global descriptors; absent: every pair), ``w`` (also a window of ``w`` along the
 subset order, with its long-range steps). Reported: pairs kept, their matching time estimated
 at the exhaustive run's seconds per pair (retrieval pairs overlap more, so they cost more per
 pair than that average: on the house walk-through 98-116 ms against 89), mapping seconds,
 registered images per model, points, AUC@30, RRA@5 and ATE of the largest model. A term left
-out takes the backend's default (``mapper=incremental,ignore=1,ba=light``, every pair).
+out takes the backend's default (``mapper=incremental,ignore=1,ba=auto``, every pair; ``auto``
+resolves by the number of cameras in the subset's database, as the backend does).
 
 Usage: ``python benchmarks/bench_subset_pairs.py --workspace W --subset 0 --reference DATA
 [--variants V ...] [--root DIR] [--out FILE]``. Rows print as they finish; a rerun keeps the
@@ -93,8 +94,8 @@ def parse_variant(spec: str) -> dict[str, Any]:
             out[key] = value == "1" if key == "ignore" else int(value)
     if out["mapper"] not in ("incremental", "global"):
         raise SystemExit(f"--variants {spec!r}: mapper is incremental or global")
-    if out["ba"] not in ("light", "colmap"):
-        raise SystemExit(f"--variants {spec!r}: ba is light or colmap")
+    if out["ba"] not in ("auto", "light", "colmap"):
+        raise SystemExit(f"--variants {spec!r}: ba is auto, light or colmap")
     return out
 
 
@@ -217,9 +218,17 @@ def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Any) -> 
     )
     previous = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 2
+    db = pycolmap.Database.open(str(database))
+    try:
+        single = db.num_cameras() == 1  # as the backend wrote the subset's database
+    finally:
+        db.close()
+    light = backend.light_ba(single)
     start = time.perf_counter()
     try:
-        models = backend._map(pycolmap, database, work, work / "sparse", variant["mapper"], 3)
+        models = backend._map(
+            pycolmap, database, work, work / "sparse", variant["mapper"], 3, light
+        )
     finally:
         pycolmap.logging.minloglevel = previous
     mapping_s = time.perf_counter() - start
@@ -229,6 +238,7 @@ def map_variant(spec: str, root: Path, info: dict[str, Any], reference: Any) -> 
         "pairs": len(pairs),
         "matching_s_est": round(len(pairs) * info["s_per_pair"], 1),
         "mapping_s": round(mapping_s, 1),
+        "light_ba": light,
         "models": sorted((int(m.num_reg_images()) for m in models.values()), reverse=True),
     }
     if models:

@@ -161,14 +161,18 @@ class Options(BaseModel):
         "off in COLMAP itself); an 88-frame walk-through subset mapped in 218 s instead of "
         "336 s, equally accurate (BENCHMARKS.md, A 500-frame walk-through with retrieval pairs)",
     )
-    mapping_ba: Literal["light", "colmap"] = Field(
-        "light",
-        description="incremental mapping's own bundle adjustments: 'light' (default): fewer "
-        "and shorter ones (LIGHT_MAPPING_BA: a global adjustment after 32% growth instead of "
-        "10%, at most 2 refinement rounds and 20 iterations, local ones 12 iterations and 1 "
-        "round), since bundle-adjust refines every camera and point afterwards; a 96-frame "
-        "walk-through subset mapped in 154 s instead of 302 s, 96/96 at the same accuracy "
-        "(BENCHMARKS.md, Lighter bundle adjustment inside subsets); 'colmap': COLMAP's own",
+    mapping_ba: Literal["auto", "light", "colmap"] = Field(
+        "auto",
+        description="incremental mapping's own bundle adjustments: 'light': fewer and shorter "
+        "ones (LIGHT_MAPPING_BA: a global adjustment after 32% growth instead of 10%, at most "
+        "2 refinement rounds and 20 iterations, local ones 12 iterations and 1 round), since "
+        "bundle-adjust refines every camera and point afterwards (a 96-frame walk-through "
+        "subset mapped in 154 s instead of 302 s, 96/96 at the same accuracy); 'colmap': "
+        "COLMAP's own; 'auto' (default): light for a subset mapped with one shared camera, "
+        "colmap for one camera per image, whose focal lengths need COLMAP's frequent global "
+        "adjustments (internet-like photos, light: 1 of 37 left out, the global mapper's model "
+        "kept, AUC@30 98.6 instead of 100; BENCHMARKS.md, Lighter bundle adjustment inside "
+        "subsets)",
     )
     min_model_size: int = Field(
         3, ge=2, description="fewest registered images for a reconstruction to count"
@@ -478,7 +482,7 @@ class Backend:
 
         sparse, mapper, records = self._map_best(
             pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset,
-            assemble,
+            single, assemble,
         )  # fmt: skip
         if sparse is None and single and guessed and opt.shared_camera == "auto" and t > 1:
             subset.say("no model with one shared camera; one camera per image")
@@ -486,7 +490,7 @@ class Backend:
             single = False
             sparse, mapper, records = self._map_best(
                 pycolmap, database, image_dir, out_dir, mappers, until_complete, min_size, subset,
-                assemble,
+                single, assemble,
             )  # fmt: skip
             mapper = f"{mapper}, per-image cameras"
         if sparse is None:
@@ -541,6 +545,7 @@ class Backend:
                 "mean_reprojection_error_px": float(sparse.mean_reprojection_error),
                 "camera_model": opt.camera_model,
                 "cameras": 1 if single else t,
+                "mapping_ba": "light" if self.light_ba(single) else "colmap",
                 "exif_focal_priors": int(num_priors),
                 "mapper": mapper,
                 "models_built": len(records),
@@ -566,6 +571,7 @@ class Backend:
         until_complete: bool,
         min_size: int,
         subset: SubsetInput,
+        single: bool,
         assemble: Callable[
             [list[pycolmap.Reconstruction], str], tuple[SparseModel, list[MergeRecord]]
         ],
@@ -575,7 +581,8 @@ class Backend:
         :mod:`~merg3r_flow.backends.colmap_merge`), and the joined model with the most
         registered images is kept (then points; the earlier mapper on a tie). The next mapper
         runs when none built a model, or, with ``until_complete``, while the best one leaves
-        images of the subset unregistered.
+        images of the subset unregistered. ``single``: the subset's images share one camera
+        (for ``mapping_ba: auto``).
 
         Returns:
             the model (None: none of ``min_size`` images), what built it ("incremental",
@@ -599,7 +606,9 @@ class Backend:
                 )
             shutil.rmtree(out_dir, ignore_errors=True)
             out_dir.mkdir()
-            models = self._map(pycolmap, database, image_dir, out_dir, mapper, min_size)
+            models = self._map(
+                pycolmap, database, image_dir, out_dir, mapper, min_size, self.light_ba(single)
+            )
             built = [r for r in models.values() if r.num_reg_images() >= min_size]
             if not built:
                 continue
@@ -610,6 +619,12 @@ class Backend:
                 label = mapper if k == 0 else f"{mapper}, after {', '.join(mappers[:k])}"
         return best, label, records
 
+    def light_ba(self, single: bool) -> bool:
+        """Whether incremental mapping runs ``LIGHT_MAPPING_BA`` (``mapping_ba``; ``single``:
+        the subset is mapped with one shared camera)."""
+        choice = self.options.mapping_ba
+        return choice == "light" or (choice == "auto" and single)
+
     def _map(
         self,
         pycolmap: ModuleType,
@@ -618,8 +633,10 @@ class Backend:
         out_dir: Path,
         mapper: str,
         min_model_size: int,
+        light_ba: bool = False,
     ) -> dict[int, pycolmap.Reconstruction]:
-        """Run ``mapper``; returns COLMAP's reconstructions by index (maybe none)."""
+        """Run ``mapper`` (incremental with ``LIGHT_MAPPING_BA`` when ``light_ba``); returns
+        COLMAP's reconstructions by index (maybe none)."""
         opt = self.options
         if mapper == "global":
             options = pycolmap.GlobalPipelineOptions()
@@ -642,7 +659,7 @@ class Backend:
         options.mapper.random_seed = opt.seed
         options.triangulation.random_seed = opt.seed
         options.mapper.ba_global_ignore_redundant_points3D = opt.ba_ignore_redundant_points
-        if opt.mapping_ba == "light":
+        if light_ba:
             for name, value in LIGHT_MAPPING_BA.items():
                 setattr(options, name, value)
         if opt.max_runtime_seconds is not None:

@@ -492,7 +492,7 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
     said: list[str] = []
     calls: list[str] = []
 
-    def fake_map(self, pycolmap, database, image_dir, out_dir, mapper, min_size):
+    def fake_map(self, pycolmap, database, image_dir, out_dir, mapper, min_size, light_ba):
         calls.append(mapper)
         spec = built[mapper]
         return {} if spec is None else {0: _FakeModel(*spec), 1: _FakeModel(2, 10_000)}
@@ -510,7 +510,7 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
         mp.setattr(Backend, "_map", fake_map)
         rec, mapper, records = backend._map_best(
             None, tmp_path / "db", tmp_path, tmp_path / "out", mappers, until_complete, 3, subset,
-            assemble,
+            True, assemble,
         )  # fmt: skip
     assert calls == ran
     assert (None if rec is None else len(rec.points)) == kept
@@ -519,8 +519,9 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
     assert len(said) == len(ran) - 1  # one line for each mapper after the first
 
 
-def _incremental_options(tmp_path: Path, options: Options) -> Any:
-    """The IncrementalPipelineOptions that the backend's incremental mapping is called with."""
+def _incremental_options(tmp_path: Path, options: Options, single: bool = True) -> Any:
+    """The IncrementalPipelineOptions that the backend's incremental mapping is called with
+    (``single``: the subset is mapped with one shared camera)."""
     seen: list[Any] = []
 
     def fake_incremental(database, image_dir, out_dir, options):
@@ -531,7 +532,9 @@ def _incremental_options(tmp_path: Path, options: Options) -> Any:
         IncrementalPipelineOptions=pycolmap.IncrementalPipelineOptions,
         incremental_mapping=fake_incremental,
     )
-    assert Backend(options)._map(module, tmp_path, tmp_path, tmp_path, "incremental", 3) == {}
+    backend = Backend(options)
+    light = backend.light_ba(single)
+    assert backend._map(module, tmp_path, tmp_path, tmp_path, "incremental", 3, light) == {}
     (got,) = seen
     return got
 
@@ -544,16 +547,23 @@ def test_incremental_mapping_gets_the_redundant_points_option(tmp_path: Path, ig
     assert got.min_model_size == 3 and got.extract_colors is False
 
 
-@pytest.mark.parametrize("effort", ["light", "colmap"])
-def test_incremental_mapping_gets_the_mapping_ba_effort(tmp_path: Path, effort: str) -> None:
+@pytest.mark.parametrize(
+    ("effort", "single", "light"),
+    [("light", False, True), ("colmap", True, False), ("auto", True, True), ("auto", False, False)],
+)
+def test_incremental_mapping_gets_the_mapping_ba_effort(
+    tmp_path: Path, effort: str, single: bool, light: bool
+) -> None:
+    """light or COLMAP's own bundle adjustments as chosen; auto: light with one shared camera,
+    COLMAP's with one camera per image."""
     from merg3r_flow.backends.colmap_sfm import LIGHT_MAPPING_BA
 
-    got = _incremental_options(tmp_path, Options(mapping_ba=effort))
+    got = _incremental_options(tmp_path, Options(mapping_ba=effort), single)
     colmap = pycolmap.IncrementalPipelineOptions()
     for name, value in LIGHT_MAPPING_BA.items():
-        want = value if effort == "light" else getattr(colmap, name)
+        want = value if light else getattr(colmap, name)
         assert getattr(got, name) == pytest.approx(want), name
-    assert Options().mapping_ba == "light"
+    assert Options().mapping_ba == "auto"
 
 
 def test_room_auto_mapper(room: RoomCase) -> None:

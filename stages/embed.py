@@ -117,7 +117,10 @@ class EmbedParams(BaseModel):
     def _check_descriptor(self) -> EmbedParams:
         from merg3r_flow.descriptors.registry import backend_options
 
-        backend_options(self.descriptor, self.descriptor_options)  # ConfigError when invalid
+        # ConfigError when invalid; the manifest records (and staleness compares) them resolved
+        self.descriptor_options = backend_options(
+            self.descriptor, self.descriptor_options
+        ).model_dump(mode="json")
         return self
 
 

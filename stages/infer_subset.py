@@ -54,14 +54,19 @@ class InferSubsetParams(BaseModel):
 
     backend: str = Field(DEFAULT_BACKEND, description="geometry backend")
     backend_options: dict[str, Any] = Field(
-        default_factory=dict, description="options of the backend (configuration file only)"
+        default_factory=dict,
+        description="options of the backend (configuration file only); validated and recorded "
+        "with every default filled in, so that a changed default reruns the subsets",
     )
 
     @model_validator(mode="after")
     def _check_backend(self) -> InferSubsetParams:
         from merg3r_flow.backends.registry import backend_options
 
-        backend_options(self.backend, self.backend_options)  # ConfigError when invalid
+        # ConfigError when invalid; the manifest records (and staleness compares) them resolved
+        self.backend_options = backend_options(self.backend, self.backend_options).model_dump(
+            mode="json"
+        )
         return self
 
 

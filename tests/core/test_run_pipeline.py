@@ -78,7 +78,12 @@ def test_nested_settings_set_one_key_and_keep_the_others(
     (w / "merg3r.yaml").write_text("infer-subset:\n  backend_options:\n    window: 7\n")
     spec = pipe.get("infer-subset")
     params = resolve_stage_params(Workspace(w), spec, got["infer-subset"])
-    assert params.backend_options == {"window": 7, "mapper": "incremental"}
+    # recorded with the backend's other options at their defaults
+    assert {k: params.backend_options[k] for k in ("window", "mapper")} == {
+        "window": 7,
+        "mapper": "incremental",
+    }
+    assert params.backend_options["pairing"] == "auto"
     assert cli("run", tmp_path, "-w", w, "--set", "partition.nosuch=1") == 2
     err = capsys.readouterr().err
     assert err.startswith("error: --set partition.nosuch: unknown key 'partition.nosuch'")

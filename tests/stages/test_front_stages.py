@@ -378,3 +378,21 @@ def test_partition_refuses_an_unresolved_auto_strategy(tmp_path: Path) -> None:
     ctx = StageContext(Workspace(tmp_path / "w"), PartitionParams(), tmp_path, {})
     with pytest.raises(ConfigError, match=r"partition\.strategy is 'auto'"):
         run_partition(ctx)
+
+
+def test_descriptor_options_are_recorded_with_their_defaults() -> None:
+    """embed records its descriptor's options with every default filled in (as infer-subset
+    does its backend's), so that a changed default reruns embed and an option written at its
+    default value does not."""
+    from merg3r_flow.config import params_dict
+    from merg3r_flow.descriptors.registry import backend_options
+    from merg3r_flow.stages.embed import EmbedParams
+
+    plain = EmbedParams(descriptor="histogram")
+    assert plain.descriptor_options == backend_options("histogram").model_dump(mode="json")
+    assert plain.descriptor_options["grid"] == 4
+    written = EmbedParams(descriptor="histogram", descriptor_options={"grid": 4})
+    assert params_dict(written) == params_dict(plain)
+    assert params_dict(EmbedParams(descriptor="histogram", descriptor_options={"grid": 2})) != (
+        params_dict(plain)
+    )

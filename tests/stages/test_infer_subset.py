@@ -233,3 +233,31 @@ def test_a_neural_model_loads_once_per_worker(
     (w / "merg3r.yaml").write_text(config.format(2000))
     assert cli("infer-subset", w) == 0
     assert len(builds) == 2 and sum(p == weights for p in hashed) == 1
+
+
+def test_a_changed_backend_default_reruns_the_subsets(
+    partitioned: Path, tmp_path: Path, fake_backend: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The manifests record the backend's options with every default filled in: an option
+    given at its default value reruns nothing, and a new release's changed default reruns the
+    subsets (a comparison of only the options the user wrote would keep them)."""
+    from tests.stages import fake_backend as fake
+
+    w = _copy(partitioned, tmp_path)
+    (w / "merg3r.yaml").write_text("infer-subset:\n  backend: fake\n")
+    assert cli("infer-subset", w) == 0
+    before = (w / "infer-subset" / "manifest.json").read_text()
+    assert '"scale": 0.5' in before and '"fail": false' in before
+    given = "infer-subset:\n  backend: fake\n  backend_options:\n    scale: 0.5\n"
+    (w / "merg3r.yaml").write_text(given)
+    assert cli("infer-subset", w) == 0
+    assert (w / "infer-subset" / "manifest.json").read_text() == before  # fresh: not rerun
+
+    class NextRelease(fake.Options):  # the same options, one default changed
+        scale: float = 0.25
+
+    monkeypatch.setattr(fake, "Options", NextRelease)
+    (w / "merg3r.yaml").write_text("infer-subset:\n  backend: fake\n")
+    assert cli("infer-subset", w) == 0
+    after = (w / "infer-subset" / "manifest.json").read_text()
+    assert '"scale": 0.25' in after and after != before

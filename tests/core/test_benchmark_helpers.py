@@ -123,7 +123,7 @@ def test_subset_pair_variants_parse_and_select(bench_path: None) -> None:
     }  # fmt: skip
     v = parse_variant("k=2,w=1")  # the rest from the backend's defaults
     assert v["mapper"] == "incremental" and v["ignore"] is True and (v["k"], v["w"]) == (2, 1)
-    assert v["ba"] == "light"
+    assert v["ba"] == "auto"
     with pytest.raises(SystemExit, match="terms are"):
         parse_variant("pairs=all")
     with pytest.raises(SystemExit, match="light or colmap"):

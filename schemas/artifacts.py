@@ -180,7 +180,10 @@ class AlignedPairRow(TableSchema):
     median_residual: float | None = Field(description="in subset a's units")
     iterations: int
     fallback: bool = Field(description="solved from the shared cameras, not dense points")
-    method: str = Field(description="'dense-irls', 'cameras' or 'failed'")
+    method: str = Field(
+        description="'dense-irls', 'cameras', 'hybrid' or 'failed' (shared frames); 'link' or "
+        "'failed-link' (no shared frame: cross-subset matches, align.links)"
+    )
     reason: str | None = Field(description="why the fallback was used or the pair failed")
     scale: float | None
     rotation: list[float] | None

@@ -4,7 +4,10 @@ For each pair of subsets sharing registered images, the shared frames are first 
 against each other (a frame catastrophically wrong in either subset is left out), then a
 Sim(3) ``a_from_b`` is fitted by IRLS (Huber, scale-aware) on the kept frames' lifted pixels
 and compared, on left-out shared cameras, with the shared cameras' own transform (with and
-without the depth maps' scale); the best is used (``pair.evidence``). The pairwise transforms
+without the depth maps' scale); the best is used (``pair.evidence``). Subsets that share no
+frame are linked where their images match (``links``, :mod:`merg3r_flow.align.links`: similar
+images by global descriptor, local features verified by a fundamental matrix and lifted through
+both subsets' depth), so a chain of subsets gains cycles. The pairwise transforms
 are combined into ``world_from_subset`` per subset: chained along a maximum-weight spanning
 tree from the best-connected reference subset, then refined by a robust Sim(3) pose graph
 when the subset graph has cycles. Disconnected components: the one with the most distinct
@@ -13,7 +16,8 @@ are reported. Images in several subsets get one fused camera (not from a subset 
 estimate every pair check rejected, when another subset has one); images no subset
 registered stay unregistered.
 
-Reads: ``infer-subset/subset_KKKK/prediction.zarr``, ``embed/catalog.parquet``.
+Reads: ``infer-subset/subset_KKKK/prediction.zarr``, ``embed/catalog.parquet`` (and, for
+links, ``embed/descriptors.zarr`` and ``embed/features.zarr``).
 Writes: the artifacts of ``SPEC.outputs`` (subsets, pairs, cameras).
 """
 
@@ -26,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from merg3r_flow.align.fuse import FusionOptions
 from merg3r_flow.align.graph import PoseGraphOptions
+from merg3r_flow.align.links import LinkOptions
 from merg3r_flow.align.pairwise import PairOptions
 from merg3r_flow.artifacts import ArtifactSpec, artifact_path, unit_dirs
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
@@ -65,6 +70,11 @@ class AlignParams(BaseModel):
         "every overlapping pair (S(S-1)/2 with anchors: quadratic)",
     )
     pair: PairOptions = Field(default_factory=PairOptions)
+    links: LinkOptions = Field(
+        default_factory=LinkOptions,
+        description="Sim(3) edges between subsets that share no frame, from matched similar "
+        "images (cycles in the subset graph against drift)",
+    )
     pose_graph: PoseGraphOptions = Field(default_factory=PoseGraphOptions)
     fusion: FusionOptions = Field(default_factory=FusionOptions)
 
@@ -103,6 +113,7 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
         solve_world_frames,
         spanning_tree,
     )
+    from merg3r_flow.align.links import find_links
     from merg3r_flow.align.pairwise import align_pair
     from merg3r_flow.align.views import SubsetView, camera_centers, frame_scores
     from merg3r_flow.errors import InputError
@@ -133,6 +144,14 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
         Edge(p.subset_a, p.subset_b, p.a_from_b, p.weight, p.scale_a or 1.0, p.scale_b or 1.0)
         for p in pairs
         if p.a_from_b is not None
+    ]
+    connected = {(a, b) for a, b, _n in overlap_pairs(registered)}
+    with progress_bar("align links", 0) as update:
+        links = find_links(views, connected, ctx.inputs["embed"], params.links, ctx.device, update)
+    edges += [
+        Edge(k.subset_a, k.subset_b, k.a_from_b, k.weight, k.scale_a or 1.0, k.scale_b or 1.0)
+        for k in links
+        if k.a_from_b is not None
     ]
     nodes = [s for s, r in registered.items() if len(r)]
     centres = {
@@ -174,6 +193,19 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
             "fallback": p.method in ("cameras", "hybrid"),
             "method": {"dense": "dense-irls"}.get(p.method, p.method),
             "reason": p.reason or None,
+            "scale": None if sim is None else float(sim[0]),
+            "rotation": None if sim is None else float_list(sim[1]),
+            "translation": None if sim is None else float_list(sim[2]),
+        })  # fmt: skip
+    for k in links:
+        sim = k.a_from_b
+        pair_rows.append({
+            "subset_a": k.subset_a, "subset_b": k.subset_b, "shared_frames": 0,
+            "correspondences": k.n_points,
+            "inlier_fraction": None if k.fit is None else float(k.fit.inlier_fraction),
+            "median_residual": None if k.fit is None else float(k.fit.median_residual),
+            "iterations": 0 if k.fit is None else int(k.fit.iterations), "fallback": False,
+            "method": "link" if sim is not None else "failed-link", "reason": k.reason,
             "scale": None if sim is None else float(sim[0]),
             "rotation": None if sim is None else float_list(sim[1]),
             "translation": None if sim is None else float_list(sim[2]),
@@ -234,6 +266,7 @@ def run(ctx: StageContext[AlignParams]) -> StageResult:
             "rejected_frames": int(sum(p.rejected_image_ids.size for p in pairs)),
             "suspect_images": int(np.sum(fused.suspect & fused.registered)),
             "failed_pairs": sum(p.method == "failed" for p in pairs),
+            "links_tried": len(links), "links": sum(k.a_from_b is not None for k in links),
             "components": len(results), "registered_images": int(fused.registered.sum()),
             "images": len(all_ids), "method": "chain" if params.solver == "chain" else kept.method,
         },
@@ -246,5 +279,6 @@ SPEC = StageSpec(
     params=AlignParams,
     upstream=("embed", "infer-subset"),
     run=run,
+    uses_device=True,
     outputs=(SUBSETS, PAIRS, CAMERAS),
 )

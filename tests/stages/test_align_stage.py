@@ -131,6 +131,7 @@ def test_mild_noise_aligns_close_to_the_injected_noise(
     cams = read_table(clean / "align" / "cameras.parquet", AlignedCameraRow).to_pylist()
     assert len(subsets) >= 4 and all(s["aligned"] for s in subsets)
     assert sum(s["is_reference"] for s in subsets) == 1
+    pairs = [p for p in pairs if p["shared_frames"] > 0]  # links: test_links_close_the_walk
     assert len(pairs) >= len(subsets) - 1
     # every pair compared the dense fit with the cameras on held-out shared cameras and
     # records which it used; the dense fits themselves are clean
@@ -169,6 +170,7 @@ def test_held_out_choice_is_as_good_as_the_better_evidence(
         (w / "merg3r.yaml").write_text(json.dumps({"align": {"pair": {"evidence": evidence}}}))
         assert cli("align", w, "--force") == 0
         pairs = read_table(w / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+        pairs = [p for p in pairs if p["shared_frames"] > 0]  # not the links
         if evidence != "held_out":
             want = "dense-irls" if evidence == "dense" else "cameras"
             assert all(p["method"] == want for p in pairs), [p["reason"] for p in pairs]
@@ -287,3 +289,32 @@ def test_anchor_frames_link_every_two_interleaved_subsets(
     sigma_t = 0.01 * float(next(iter(_infos(anc).values()))["scene_scale"])
     assert pose_graph < chained, (pose_graph, chained, sigma_t)
     assert pose_graph < 3.0 * sigma_t
+
+
+def test_links_close_the_walk(partitioned: tuple[Path, Path], clean: Path, tmp_path: Path) -> None:
+    # the sliding partition of the walk is a chain of subsets; where two subsets that share no
+    # frame see the same place, align.links measures their edge from matched images, records
+    # it in pairs.parquet with its evidence, and the pose graph of the chain plus the link
+    # beats the chain alone
+    data, _ = partitioned
+    assert cli("align", clean, "--force") == 0
+    pairs = read_table(clean / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+    summary = json.loads((clean / "align" / "manifest.json").read_text())["summary"]
+    links = [p for p in pairs if p["method"] in ("link", "failed-link")]
+    assert summary["links_tried"] == len(links) > 0
+    kept = [p for p in links if p["method"] == "link"]
+    assert summary["links"] == len(kept) >= 1
+    assert all(p["shared_frames"] == 0 for p in links)
+    for p in kept:
+        assert p["correspondences"] >= 30 and p["inlier_fraction"] >= 0.5
+        assert "image pairs" in p["reason"] and p["scale"] is not None
+    assert summary["method"] == "pose_graph"
+    with_links = _ate(clean, data)
+    off = tmp_path / "off"
+    shutil.copytree(clean, off)
+    (off / "merg3r.yaml").write_text(json.dumps({"align": {"links": {"enabled": False}}}))
+    assert cli("align", off) == 0  # the changed option makes align stale
+    pairs = read_table(off / "align" / "pairs.parquet", AlignedPairRow).to_pylist()
+    assert all(p["shared_frames"] > 0 for p in pairs)
+    without = _ate(off, data)
+    assert with_links < without, (with_links, without)

@@ -115,11 +115,13 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
 
     params = ctx.params
     matches = read_table(ctx.input_path("match", "matches"), MatchRow)
+    num_matches = matches.num_rows
     col = {k: column_numpy(matches.column(k)) for k in ("image_a", "kp_a", "image_b", "kp_b")}
-    graph = build_tracks(
-        col["image_a"], col["kp_a"], col["image_b"], col["kp_b"],
-        column_numpy(matches.column("score")).astype(np.float64),
-    )  # fmt: skip
+    score = column_numpy(matches.column("score"))
+    del matches  # the table and the match arrays are not needed past the tracks (~1 GB at
+    # N = 1,000), and the stage's peak comes later
+    graph = build_tracks(col["image_a"], col["kp_a"], col["image_b"], col["kp_b"], score)
+    del col, score
     images = read_aligned(ctx.inputs["align"])
     aligned_rows = read_table(ctx.input_path("align", "cameras"), AlignedCameraRow)
     lost = {
@@ -146,9 +148,10 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     for image_id, row in placed.camera_rows.items():  # re-checked again after the move
         rows[image_id]["corrected_group"] = row["corrected_group"]
     write_rows(CAMERAS.at(ctx.out_dir), LocalisedCameraRow, [rows[i] for i in sorted(rows)])
+    sel = slice(None) if active.all() else active  # no [O, 3, 4] copies when all stay in
     points = locate_tracks(
-        graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
-        z[active], conf[active], rgb[active] if params.colours else None, params.triangulation,
+        graph.track[sel], graph.num_tracks, xy[sel], cams[sel], Ks[sel],
+        z[sel], conf[sel], rgb[sel] if params.colours else None, params.triangulation,
     )  # fmt: skip
     keep = points.valid & (points.length >= params.min_length)
     new_id = np.cumsum(keep) - 1
@@ -186,7 +189,7 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     return StageResult(
         outputs=[OBSERVATIONS.path, TRACKS.path, CAMERAS.path, GROUPS.path],
         summary={
-            "matches": matches.num_rows, "tracks": int(kept.size),
+            "matches": num_matches, "tracks": int(kept.size),
             "observations": int(lengths.sum()),
             "conflicting": graph.conflicting, "removed_edges": graph.removed_edges,
             "dropped_singletons": graph.dropped_singletons,

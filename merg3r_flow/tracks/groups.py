@@ -141,9 +141,11 @@ def cross_pairs(
         usable: [O] bool observations that may be paired.
 
     Returns:
-        ``(first, second)`` [P] observation indices with ``unit[first] < unit[second]``.
+        ``(first, second)`` [P] observation indices with ``unit[first] < unit[second]``
+        (int32 below 2^31 observations).
     """
-    idx = np.flatnonzero(usable)
+    index = np.int32 if len(usable) < 2**31 else np.int64  # half the memory of int64
+    idx = np.flatnonzero(usable).astype(index)
     idx = idx[np.argsort(np.asarray(track)[idx], kind="stable")]
     t, u = np.asarray(track)[idx], np.asarray(unit)[idx]
     firsts, seconds = [], []
@@ -156,7 +158,7 @@ def cross_pairs(
         firsts.append(np.where(swap, j, i))
         seconds.append(np.where(swap, i, j))
     if not firsts:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.zeros(0, index), np.zeros(0, index)
     return np.concatenate(firsts), np.concatenate(seconds)
 
 
@@ -166,6 +168,30 @@ def agree_3d(
     """[P] bool: points ``A`` and ``B`` [P, 3] within ``tol`` times their mean depth
     ``(za + zb) / 2`` [P] of each other."""
     return np.linalg.norm(A - B, axis=1) <= tol * 0.5 * (za + zb)
+
+
+#: pairs compared at once by :func:`agree_pairs` (its temporaries: about 100 bytes a pair)
+AGREE_CHUNK = 1 << 20
+
+
+def agree_pairs(
+    X: np.ndarray, z: np.ndarray, first: np.ndarray, second: np.ndarray, tol: float,
+    first_from: Sim3 | None = None,
+) -> np.ndarray:  # fmt: skip
+    """[P] bool :func:`agree_3d` of ``X[first]`` and ``X[second]`` (points [O, 3], depths
+    [O]), ``AGREE_CHUNK`` pairs at a time: the memory is that of the [P] result, not of [P, 3]
+    gathered copies (tens of millions of pairs at N = 1,000). ``first_from``: a Sim(3) applied
+    to the first points first (their depths times its scale)."""
+    from merg3r_flow.geometry.sim3 import apply_sim3
+
+    out = np.zeros(len(first), bool)
+    for lo in range(0, len(first), AGREE_CHUNK):
+        i, j = first[lo : lo + AGREE_CHUNK], second[lo : lo + AGREE_CHUNK]
+        A, za = X[i], z[i]
+        if first_from is not None:
+            A, za = apply_sim3(first_from, A), first_from[0] * za
+        out[lo : lo + AGREE_CHUNK] = agree_3d(A, X[j], za, z[j], tol)
+    return out
 
 
 def _rotation_deg(R: np.ndarray) -> float:
@@ -273,7 +299,7 @@ def recheck_groups(
     cams = images.cam_from_world.copy()
     first, second = cross_pairs(graph.track, rows_of, has)
     tol = options.inlier_rel
-    agree = agree_3d(X[first], X[second], z[first], z[second], tol)
+    agree = agree_pairs(X, z, first, second, tol)
     label = camera_groups(first, second, rows_of, agree, n_cams, options)
     n_groups = int(label.max()) + 1
     size = np.bincount(label, minlength=n_groups)
@@ -303,7 +329,7 @@ def recheck_groups(
             flip = in_g[first[sel]]
             src = np.where(flip, first[sel], second[sel])  # the group's observation
             dst = np.where(flip, second[sel], first[sel])  # the reference's
-            before = int(agree_3d(X[src], X[dst], z[src], z[dst], tol).sum())
+            before = int(agree_pairs(X, z, src, dst, tol).sum())
             ev: dict[str, Any] = {"correspondences": int(sel.size), "agreed": before}
             evidence[g] = ev
             if before >= options.agree_ratio * sel.size:
@@ -322,9 +348,7 @@ def recheck_groups(
                 ev["reason"] = f"no Sim(3) to the reference group: {exc}"
                 continue
             sim = fit.sim3
-            after = int(
-                agree_3d(apply_sim3(sim, X[src]), X[dst], fit.s * z[src], z[dst], tol).sum()
-            )
+            after = int(agree_pairs(X, z, src, dst, tol, first_from=sim).sum())
             ev["agreed_moved"] = after
             rows = np.flatnonzero(label == g)
             depth = float(np.median(z[in_g & has])) if np.any(in_g & has) else 1.0
@@ -389,5 +413,5 @@ def recheck_groups(
     return GroupRecheck(rows_out, camera_rows, replace(images, cam_from_world=cams), z, moved)
 
 
-__all__ = ["GroupCheckOptions", "GroupRecheck", "agree_3d", "camera_groups", "cross_pairs",
-           "recheck_groups"]  # fmt: skip
+__all__ = ["GroupCheckOptions", "GroupRecheck", "agree_3d", "agree_pairs", "camera_groups",
+           "cross_pairs", "recheck_groups"]  # fmt: skip

@@ -56,6 +56,36 @@ def connected_components(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.nda
     return smallest_member(labels)[labels]
 
 
+def _node_ids(
+    i0: np.ndarray, k0: np.ndarray, i1: np.ndarray, k1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Node ids of the edges' (image, keypoint) ends, numbered in (image, keypoint) order.
+
+    Without a sort of the 2E ends (``np.unique`` holds five copies of them): every image gets a
+    block of ``max keypoint + 1`` slots, the ends mark their slots, and the marked slots are
+    numbered in order.
+
+    Returns:
+        ``(eu, ev)`` [E] int64 node ids of each edge's ends, and per node its image and
+        keypoint ([V] int64).
+    """
+    n_images = int(max(i0.max(), i1.max())) + 1
+    top = np.zeros(n_images, np.int64)
+    np.maximum.at(top, i0, k0)
+    np.maximum.at(top, i1, k1)
+    offset = np.concatenate([[0], np.cumsum(top + 1)])
+    slot = np.int32 if offset[-1] < 2**31 else np.int64
+    s0 = (offset[i0] + k0).astype(slot)
+    s1 = (offset[i1] + k1).astype(slot)
+    used = np.zeros(int(offset[-1]), bool)
+    used[s0] = True
+    used[s1] = True
+    number = np.cumsum(used, dtype=np.int64) - 1
+    slots = np.flatnonzero(used)
+    node_image = np.searchsorted(offset, slots, side="right") - 1
+    return number[s0], number[s1], node_image, slots - offset[node_image]
+
+
 def _split_component(
     nodes: np.ndarray, node_image: np.ndarray, eu: np.ndarray, ev: np.ndarray, w: np.ndarray
 ) -> tuple[dict[int, int], int]:
@@ -118,17 +148,14 @@ def build_tracks(
         return TrackGraph(z, z, z, 0, 0, 0, 0)
     if not (i0.size == k0.size == i1.size == k1.size == w.size):
         raise ValueError("build_tracks: edge arrays must all have the same length")
-    images = np.concatenate([i0, i1])
-    kps = np.concatenate([k0, k1])
-    if images.min() < 0 or kps.min() < 0 or kps.max() >= 2**31 or images.max() >= 2**31:
+    lo = min(i0.min(), i1.min(), k0.min(), k1.min())
+    if lo < 0 or max(i0.max(), i1.max(), k0.max(), k1.max()) >= 2**31:
         raise ValueError("build_tracks: image and keypoint indices must be in [0, 2^31)")
-    uniq, inv = np.unique((images << 31) | kps, return_inverse=True)
-    inv = inv.reshape(-1)
-    node_image, node_kp = uniq >> 31, uniq & (2**31 - 1)
-    eu, ev = inv[:e], inv[e:]
+    eu, ev, node_image, node_kp = _node_ids(i0, k0, i1, k1)
+    del i0, k0, i1, k1
     self_loop = eu == ev
     eu, ev, w = eu[~self_loop], ev[~self_loop], w[~self_loop]
-    label = connected_components(len(uniq), eu, ev)
+    label = connected_components(len(node_image), eu, ev)
 
     # conflicts: a component holding two nodes of the same image
     order = np.lexsort((node_image, label))

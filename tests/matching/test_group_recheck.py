@@ -212,3 +212,23 @@ def test_every_reason_a_group_is_not_moved() -> None:
     assert len(kept) == 7 and all("as it is" in r["reason"] for r in kept)
     assert len(out.moved) == 6
     np.testing.assert_allclose(out.images.cam_from_world, cams, atol=1e-8)
+
+
+def test_chunked_agreement_equals_the_whole(monkeypatch: pytest.MonkeyPatch) -> None:
+    # agree_pairs compares AGREE_CHUNK pairs at a time (memory), with the same answer as
+    # agree_3d on the gathered points, with and without a Sim(3) moving the first points
+    from merg3r_flow.geometry.sim3 import apply_sim3
+    from merg3r_flow.tracks import groups
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(500, 3)) + np.array([0.0, 0.0, 5.0])
+    z = X[:, 2].copy()
+    first, second = rng.integers(0, 500, 2000), rng.integers(0, 500, 2000)
+    X[second[:1000]] = X[first[:1000]] + 0.01 * rng.normal(size=(1000, 3))
+    sim = (1.2, np.eye(3), np.array([0.1, 0.0, 0.0]))
+    whole = groups.agree_3d(X[first], X[second], z[first], z[second], 0.1)
+    moved = groups.agree_3d(apply_sim3(sim, X[first]), X[second], 1.2 * z[first], z[second], 0.1)
+    assert 0 < whole.sum() < whole.size and moved.sum() != whole.sum()
+    monkeypatch.setattr(groups, "AGREE_CHUNK", 7)
+    assert np.array_equal(groups.agree_pairs(X, z, first, second, 0.1), whole)
+    assert np.array_equal(groups.agree_pairs(X, z, first, second, 0.1, first_from=sim), moved)

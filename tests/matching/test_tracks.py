@@ -216,3 +216,20 @@ def test_weighted_mean_follows_confidence() -> None:
     np.testing.assert_allclose(pts.xyz[0], [0, 0, (3 * 2 + 1 * 4) / 4])
     np.testing.assert_allclose(pts.confidence[0], 4.0 / 3.0)
     np.testing.assert_allclose(lift(xy[:1], z[:1], cam, K), [[0, 0, 2.0]])
+
+
+def test_node_numbering_is_the_sorted_image_keypoint_order() -> None:
+    # build_tracks numbers the (image, keypoint) ends without sorting them; the numbering must
+    # be np.unique's: nodes ascending by (image, keypoint), each edge end mapped to its node
+    from merg3r_flow.tracks.unionfind import _node_ids
+
+    rng = np.random.default_rng(5)
+    i0, i1 = rng.integers(0, 40, 3000), rng.integers(0, 40, 3000)
+    k0, k1 = rng.integers(0, 900, 3000), rng.integers(0, 900, 3000)
+    i0[:5] = 39  # an image whose keypoints are few and large
+    k0[:5] = 8191
+    eu, ev, node_image, node_kp = _node_ids(i0, k0, i1, k1)
+    key = np.concatenate([i0 * 10_000 + k0, i1 * 10_000 + k1])
+    uniq, inv = np.unique(key, return_inverse=True)
+    assert np.array_equal(node_image * 10_000 + node_kp, uniq)
+    assert np.array_equal(np.concatenate([eu, ev]), inv.reshape(-1))

@@ -43,7 +43,7 @@ from merg3r_flow.synth.dataset import cached_scene
 from merg3r_flow.synth.options import SynthOptions
 from merg3r_flow.synth.render import render_view
 from merg3r_flow.synth.trajectories import make_trajectory
-from merg3r_flow.tracks import build_tracks, lift_observations, locate_tracks
+from merg3r_flow.tracks import ObservedCameras, build_tracks, lift_observations, locate_tracks
 
 REPO = Path(__file__).resolve().parents[1]
 W, H = 160, 120
@@ -162,7 +162,8 @@ def run(n: int, features: str, max_kp: int, gt_px: float, outliers: float, seed:
         sel = tg.image == i
         z[sel] = sample_depth(DepthView(noisy_depth[i], IDENT), xy[sel])
     Ks = np.broadcast_to(K, (len(xy), 3, 3))
-    pts = locate_tracks(tg.track, tg.num_tracks, xy, noisy_cams[tg.image], Ks, z, np.ones(len(z)))
+    cameras = ObservedCameras(tg.image, noisy_cams, np.repeat(K[None], len(noisy_cams), 0))
+    pts = locate_tracks(tg.track, tg.num_tracks, xy, cameras, z, np.ones(len(z)))
     t_track = time.perf_counter() - t0
     cpu = time.process_time() - cpu0
     _, peak = tracemalloc.get_traced_memory()

@@ -140,7 +140,7 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     write_rows(GROUPS.at(ctx.out_dir), CameraGroupRow, placed.rows)
     checked = recheck_aligned(graph, xy, placed.z, conf, placed.images, params.localise)
     z = checked.z
-    localised, cams, Ks, active = localise_lost_images(
+    localised, cams, active = localise_lost_images(
         graph, xy, z, conf, checked.images, lost, params.localise, params.triangulation,
         checked.excluded,
     )  # fmt: skip
@@ -148,9 +148,9 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     for image_id, row in placed.camera_rows.items():  # re-checked again after the move
         rows[image_id]["corrected_group"] = row["corrected_group"]
     write_rows(CAMERAS.at(ctx.out_dir), LocalisedCameraRow, [rows[i] for i in sorted(rows)])
-    sel = slice(None) if active.all() else active  # no [O, 3, 4] copies when all stay in
+    sel = slice(None) if active.all() else active
     points = locate_tracks(
-        graph.track[sel], graph.num_tracks, xy[sel], cams[sel], Ks[sel],
+        graph.track[sel], graph.num_tracks, xy[sel], cams.take(sel),
         z[sel], conf[sel], rgb[sel] if params.colours else None, params.triangulation,
     )  # fmt: skip
     keep = points.valid & (points.length >= params.min_length)

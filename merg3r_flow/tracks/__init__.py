@@ -10,6 +10,7 @@ from merg3r_flow.tracks.localise import (
     localise_image,
 )
 from merg3r_flow.tracks.positions import (
+    ObservedCameras,
     TrackPoints,
     lift_observations,
     locate_tracks,
@@ -25,6 +26,7 @@ from merg3r_flow.tracks.unionfind import TrackGraph, build_tracks, connected_com
 __all__ = [
     "Localisation",
     "LocaliseOptions",
+    "ObservedCameras",
     "TrackGraph",
     "TrackPoints",
     "Triangulation",

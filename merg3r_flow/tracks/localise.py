@@ -28,7 +28,7 @@ from merg3r_flow.geometry.cameras import (
     colmap_params_from_K,
 )
 from merg3r_flow.store import float_list
-from merg3r_flow.tracks.positions import locate_tracks
+from merg3r_flow.tracks.positions import ObservedCameras, locate_tracks
 from merg3r_flow.tracks.triangulate import TriangulationOptions
 
 if TYPE_CHECKING:
@@ -208,7 +208,7 @@ def localise_lost_images(
     options: LocaliseOptions,
     triangulation: TriangulationOptions,
     excluded: np.ndarray | None = None,
-) -> tuple[dict[int, dict[str, Any]], np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[dict[int, dict[str, Any]], ObservedCameras, np.ndarray]:
     """Register the images of ``lost`` (image id -> (width, height)) against the tracks.
 
     Up to ``options.rounds`` passes: each locates the tracks from the observations of the
@@ -227,19 +227,24 @@ def localise_lost_images(
             tracks (a re-localised image's outliers, :mod:`merg3r_flow.tracks.recheck`).
 
     Returns:
-        (rows of ``track/cameras.parquet`` by image id, cam_from_world [O, 3, 4] and K [O, 3, 3]
-        per observation (NaN for observations of images without a camera), active [O] bool:
+        (rows of ``track/cameras.parquet`` by image id, the camera of every observation
+        (the aligned cameras, then those registered here; row -1 for the observations of
+        images without a camera), active [O] bool:
         the observations that stay in the tracks: those of registered images, and the inlier
         observations of the images registered here).
     """
     n_obs = graph.track.size
-    cams = np.full((n_obs, 3, 4), np.nan)
-    Ks = np.full((n_obs, 3, 3), np.nan)
     # images.image_ids is ascending: each observation's camera row by binary search
     n_cams = len(images.image_ids)
     rows_of = np.clip(np.searchsorted(images.image_ids, graph.image), 0, max(n_cams - 1, 0))
     reg = (images.image_ids[rows_of] == graph.image) if n_cams else np.zeros(n_obs, bool)
-    cams[reg], Ks[reg] = images.cam_from_world[rows_of[reg]], images.K[rows_of[reg]]
+    cam_row = np.where(reg, rows_of, -1).astype(np.int64)
+    table_P = [np.asarray(images.cam_from_world, np.float64).reshape(-1, 3, 4)]
+    table_K = [np.asarray(images.K, np.float64).reshape(-1, 3, 3)]
+
+    def cameras() -> ObservedCameras:
+        return ObservedCameras(cam_row, np.concatenate(table_P), np.concatenate(table_K))
+
     active = reg & ~excluded if excluded is not None else reg.copy()
     sizes = np.stack([images.width, images.height], axis=1)
     obs_of: dict[int, np.ndarray] = {}
@@ -261,12 +266,12 @@ def localise_lost_images(
     if not options.enabled:
         for i in pending:
             out[i]["reason"] = "not tried (track.localise.enabled is false)"
-        return out, cams, Ks, active
+        return out, cameras(), active
     for round_ in range(1, options.rounds + 1):
         if not pending:
             break
         points = locate_tracks(
-            graph.track[active], graph.num_tracks, xy[active], cams[active], Ks[active],
+            graph.track[active], graph.num_tracks, xy[active], cameras().take(active),
             z[active], conf[active], None, triangulation,
         )  # fmt: skip
         done = []
@@ -282,7 +287,9 @@ def localise_lost_images(
                 row["reason"] = result.reason
                 continue
             keep = o[result.inliers]
-            cams[obs_of[image_id]], Ks[obs_of[image_id]] = result.cam_from_world, result.K
+            cam_row[obs_of[image_id]] = sum(len(P) for P in table_P)
+            table_P.append(np.asarray(result.cam_from_world, np.float64).reshape(1, 3, 4))
+            table_K.append(np.asarray(result.K, np.float64).reshape(1, 3, 3))
             active[keep] = True
             row.update(
                 registered=True, cam_from_world=float_list(result.cam_from_world),
@@ -293,4 +300,4 @@ def localise_lost_images(
         if not done:
             break
         pending = [i for i in pending if i not in done]
-    return out, cams, Ks, active
+    return out, cameras(), active

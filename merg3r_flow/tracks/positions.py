@@ -46,6 +46,59 @@ class TrackPoints:
     valid: np.ndarray
 
 
+@dataclass(frozen=True)
+class ObservedCameras:
+    """The camera of every observation as a row of a camera table: 8 bytes an observation,
+    where per-observation [O, 3, 4] and [O, 3, 3] arrays take 168 (about 0.8 GB for the 4.5 M
+    observations of a 1,000-image walk, and again for every masked copy).
+
+    Attributes:
+        row: [O] int64 row of each observation's camera; -1: none (its points are NaN).
+        cam_from_world: [C, 3, 4] world-to-camera, world frame.
+        K: [C, 3, 3] intrinsics at original resolution.
+    """
+
+    row: np.ndarray
+    cam_from_world: np.ndarray
+    K: np.ndarray
+
+    @classmethod
+    def per_observation(cls, cam_from_world: np.ndarray, K: np.ndarray) -> ObservedCameras:
+        """One table row per observation ([O, 3, 4] and [O, 3, 3] given per observation)."""
+        P = np.asarray(cam_from_world, np.float64)
+        return cls(np.arange(len(P), dtype=np.int64), P, np.asarray(K, np.float64))
+
+    def __len__(self) -> int:
+        return int(self.row.size)
+
+    def take(self, sel: np.ndarray | slice) -> ObservedCameras:
+        """The cameras of the observations ``sel`` (the tables are shared, not copied)."""
+        return ObservedCameras(self.row[sel], self.cam_from_world, self.K)
+
+    def gather(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-observation ``(cam_from_world [O, 3, 4], K [O, 3, 3])``, NaN without a camera."""
+        ok = self.row >= 0
+        P = np.full((len(self), 3, 4), np.nan)
+        K = np.full((len(self), 3, 3), np.nan)
+        P[ok], K[ok] = self.cam_from_world[self.row[ok]], self.K[self.row[ok]]
+        return P, K
+
+
+#: observations lifted at once by :func:`lift_with` (its per-observation copies: ~300 B each)
+LIFT_CHUNK = 1 << 20
+
+
+def lift_with(xy: np.ndarray, z: np.ndarray, cameras: ObservedCameras) -> np.ndarray:
+    """:func:`lift_observations` with :class:`ObservedCameras`, ``LIFT_CHUNK`` at a time."""
+    out = np.full((len(cameras), 3), np.nan)
+    for lo in range(0, len(cameras), LIFT_CHUNK):
+        part = slice(lo, lo + LIFT_CHUNK)
+        P, K = cameras.take(part).gather()
+        with np.errstate(invalid="ignore"):
+            out[part] = lift_observations(xy[part], z[part], P, K)
+    return out
+
+
 def lift_observations(
     xy: np.ndarray, z: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray
 ) -> np.ndarray:
@@ -110,8 +163,7 @@ def locate_tracks(
     track: np.ndarray,
     num_tracks: int,
     xy: np.ndarray,
-    cam_from_world: np.ndarray,
-    K: np.ndarray,
+    cameras: ObservedCameras,
     z: np.ndarray,
     confidence: np.ndarray,
     colour: np.ndarray | None = None,
@@ -123,8 +175,8 @@ def locate_tracks(
         track: [O] int track id per observation (0..L-1), e.g. ``TrackGraph.track``.
         num_tracks: L.
         xy: [O, 2] observed keypoints (original pixels, OpenCV centres).
-        cam_from_world: [O, 3, 4] aligned world-to-camera of each observation's image.
-        K: [O, 3, 3] intrinsics at original resolution.
+        cameras: the aligned camera of each observation's image (world-to-camera and
+            intrinsics at original resolution).
         z: [O] world-unit z-depth at the observation (``depth * s``; 0 = none).
         confidence: [O] depth confidence at the observation (>= 0; 0 = none).
         colour: optional [O, 3] uint8 RGB at the observation (see :func:`sample_colours`).
@@ -138,7 +190,7 @@ def locate_tracks(
     z = np.asarray(z, np.float64)
     c = np.where(z > 0, np.maximum(np.asarray(confidence, np.float64), 0.0), 0.0)
     length = np.bincount(track, minlength=L).astype(np.int64)
-    X = lift_observations(xy, z, cam_from_world, K)
+    X = lift_with(np.asarray(xy, np.float64), z, cameras)
     has = c > 0
     wsum = np.bincount(track, weights=c, minlength=L)
     xyz = np.full((L, 3), np.nan)
@@ -153,13 +205,9 @@ def locate_tracks(
     if need.any():
         obs = need[track]
         remap = np.cumsum(need) - 1
+        P, K = cameras.take(obs).gather()
         tri = triangulate_tracks(
-            remap[track[obs]],
-            np.asarray(xy)[obs],
-            np.asarray(cam_from_world)[obs],
-            np.asarray(K)[obs],
-            int(need.sum()),
-            triangulation,
+            remap[track[obs]], np.asarray(xy)[obs], P, K, int(need.sum()), triangulation
         )
         ids = np.nonzero(need)[0]
         good = ids[tri.valid]
@@ -182,8 +230,10 @@ __all__ = [
     "FAILED",
     "FROM_DEPTH",
     "FROM_TRIANGULATION",
+    "ObservedCameras",
     "TrackPoints",
     "lift_observations",
+    "lift_with",
     "locate_tracks",
     "sample_colours",
 ]

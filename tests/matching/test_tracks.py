@@ -8,6 +8,7 @@ from merg3r_flow.features import FeatureOptions, make_extractor
 from merg3r_flow.matching.matchers import make_matcher
 from merg3r_flow.matching.verify import DepthView, lift, project, sample_depth, verify_matches
 from merg3r_flow.tracks import (
+    ObservedCameras,
     TriangulationOptions,
     build_tracks,
     connected_components,
@@ -173,9 +174,8 @@ def test_track_positions_equal_gt_surface_points() -> None:
     colour = np.stack(
         [sample_colours(views.images[i], p[None])[0] for i, p in zip(tg.image, xy, strict=True)]
     )
-    cams = views.cams[tg.image]
-    Ks = np.broadcast_to(views.K, (len(z), 3, 3))
-    pts = locate_tracks(tg.track, tg.num_tracks, xy, cams, Ks, z, conf, colour)
+    cams = ObservedCameras(tg.image, views.cams, np.repeat(views.K[None], len(views.cams), 0))
+    pts = locate_tracks(tg.track, tg.num_tracks, xy, cams, z, conf, colour)
     assert np.all(pts.method == FROM_DEPTH) and pts.valid.all()
     np.testing.assert_allclose(pts.confidence, 2.0)
     # GT surface: re-lift every track point's projection into its first image
@@ -195,7 +195,7 @@ def test_track_positions_equal_gt_surface_points() -> None:
     assert pts.colour.shape == (tg.num_tracks, 3) and pts.colour.max() > 0
 
     # without depth the same tracks are triangulated (same points up to matching noise)
-    tri = locate_tracks(tg.track, tg.num_tracks, xy, cams, Ks, np.zeros(len(z)), conf)
+    tri = locate_tracks(tg.track, tg.num_tracks, xy, cams, np.zeros(len(z)), conf)
     ok = tri.method == FROM_TRIANGULATION
     assert ok.mean() > 0.7
     dist = np.linalg.norm(tri.xyz[ok] - pts.xyz[ok], axis=1)
@@ -210,9 +210,8 @@ def test_weighted_mean_follows_confidence() -> None:
     xy = np.array([[50.0, 50.0], [50.0, 50.0], [60.0, 50.0]])
     z = np.array([2.0, 4.0, 0.0])
     conf = np.array([3.0, 1.0, 5.0])  # the depth-less observation carries no weight
-    pts = locate_tracks(
-        np.zeros(3, np.int64), 1, xy, np.stack([cam] * 3), np.stack([K] * 3), z, conf
-    )
+    cams = ObservedCameras.per_observation(np.stack([cam] * 3), np.stack([K] * 3))
+    pts = locate_tracks(np.zeros(3, np.int64), 1, xy, cams, z, conf)
     np.testing.assert_allclose(pts.xyz[0], [0, 0, (3 * 2 + 1 * 4) / 4])
     np.testing.assert_allclose(pts.confidence[0], 4.0 / 3.0)
     np.testing.assert_allclose(lift(xy[:1], z[:1], cam, K), [[0, 0, 2.0]])

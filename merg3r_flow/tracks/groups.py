@@ -170,6 +170,10 @@ def agree_3d(
     return np.linalg.norm(A - B, axis=1) <= tol * 0.5 * (za + zb)
 
 
+#: camera pairs counted in dense arrays by :func:`camera_groups` (two [n_cams^2] arrays, 0.5 GB
+#: at this size: about 5,800 cameras); above, by sorting the correspondences' pair keys
+DENSE_PAIR_KEYS = 1 << 25
+
 #: pairs compared at once by :func:`agree_pairs` (its temporaries: about 100 bytes a pair)
 AGREE_CHUNK = 1 << 20
 
@@ -227,11 +231,17 @@ def camera_groups(
 
     from merg3r_flow.graphs import UnionFind
 
-    ca, cb = cam[first], cam[second]
-    key = ca * n_cams + cb
-    uniq, inverse = np.unique(key, return_inverse=True)
-    n = np.bincount(inverse, minlength=uniq.size)
-    ok = np.bincount(inverse, weights=agree, minlength=uniq.size)
+    key = cam[first].astype(np.int64) * n_cams + cam[second]
+    if n_cams * n_cams <= DENSE_PAIR_KEYS:  # count per camera pair without sorting P keys
+        n = np.bincount(key, minlength=n_cams * n_cams)
+        ok = np.bincount(key, weights=agree, minlength=n_cams * n_cams)
+        uniq = np.flatnonzero(n)
+        n, ok = n[uniq], ok[uniq]
+    else:
+        uniq, inverse = np.unique(key, return_inverse=True)
+        n = np.bincount(inverse, minlength=uniq.size)
+        ok = np.bincount(inverse, weights=agree, minlength=uniq.size)
+    del key
     judged = n >= options.min_pair
     weight = ok[judged] - options.agree_ratio * n[judged]
     adj: list[dict[int, float]] = [{} for _ in range(n_cams)]

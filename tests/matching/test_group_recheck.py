@@ -232,3 +232,27 @@ def test_chunked_agreement_equals_the_whole(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setattr(groups, "AGREE_CHUNK", 7)
     assert np.array_equal(groups.agree_pairs(X, z, first, second, 0.1), whole)
     assert np.array_equal(groups.agree_pairs(X, z, first, second, 0.1, first_from=sim), moved)
+
+
+def test_camera_pair_counts_dense_or_sorted_give_the_same_groups(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # camera_groups counts correspondences per camera pair in dense arrays up to
+    # DENSE_PAIR_KEYS camera pairs, by sorting above: both must group alike
+    from merg3r_flow.tracks import groups
+
+    rng = np.random.default_rng(2)
+    n_cams, n_obs = 12, 4000
+    cam = rng.integers(0, n_cams, n_obs)
+    first, second = rng.integers(0, n_obs, 30000), rng.integers(0, n_obs, 30000)
+    keep = cam[first] < cam[second]
+    first, second = first[keep], second[keep]
+    side = cam < 5  # cameras 0-4 agree among themselves and 5-11 among themselves
+    agree = side[first] == side[second]
+    opts = GroupCheckOptions()
+    dense = groups.camera_groups(first, second, cam, agree, n_cams, opts)
+    monkeypatch.setattr(groups, "DENSE_PAIR_KEYS", 0)
+    sorted_ = groups.camera_groups(first, second, cam, agree, n_cams, opts)
+    assert np.array_equal(dense, sorted_)
+    assert len(set(dense[:5].tolist())) == 1 and len(set(dense[5:].tolist())) == 1
+    assert dense[0] != dense[5]

@@ -89,13 +89,22 @@ LIFT_CHUNK = 1 << 20
 
 
 def lift_with(xy: np.ndarray, z: np.ndarray, cameras: ObservedCameras) -> np.ndarray:
-    """:func:`lift_observations` with :class:`ObservedCameras`, ``LIFT_CHUNK`` at a time."""
+    """:func:`lift_observations` with :class:`ObservedCameras` ([O, 3] world points; NaN
+    without depth or camera): each intrinsic matrix inverted once, ``LIFT_CHUNK``
+    observations gathered at a time."""
+    z = np.asarray(z, np.float64)
     out = np.full((len(cameras), 3), np.nan)
-    for lo in range(0, len(cameras), LIFT_CHUNK):
-        part = slice(lo, lo + LIFT_CHUNK)
-        P, K = cameras.take(part).gather()
-        with np.errstate(invalid="ignore"):
-            out[part] = lift_observations(xy[part], z[part], P, K)
+    idx = np.flatnonzero((cameras.row >= 0) & (z > 0))
+    if not idx.size:
+        return out
+    K_inv = np.linalg.inv(cameras.K)
+    R, t = cameras.cam_from_world[:, :, :3], cameras.cam_from_world[:, :, 3]
+    for lo in range(0, idx.size, LIFT_CHUNK):
+        o = idx[lo : lo + LIFT_CHUNK]
+        r = cameras.row[o]
+        h = np.concatenate([np.asarray(xy, np.float64)[o], np.ones((o.size, 1))], axis=1)
+        x_cam = np.einsum("oij,oj->oi", K_inv[r], h) * z[o][:, None]
+        out[o] = np.einsum("oji,oj->oi", R[r], x_cam - t[r])
     return out
 
 
@@ -143,10 +152,11 @@ def lift_aligned(
     rows_of = np.clip(np.searchsorted(images.image_ids, image), 0, max(n_cams - 1, 0))
     reg = (images.image_ids[rows_of] == image) if n_cams else np.zeros(image.size, bool)
     has = reg & (np.asarray(z) > 0) & (np.asarray(conf, np.float64) > 0)
-    X = np.full((image.size, 3), np.nan)
-    X[has] = lift_observations(
-        xy[has], z[has], images.cam_from_world[rows_of[has]], images.K[rows_of[has]]
-    )
+    cameras = ObservedCameras(
+        np.where(has, rows_of, -1), np.asarray(images.cam_from_world, np.float64).reshape(-1, 3, 4),
+        np.asarray(images.K, np.float64).reshape(-1, 3, 3),
+    )  # fmt: skip
+    X = lift_with(np.asarray(xy, np.float64), np.where(has, z, 0.0), cameras)
     return rows_of, reg, has, X
 
 

@@ -27,7 +27,9 @@ found and measured in four steps:
    frames, 5 on the default partitions).
 
 Cost: at most ``S * partners * image_pairs`` matched pairs for S subsets (linear in N), each a
-matcher call on ``embed``'s features (SIFT on a CPU: about 0.05 s) and one RANSAC.
+matcher call on ``embed``'s features and one RANSAC: on the 1,000-frame walk (11 subsets,
+SIFT, 2 CPU cores) 102 image pairs in 55 s; ALIKED + LightGlue forced on a CPU costs 20-60 s a
+pair (BENCHMARKS.md, Local features), so ``partners`` and ``image_pairs`` bound it.
 
 Conventions: keypoints in original-image pixels (OpenCV centres); depth is z-depth in subset
 units at the prediction resolution, looked up through ``pred_from_orig``; ``a_from_b`` maps

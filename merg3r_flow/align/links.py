@@ -26,7 +26,9 @@ found and measured in four steps:
    contributing image pairs, on the scale of a shared-frame edge (the number of kept shared
    frames, 5 on the default partitions).
 
-Cost: at most ``S * partners * image_pairs`` matched pairs for S subsets (linear in N), each a
+Cost: the descriptor similarities of every two images in subsets that share no frame (N^2 / 2
+dot products at most, as ``order``'s), then at most ``S * partners * image_pairs`` matched
+pairs for S subsets (linear in N), each a
 matcher call on ``embed``'s features and one RANSAC: on the 1,000-frame walk (11 subsets,
 SIFT, 2 CPU cores) 102 image pairs in 55 s; ALIKED + LightGlue forced on a CPU costs 20-60 s a
 pair (BENCHMARKS.md, Local features), so ``partners`` and ``image_pairs`` bound it.
@@ -176,14 +178,16 @@ def link_candidates(
             members[s] = ids.astype(np.int64)
             blocks[s] = np.stack([descriptors[int(i)] for i in ids]).astype(np.float32)
     best: dict[tuple[int, int], float] = {}
-    sims: dict[tuple[int, int], np.ndarray] = {}
+    top: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # image pairs, similarity
     for ia, a in enumerate(sorted(members)):
         for b in sorted(members)[ia + 1 :]:
             if (a, b) in connected:
                 continue
             sim = blocks[a] @ blocks[b].T
-            sims[(a, b)] = sim
-            best[(a, b)] = float(sim.max())
+            flat = np.argsort(-sim, axis=None, kind="stable")[: options.image_pairs]
+            ra, rb = np.unravel_index(flat, sim.shape)
+            top[(a, b)] = (np.stack([members[a][ra], members[b][rb]], axis=1), sim[ra, rb])
+            best[(a, b)] = float(sim[ra[0], rb[0]])
     chosen: set[tuple[int, int]] = set()
     for s in members:
         mine = [(v, k) for k, v in best.items() if s in k]
@@ -191,14 +195,10 @@ def link_candidates(
             chosen.add(key)
     out = []
     for a, b in sorted(chosen):
-        sim = sims[(a, b)]
-        flat = np.argsort(-sim, axis=None, kind="stable")[: options.image_pairs]
-        ra, rb = np.unravel_index(flat, sim.shape)
-        keep = sim[ra, rb] >= options.min_similarity
-        if not keep.any():
-            continue
-        pairs = np.stack([members[a][ra[keep]], members[b][rb[keep]]], axis=1)
-        out.append(LinkCandidate(a, b, best[(a, b)], pairs.astype(np.int64)))
+        pairs, sim = top[(a, b)]
+        keep = sim >= options.min_similarity
+        if keep.any():
+            out.append(LinkCandidate(a, b, best[(a, b)], pairs[keep].astype(np.int64)))
     return out
 
 

@@ -77,15 +77,31 @@ def _signals_held() -> Iterator[None]:
     imports stays pending until its initializer ignores it (which discards it); one that
     reaches this process is handled when the block ends, or at once by another thread's
     delivery, never lost. (Ignoring them here instead, so that the children inherit the
-    ignoring, lost a signal that arrived during the block: the run went on to exit 0.)"""
-    import signal
+    ignoring, lost a signal that arrived during the block: the run went on to exit 0.)
 
-    held = {signal.SIGINT, signal.SIGTERM}
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    Another thread's delivery runs the Python handler in this thread at once, even while the
+    mask blocks it here: a KeyboardInterrupt in the middle of starting a worker closed its pipe
+    before the worker had read its start-up data, and the worker printed a traceback
+    (EOFError). So for the block the handlers only record the signal, and the first one
+    recorded is raised again once the block ends."""
+    import signal
+    import threading
+
+    held = (signal.SIGINT, signal.SIGTERM)
+    caught: list[int] = []
+    main = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.getsignal(s) for s in held} if main else {}
+    for s in previous:
+        signal.signal(s, lambda signum, _frame: caught.append(signum))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(held))
     try:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if caught:
+            signal.raise_signal(caught[0])
 
 
 def _extract_one(path: Path) -> Features:

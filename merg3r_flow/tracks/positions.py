@@ -93,6 +93,7 @@ def lift_with(xy: np.ndarray, z: np.ndarray, cameras: ObservedCameras) -> np.nda
     without depth or camera): each intrinsic matrix inverted once, ``LIFT_CHUNK``
     observations gathered at a time."""
     z = np.asarray(z, np.float64)
+    xy = np.asarray(xy, np.float64)
     out = np.full((len(cameras), 3), np.nan)
     idx = np.flatnonzero((cameras.row >= 0) & (z > 0))
     if not idx.size:
@@ -102,7 +103,7 @@ def lift_with(xy: np.ndarray, z: np.ndarray, cameras: ObservedCameras) -> np.nda
     for lo in range(0, idx.size, LIFT_CHUNK):
         o = idx[lo : lo + LIFT_CHUNK]
         r = cameras.row[o]
-        h = np.concatenate([np.asarray(xy, np.float64)[o], np.ones((o.size, 1))], axis=1)
+        h = np.concatenate([xy[o], np.ones((o.size, 1))], axis=1)
         x_cam = np.einsum("oij,oj->oi", K_inv[r], h) * z[o][:, None]
         out[o] = np.einsum("oji,oj->oi", R[r], x_cam - t[r])
     return out
@@ -156,7 +157,7 @@ def lift_aligned(
         np.where(has, rows_of, -1), np.asarray(images.cam_from_world, np.float64).reshape(-1, 3, 4),
         np.asarray(images.K, np.float64).reshape(-1, 3, 3),
     )  # fmt: skip
-    X = lift_with(np.asarray(xy, np.float64), np.where(has, z, 0.0), cameras)
+    X = lift_with(xy, np.where(has, z, 0.0), cameras)
     return rows_of, reg, has, X
 
 
@@ -200,7 +201,7 @@ def locate_tracks(
     z = np.asarray(z, np.float64)
     c = np.where(z > 0, np.maximum(np.asarray(confidence, np.float64), 0.0), 0.0)
     length = np.bincount(track, minlength=L).astype(np.int64)
-    X = lift_with(np.asarray(xy, np.float64), z, cameras)
+    X = lift_with(xy, z, cameras)
     has = c > 0
     wsum = np.bincount(track, weights=c, minlength=L)
     xyz = np.full((L, 3), np.nan)

@@ -110,3 +110,22 @@ def test_links_without_enough_evidence_or_with_wrong_matches_are_rejected() -> N
 
     link = measure_link(cand, a, b, none, LinkOptions())
     assert link.a_from_b is None and link.image_pairs_used == 0 and link.verified_matches == 0
+
+
+def test_no_links_below_min_subsets_or_when_disabled(tmp_path) -> None:
+    # below min_subsets (or disabled) find_links returns before reading embed's artifacts:
+    # the embed folder here does not exist, so reading it would raise
+    from merg3r_flow.align.links import find_links
+
+    rng = np.random.default_rng(6)
+    _K, _cams, a, b, _ = _two_subsets(rng)
+    views = {0: a, 5: b}
+    missing = tmp_path / "no-embed"
+    assert find_links(views, set(), missing, LinkOptions()) == []  # 2 subsets < 5
+    assert find_links(views, set(), missing, LinkOptions(min_subsets=2, enabled=False)) == []
+    try:
+        find_links(views, set(), missing, LinkOptions(min_subsets=2))
+    except Exception as exc:  # at min_subsets it does look for embed's descriptors
+        assert "no-embed" in str(exc) or isinstance(exc, (FileNotFoundError, OSError))
+    else:
+        raise AssertionError("find_links did not read embed's artifacts at min_subsets")

@@ -16,6 +16,10 @@ from merg3r_flow.schemas.artifacts import SubsetPredictionGroup
 from merg3r_flow.store import open_zarr
 
 DENSE = "infer-subset.backend_options.dense.enabled=true"
+#: one mapper thread: COLMAP's multi-threaded mapping is not deterministic, and the comparison at
+#: the end (every frame registered with and without dense depth) must not hang on thread timing
+#: (it once registered 19 of 20 under a loaded CI machine)
+ONE_THREAD = ("--set", "infer-subset.backend_options.num_threads=1")
 
 
 def cli(*argv: object) -> int:
@@ -42,7 +46,15 @@ def sparse_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, st
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
-        code = cli("run", root / "data" / "images", "-w", w, "--set", "partition.subset_size=12")
+        code = cli(
+            "run",
+            root / "data" / "images",
+            "-w",
+            w,
+            "--set",
+            "partition.subset_size=12",
+            *ONE_THREAD,
+        )
     assert code == 0
     return root, w, err.getvalue()
 
@@ -57,7 +69,7 @@ def test_dense_run_reruns_from_infer_subset_and_fills_the_cloud(
     before = {s: _manifest_time(w, s) for s in ("embed", "order", "partition", "infer-subset")}
     capsys.readouterr()
     assert cli("run", root / "data" / "images", "-w", w, "--set", "partition.subset_size=12",
-               "--set", DENSE) == 0  # fmt: skip
+               "--set", DENSE, *ONE_THREAD) == 0  # fmt: skip
     out = capsys.readouterr()
     assert "dense stereo off" not in out.err
     assert "dense depth: plane sweep" in out.err
@@ -81,7 +93,7 @@ def test_dense_run_reruns_from_infer_subset_and_fills_the_cloud(
     # the same setting again: nothing is stale
     capsys.readouterr()
     assert cli("run", root / "data" / "images", "-w", w, "--set", "partition.subset_size=12",
-               "--set", DENSE) == 0  # fmt: skip
+               "--set", DENSE, *ONE_THREAD) == 0  # fmt: skip
     assert "dense depth" not in capsys.readouterr().err
     # and the cameras are as good as without it
     auc = {}

@@ -6,8 +6,11 @@ fit and the shared cameras on held-out shared cameras, robust pose graph), ``cha
 pairs, naive breadth-first chaining), ``dense-only`` (the dense fit whenever trusted) and
 ``cameras-only`` (the shared cameras' transform). Partitions: ``interleave`` without anchors
 (a chain of subsets), ``anchors`` (interleave with ``--anchors`` frames in every subset, the
-default: every two subsets share them, a complete graph) and ``sliding`` with an overlap above
-half a window (subset s shares frames with s + 1 and s + 2: a graph with cycles). Reports,
+default: every two subsets share them, a complete graph), ``sliding`` with an overlap above
+half a window (subset s shares frames with s + 1 and s + 2: a graph with cycles) and
+``contiguous`` (sliding with the small overlap ``--overlap``, the layout of the classical
+backend: a chain of subsets, closed only by ``align.links``; align variant ``no-links`` is the
+same without them). Reports,
 per configuration, the ATE of the aligned cameras
 (Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames the backend made
 catastrophically wrong) against the injected translation noise ``sigma_t`` (RMS camera-centre
@@ -17,6 +20,10 @@ benchmarks/results/bench_align_e2e.json.
 
     .venv/bin/python benchmarks/bench_align_e2e.py [--sizes 200 2000] [--width 160 --height 120]
         [--configs interleave:mild anchors:mild ... sliding:mild] [--aligns pose_graph chain]
+        [--out F --merge]
+
+With ``--merge`` the rows already in ``--out`` are kept and their configurations are not run
+again (a stopped run resumes); ``--out`` is rewritten after every row.
 """
 
 from __future__ import annotations
@@ -56,10 +63,11 @@ ALIGN = {
     "chain": (["--solver", "chain"], {}),
     "dense-only": ([], {"pair": {"evidence": "dense"}}),
     "cameras-only": ([], {"pair": {"evidence": "cameras"}}),
+    "no-links": ([], {"links": {"enabled": False}}),
 }
 CONFIGS = [
     "interleave:mild", "interleave:medium", "interleave:outliers", "anchors:mild",
-    "anchors:medium", "anchors:outliers", "sliding:mild",
+    "anchors:medium", "anchors:outliers", "sliding:mild", "contiguous:mild",
 ]  # fmt: skip
 
 
@@ -97,6 +105,36 @@ def infos(w: Path) -> list[dict]:
     return out
 
 
+def _key(r: dict) -> tuple:
+    return (r["frames"], r["partition"], r["noise"], r["align"])
+
+
+def _write(out: Path, runs: list[dict], kept: list[dict], rows: list[dict]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    new = {_key(r) for r in rows}
+    merged = [r for r in kept if _key(r) not in new] + rows
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"runs": runs, "rows": merged}, indent=1))
+    tmp.replace(out)
+
+
+def _partitions(args: argparse.Namespace) -> dict[str, tuple[str, list[object]]]:
+    t, o = args.subset_size, args.overlap
+    return {
+        "interleave": (f"interleave T={t} O={o} (chain)",
+                       ["--strategy", "interleave", "--anchors", 0, "--subset-size", t,
+                        "--overlap", o]),
+        "anchors": (f"interleave T={t} O={o} A={args.anchors}",
+                    ["--strategy", "interleave", "--anchors", args.anchors, "--subset-size", t,
+                     "--overlap", o]),
+        "sliding": (f"sliding T={t} O={args.sliding_overlap}",
+                    ["--strategy", "sliding", "--subset-size", t, "--overlap",
+                     args.sliding_overlap]),
+        "contiguous": (f"sliding T={t} O={o} (chain)",
+                       ["--strategy", "sliding", "--subset-size", t, "--overlap", o]),
+    }  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
@@ -110,13 +148,38 @@ def main() -> None:
     ap.add_argument("--aligns", nargs="+", default=list(ALIGN))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_align_e2e.json"))
     ap.add_argument(
-        "--merge", action="store_true", help="keep --out's rows of other sizes/configurations"
+        "--merge",
+        action="store_true",
+        help="keep --out's rows and skip the configurations they already hold (resume)",
     )
     args = ap.parse_args()
-    rows = []
+    for c in args.configs:
+        part, _, noise = c.partition(":")
+        if part not in _partitions(args) or noise not in NOISE:
+            raise SystemExit(
+                f"--configs {c}: expected PARTITION:NOISE with PARTITION in "
+                f"{sorted(_partitions(args))} and NOISE in {sorted(NOISE)}"
+            )
+    kept: list[dict] = []
+    runs = [{k: str(v) for k, v in vars(args).items()}]
+    if args.merge and args.out.exists():
+        old = json.loads(args.out.read_text())
+        kept = old.get("rows", [])
+        runs = old.get("runs", [old.get("args", {})]) + runs
+    done = {_key(r) for r in kept}
+    rows: list[dict] = []
+    partitions = _partitions(args)
+    wanted = [c.split(":") for c in args.configs]
+
+    def todo(n: int, key: str, noise: str) -> list[str]:
+        return [a for a in args.aligns if (n, partitions[key][0], noise, a) not in done]
+
     root = Path(tempfile.mkdtemp(prefix="bench_align_e2e_"))
     try:
         for n in args.sizes:
+            if not any(todo(n, k, nz) for k, nz in wanted):
+                print(f"{n:5d} every configuration is in {args.out}: skipped", flush=True)
+                continue
             data = root / f"data_{n}"
             t0 = time.perf_counter()
             cli("synth", data, "--scene", "house", "--frames", n, "--width", args.width,
@@ -125,30 +188,17 @@ def main() -> None:
             cli("embed", base, "--images", data / "images", "--descriptor", "histogram")
             cli("order", base)
             t_prep = time.perf_counter() - t0
-            partitions = {
-                "interleave": (f"interleave T={args.subset_size} O={args.overlap} (chain)", [
-                    "--strategy", "interleave", "--anchors", 0,
-                    "--subset-size", args.subset_size, "--overlap", args.overlap]),
-                "anchors": (f"interleave T={args.subset_size} O={args.overlap} "
-                            f"A={args.anchors}", [
-                    "--strategy", "interleave", "--anchors", args.anchors,
-                    "--subset-size", args.subset_size, "--overlap", args.overlap]),
-                "sliding": (f"sliding T={args.subset_size} O={args.sliding_overlap}", [
-                    "--strategy", "sliding", "--subset-size", args.subset_size,
-                    "--overlap", args.sliding_overlap]),
-            }  # fmt: skip
-            wanted = [c.split(":") for c in args.configs]
             for key, (pname, pargs) in partitions.items():
-                noises = [nz for k, nz in wanted if k == key]
+                noises = [nz for k, nz in wanted if k == key and todo(n, k, nz)]
                 if not noises:
                     continue
-                pw = root / f"p_{n}_{len(rows)}"
+                pw = root / f"p_{n}_{key}"
                 shutil.copytree(base, pw)
                 cli("partition", pw, *pargs)
                 for noise, opts in NOISE.items():
                     if noise not in noises:
                         continue
-                    nw = root / f"n_{n}_{len(rows)}"
+                    nw = root / f"n_{n}_{key}_{noise}"
                     shutil.copytree(pw, nw)
                     cfg = {"infer-subset": {"backend_options": opts}}
                     (nw / "merg3r.yaml").write_text(json.dumps(cfg))
@@ -158,7 +208,7 @@ def main() -> None:
                     inf = infos(nw)
                     outliers = {int(i) for x in inf for i in json.loads(x["outlier_image_ids"])}
                     sigma_t = opts.get("translation_noise", 0.01) * float(inf[0]["scene_scale"])
-                    for aname in args.aligns:
+                    for aname in todo(n, key, noise):
                         aargs, acfg = ALIGN[aname]
                         (nw / "merg3r.yaml").write_text(json.dumps({**cfg, "align": acfg}))
                         t2 = time.perf_counter()
@@ -170,7 +220,7 @@ def main() -> None:
                         pairs = pairs.to_pylist()
                         summary = json.loads((nw / "align" / "manifest.json").read_text())
                         summary = summary["summary"]
-                        methods = {}
+                        methods: dict[str, int] = {}
                         for p in pairs:
                             methods[p["method"]] = methods.get(p["method"], 0) + 1
                         rows.append({
@@ -181,6 +231,8 @@ def main() -> None:
                             "methods": methods, "solver": summary.get("method"),
                             "rejected_frames": summary.get("rejected_frames", 0),
                             "suspect_images": summary.get("suspect_images", 0),
+                            "links_tried": summary.get("links_tried", 0),
+                            "links": summary.get("links", 0),
                             "sigma_t": sigma_t, "ate": m["trajectory"]["ate"],
                             "ate_inliers": ate(nw, data, outliers),
                             "rre_deg": m["trajectory"]["rre"], "auc30": m["auc"]["AUC@30"],
@@ -191,33 +243,29 @@ def main() -> None:
                         print(
                             f"{n:5d} {pname:24s} {noise:8s} {aname:12s} pairs={r['pairs']:3d} "
                             f"{methods} rej={r['rejected_frames']} "
+                            f"links={r['links']}/{r['links_tried']} "
                             f"ATE={r['ate']:.4f} ATE*={r['ate_inliers']:.4f}"
                             f" ({r['ate_inliers'] / sigma_t:.2f} sigma_t) RRE={r['rre_deg']:.2f} "
                             f"AUC30={r['auc30']:.1f} t={t_align:.1f}s",
                             flush=True,
                         )
+                        _write(args.out, runs, kept, rows)
                     shutil.rmtree(nw)
+                shutil.rmtree(pw)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    print("\n| frames | partition | noise | align | pairs (dense/cameras/hybrid) | rejected | "
+    print("\n| frames | partition | noise | align | pairs (dense/cameras/hybrid/link) | rejected | "
           "sigma_t | ATE | ATE* | ATE*/sigma_t | RRE (deg) | AUC@30 | align (s) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         m = r["methods"]
-        split = f"{m.get('dense-irls', 0)}/{m.get('cameras', 0)}/{m.get('hybrid', 0)}"
+        split = (f"{m.get('dense-irls', 0)}/{m.get('cameras', 0)}/{m.get('hybrid', 0)}/"
+                 f"{m.get('link', 0)}")  # fmt: skip
         print(f"| {r['frames']} | {r['partition']} | {r['noise']} | {r['align']} | "
               f"{r['pairs']} ({split}) | {r['rejected_frames']} | {r['sigma_t']:.3f} | "
               f"{r['ate']:.3f} | {r['ate_inliers']:.3f} | {r['ate_inliers'] / r['sigma_t']:.2f} | "
               f"{r['rre_deg']:.2f} | {r['auc30']:.1f} | {r['align_s']:.1f} |")  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    runs = [{k: str(v) for k, v in vars(args).items()}]
-    if args.merge and args.out.exists():
-        old = json.loads(args.out.read_text())
-        key = lambda r: (r["frames"], r["partition"], r["noise"], r["align"])  # noqa: E731
-        new = {key(r) for r in rows}
-        rows = [r for r in old.get("rows", []) if key(r) not in new] + rows
-        runs = old.get("runs", [old.get("args", {})]) + runs
-    args.out.write_text(json.dumps({"runs": runs, "rows": rows}, indent=1))
+    _write(args.out, runs, kept, rows)
 
 
 if __name__ == "__main__":

@@ -138,3 +138,23 @@ def test_subset_pair_variants_parse_and_select(bench_path: None) -> None:
     assert retrieval == {(0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5)}
     both = {tuple(p) for p in variant_pairs(parse_variant("k=2,w=1"), d).tolist()}
     assert both - retrieval == {(2, 3), (1, 3), (2, 4), (0, 4), (1, 5)}  # steps 1, 2 and 4
+
+
+def test_align_e2e_rows_replace_their_configuration_and_keep_the_rest(
+    bench_path: None, tmp_path: Path
+) -> None:
+    from bench_align_e2e import _write
+
+    def row(n: int, align: str, ate: float) -> dict:
+        return {"frames": n, "partition": "p", "noise": "mild", "align": align, "ate": ate}
+
+    out = tmp_path / "r" / "out.json"
+    kept = [row(200, "pose_graph", 1.0), row(200, "no-links", 2.0)]
+    _write(out, [{"run": 1}], kept, [row(200, "no-links", 3.0), row(2000, "no-links", 4.0)])
+    data = json.loads(out.read_text())
+    assert [(r["frames"], r["align"], r["ate"]) for r in data["rows"]] == [
+        (200, "pose_graph", 1.0),
+        (200, "no-links", 3.0),
+        (2000, "no-links", 4.0),
+    ]
+    assert data["runs"] == [{"run": 1}] and not out.with_suffix(".tmp").exists()

@@ -67,8 +67,10 @@ class EmbedParams(BaseModel):
     max_keypoints: int | None = Field(
         None,
         ge=8,
-        description="local features kept per image (default: 8,192 for sift, as COLMAP; "
-        "4,096 for the learned features, as the paper)",
+        description="local features kept per image (default: 2,048 SIFT keypoints, about "
+        "3,200 features with their second orientations (COLMAP's 8,192 doubles the matching "
+        "time at the same accuracy: BENCHMARKS.md, SIFT keypoint budget); 4,096 for the "
+        "learned features, as the paper)",
     )
     resize_max_side: int | None = Field(
         None,

@@ -19,13 +19,16 @@ EXTRACTORS: dict[str, type] = {
 DEFAULT_EXTRACTOR = "aliked"
 
 #: per extractor, (keypoints kept, extraction longest side in px) when not given: the paper's
-#: 4,096 ALIKED keypoints at 1,024 px; COLMAP's own 8,192 SIFT features at the 1,600 px that
-#: the colmap backend gave COLMAP before features were shared (COLMAP keeps the larger-scale
-#: SIFT features when it must drop some, so fewer would drop the most precise ones)
+#: 4,096 ALIKED keypoints at 1,024 px; 2,048 SIFT keypoints (COLMAP's count: before a keypoint's
+#: second orientation, so about 3,200 features on a 640x480 photo) at the 1,600 px that the
+#: colmap backend gave COLMAP before features were shared. COLMAP's own 8,192 leaves a 640x480
+#: photo at about 6,400 features: twice the matching time inside each subset at the same AUC@30
+#: on the five scenes of BENCHMARKS.md's "SIFT keypoint budget" (COLMAP keeps the larger-scale
+#: features when it must drop some)
 EXTRACTOR_DEFAULTS: dict[str, tuple[int, int]] = {
     "aliked": (4096, 1024),
     "disk": (4096, 1024),
-    "sift": (8192, 1600),
+    "sift": (2048, 1600),
     "superpoint": (4096, 1024),
 }
 

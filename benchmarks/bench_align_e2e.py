@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import write_results
 
 from merg3r_flow.cli.app import build_app, run_cli
 from merg3r_flow.geometry.sim3 import umeyama
@@ -109,13 +110,13 @@ def _key(r: dict) -> tuple:
     return (r["frames"], r["partition"], r["noise"], r["align"])
 
 
-def _write(out: Path, runs: list[dict], kept: list[dict], rows: list[dict]) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
+def _write(
+    out: Path, args: argparse.Namespace, runs: list[dict], kept: list[dict], rows: list[dict]
+) -> None:
+    """``out`` (atomically) with ``kept``'s rows, each replaced by the row of ``rows`` that
+    measured its configuration again, then the new ones."""
     new = {_key(r) for r in rows}
-    merged = [r for r in kept if _key(r) not in new] + rows
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"runs": runs, "rows": merged}, indent=1))
-    tmp.replace(out)
+    write_results(out, args, runs=runs, rows=[r for r in kept if _key(r) not in new] + rows)
 
 
 def _partitions(args: argparse.Namespace) -> dict[str, tuple[str, list[object]]]:
@@ -153,12 +154,13 @@ def main() -> None:
         help="keep --out's rows and skip the configurations they already hold (resume)",
     )
     args = ap.parse_args()
+    partitions = _partitions(args)
     for c in args.configs:
         part, _, noise = c.partition(":")
-        if part not in _partitions(args) or noise not in NOISE:
+        if part not in partitions or noise not in NOISE:
             raise SystemExit(
                 f"--configs {c}: expected PARTITION:NOISE with PARTITION in "
-                f"{sorted(_partitions(args))} and NOISE in {sorted(NOISE)}"
+                f"{sorted(partitions)} and NOISE in {sorted(NOISE)}"
             )
     kept: list[dict] = []
     runs = [{k: str(v) for k, v in vars(args).items()}]
@@ -168,7 +170,6 @@ def main() -> None:
         runs = old.get("runs", [old.get("args", {})]) + runs
     done = {_key(r) for r in kept}
     rows: list[dict] = []
-    partitions = _partitions(args)
     wanted = [c.split(":") for c in args.configs]
 
     def todo(n: int, key: str, noise: str) -> list[str]:
@@ -249,7 +250,7 @@ def main() -> None:
                             f"AUC30={r['auc30']:.1f} t={t_align:.1f}s",
                             flush=True,
                         )
-                        _write(args.out, runs, kept, rows)
+                        _write(args.out, args, runs, kept, rows)
                     shutil.rmtree(nw)
                 shutil.rmtree(pw)
     finally:
@@ -265,7 +266,7 @@ def main() -> None:
               f"{r['pairs']} ({split}) | {r['rejected_frames']} | {r['sigma_t']:.3f} | "
               f"{r['ate']:.3f} | {r['ate_inliers']:.3f} | {r['ate_inliers'] / r['sigma_t']:.2f} | "
               f"{r['rre_deg']:.2f} | {r['auc30']:.1f} | {r['align_s']:.1f} |")  # fmt: skip
-    _write(args.out, runs, kept, rows)
+    _write(args.out, args, runs, kept, rows)
 
 
 if __name__ == "__main__":

@@ -35,15 +35,6 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "bench_keypoints.json"
 
 
-def features_per_image(ws: Path) -> float:
-    """Mean number of local features per image in ``W/embed/features.zarr``."""
-    import numpy as np
-    import zarr
-
-    group = zarr.open_group(str(ws / "embed" / "features.zarr"), mode="r")
-    return float(np.diff(np.asarray(group["offsets"][:])).mean())
-
-
 def run_one(data: Path, ws: Path, budget: str) -> dict[str, Any]:
     """One run of the pipeline at ``budget`` (``default`` or a keypoint count) and its row."""
     cmd = [*merg3r(), "run", str(data / "images"), "-w", str(ws), "--accept-partial"]
@@ -52,11 +43,13 @@ def run_one(data: Path, ws: Path, budget: str) -> dict[str, Any]:
     load = os.getloadavg()[0]
     ws.mkdir(parents=True, exist_ok=True)
     wall, _peak = run_measured(cmd, ws.parent / f"{ws.name}.run.log")
+    embed = json.loads((ws / "embed" / "manifest.json").read_text())["summary"]
     track = json.loads((ws / "track" / "manifest.json").read_text())["summary"]
     row: dict[str, Any] = {
         "load": round(load, 2),
         "total_s": round(wall, 2),
-        "features_per_image": round(features_per_image(ws), 1),
+        # embed's summary counts the features it stored, over the images it could read
+        "features_per_image": round(embed["keypoints"] / max(embed["usable"], 1), 1),
         "observations": track.get("observations"),
         "stages": read_stage_manifests(ws),
     }
@@ -88,7 +81,7 @@ def main() -> None:
                 for budget in args.keypoints:
                     if (label, budget, rep) in done:
                         continue
-                    ws = root / f"ws_{Path(str(data)).name}_{budget}_{rep}"
+                    ws = root / f"ws_{data.name}_{budget}_{rep}"
                     shutil.rmtree(ws, ignore_errors=True)
                     row = {"scene": label, "images": n, "keypoints": budget, "repeat": rep}
                     row.update(run_one(data, ws, budget))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -150,11 +151,12 @@ def test_align_e2e_rows_replace_their_configuration_and_keep_the_rest(
 
     out = tmp_path / "r" / "out.json"
     kept = [row(200, "pose_graph", 1.0), row(200, "no-links", 2.0)]
-    _write(out, [{"run": 1}], kept, [row(200, "no-links", 3.0), row(2000, "no-links", 4.0)])
+    args = argparse.Namespace(sizes=[200, 2000])
+    _write(out, args, [{"run": 1}], kept, [row(200, "no-links", 3.0), row(2000, "no-links", 4.0)])
     data = json.loads(out.read_text())
     assert [(r["frames"], r["align"], r["ate"]) for r in data["rows"]] == [
         (200, "pose_graph", 1.0),
         (200, "no-links", 3.0),
         (2000, "no-links", 4.0),
     ]
-    assert data["runs"] == [{"run": 1}] and not out.with_suffix(".tmp").exists()
+    assert data["runs"] == [{"run": 1}] and not out.with_name(out.name + ".tmp").exists()

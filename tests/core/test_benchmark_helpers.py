@@ -160,3 +160,55 @@ def test_align_e2e_rows_replace_their_configuration_and_keep_the_rest(
         (2000, "no-links", 4.0),
     ]
     assert data["runs"] == [{"run": 1}] and not out.with_name(out.name + ".tmp").exists()
+
+
+def test_align_e2e_rejects_an_unknown_configuration(
+    bench_path: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import bench_align_e2e
+
+    monkeypatch.setattr("sys.argv", ["bench_align_e2e.py", "--configs", "spiral:mild"])
+    with pytest.raises(SystemExit, match="--configs spiral:mild: expected PARTITION:NOISE"):
+        bench_align_e2e.main()
+
+
+def test_keypoints_rejects_a_bad_budget(bench_path: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    import bench_keypoints
+
+    monkeypatch.setattr(
+        "sys.argv", ["bench_keypoints.py", "--scenes", "temple_ring", "--keypoints", "4"]
+    )
+    with pytest.raises(SystemExit, match="--keypoints 4: expected 'default' or a count >= 8"):
+        bench_keypoints.main()
+
+
+def test_keypoints_resume_skips_the_runs_it_holds(
+    bench_path: None,
+    shared_data: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import bench_keypoints
+
+    out = tmp_path / "k.json"
+    row = {
+        "scene": "temple_ring", "images": 16, "keypoints": "default", "repeat": 1,
+        "features_per_image": 1489.0, "total_s": 9.8, "stages": {"infer-subset": {"s": 2.2}},
+        "observations": 8489, "registered": 16, "auc30": 97.53, "ate": 0.00229, "load": 0.98,
+    }  # fmt: skip
+    out.write_text(json.dumps({"rows": [row]}))
+
+    def run_one(*_args: object) -> dict:
+        raise AssertionError("a row already in --out was run again")
+
+    monkeypatch.setattr(bench_keypoints, "run_one", run_one)
+    monkeypatch.setattr(
+        "sys.argv",
+        ["bench_keypoints.py", "--scenes", "temple_ring", "--keypoints", "default", "--resume",
+         "--out", str(out), "--keep", str(tmp_path / "ws")],
+    )  # fmt: skip
+    bench_keypoints.main()
+    assert "| temple_ring | default | 1 | 1489 | 9.8 | 2.2 | 8489 | 16/16 | 97.53 |" in (
+        capsys.readouterr().out
+    )

@@ -68,7 +68,7 @@ class SavingBackend(Backend):
         super().__init__(options)
         self.target = target
 
-    def _map(self, pycolmap, database, image_dir, out_dir, mapper, min_model_size):
+    def _map(self, pycolmap, database, *args, **kwargs):
         shutil.copy(database, self.target)
         raise SavedError
 

@@ -212,3 +212,43 @@ def test_keypoints_resume_skips_the_runs_it_holds(
     assert "| temple_ring | default | 1 | 1489 | 9.8 | 2.2 | 8489 | 16/16 | 97.53 |" in (
         capsys.readouterr().out
     )
+
+
+def test_subset_pairs_maps_variants_of_a_real_subset_and_keeps_them_on_rerun(
+    bench_path: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The script end to end on a 16-frame orbit (one subset): its saving backend stops the
+    real backend just before mapping (a signature change of ``Backend._map`` once broke it),
+    each variant keeps its own pairs and maps, and a rerun keeps the rows it holds."""
+    pytest.importorskip("pycolmap")
+    import bench_subset_pairs
+
+    from merg3r_flow.cli.app import build_app, run_cli
+    from merg3r_flow.synth import SynthOptions, generate
+
+    data = tmp_path / "data"
+    generate(SynthOptions(scene="room", num_frames=16, width=320, height=240, seed=1), data)
+    w = tmp_path / "w"
+    app = build_app()
+    assert run_cli(app, ["embed", str(w), "--images", str(data / "images")]) == 0
+    assert run_cli(app, ["order", str(w)]) == 0
+    assert run_cli(app, ["partition", str(w)]) == 0
+    out = tmp_path / "rows.json"
+    argv = [
+        "bench_subset_pairs.py", "--workspace", str(w), "--subset", "0", "--reference",
+        str(data), "--root", str(tmp_path / "root"), "--out", str(out),
+        "--variants", "k=4", "mapper=global,k=4",
+    ]  # fmt: skip
+    monkeypatch.setattr("sys.argv", argv)
+    bench_subset_pairs.main()
+    first = json.loads(out.read_text())
+    assert first["matched"]["pairs"] == 120  # every pair of the 16 matched once
+    rows = {r["variant"]: r for r in first["rows"]}
+    assert set(rows) == {"k=4", "mapper=global,k=4"}
+    for r in rows.values():
+        assert 16 * 4 // 2 <= r["pairs"] < 120
+        assert r["models"] and r["models"][0] >= 12 and r["auc30"] > 50
+    monkeypatch.setattr("sys.argv", [*argv[:-2], "k=4"])
+    bench_subset_pairs.main()  # the row is kept, not mapped again
+    again = json.loads(out.read_text())
+    assert again["rows"] == [rows["k=4"]]

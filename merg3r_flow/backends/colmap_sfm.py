@@ -139,7 +139,12 @@ class Options(BaseModel):
         "retrieval pairs)",
     )
     retrieval_k: int = Field(
-        30, ge=1, description="retrieval pairing: partners chosen per image by similarity"
+        20,
+        ge=1,
+        description="retrieval pairing: partners chosen per image by similarity; 20 (1,172 "
+        "pairs in a 96-frame walk-through subset) matched and mapped it in 69 s instead of 87 s "
+        "with 30 (1,683 pairs), equally accurate (BENCHMARKS.md, Retrieval partners inside a "
+        "subset)",
     )
     window: int = Field(
         10, ge=1, description="window pairing: match each image with the next `window` ones"

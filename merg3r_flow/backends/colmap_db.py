@@ -238,3 +238,34 @@ def split_shared_camera(pycolmap: ModuleType, database: Path) -> int:
     finally:
         db.close()
     return added
+
+
+def join_cameras(pycolmap: ModuleType, database: Path) -> int:
+    """Give every image the camera of the image with the lowest id (in one rig, a frame per
+    image), keeping features, matches and two-view geometries: the inverse of
+    :func:`split_shared_camera`. The other cameras stay in the database, used by no image
+    (its API deletes no single camera), and so in no model; returns how many images moved."""
+    db = pycolmap.Database.open(str(database))
+    moved = 0
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: int(im.image_id))
+        if len({int(im.camera_id) for im in images}) <= 1:
+            return 0
+        camera_id = int(images[0].camera_id)
+        db.clear_frames()
+        db.clear_rigs()
+        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+        rig = pycolmap.Rig()
+        rig.add_ref_sensor(sensor)
+        rig_id = int(db.write_rig(rig))
+        for image in images:
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(pycolmap.data_t(sensor, int(image.image_id)))
+            image.frame_id = int(db.write_frame(frame))
+            moved += int(image.camera_id) != camera_id
+            image.camera_id = camera_id
+            db.update_image(image)
+    finally:
+        db.close()
+    return moved

@@ -65,6 +65,7 @@ from merg3r_flow.backends.colmap_convert import (
 from merg3r_flow.backends.colmap_db import (
     DatabaseImages,
     database_images,
+    join_cameras,
     read_verified_matches,
     split_shared_camera,
     write_feature_database,
@@ -151,6 +152,16 @@ class Options(BaseModel):
     )
     min_num_inliers: int = Field(
         15, ge=5, description="fewest verified inlier matches for a pair to be used"
+    )
+    verify_shared_focal: bool = Field(
+        False,
+        description="two-view verification in a subset mapped with one shared camera: true: "
+        "COLMAP's shared-focal solver (it runs when both images have the same camera and no "
+        "focal prior); false (default): a fundamental matrix per pair, as COLMAP does for "
+        "separate cameras (each image verified with its own copy of the camera, the copies "
+        "joined again before mapping): temple_ring, fountain_p11, fox and lego_synthetic "
+        "verified in 1.5 / 2.0 / 64 / 9.1 s instead of 2.4 / 2.6 / 88 / 15.5 s at the same "
+        "AUC@30 (BENCHMARKS.md, Two-view verification with one shared camera)",
     )
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",
@@ -427,6 +438,10 @@ class Backend:
         verification = pycolmap.TwoViewGeometryOptions()
         verification.min_num_inliers = opt.min_num_inliers
         verification.ransac.random_seed = opt.seed
+        # the shared-focal solver costs more per pair than a fundamental matrix (see the option)
+        per_pair_f = single and t > 1 and not opt.verify_shared_focal
+        if per_pair_f:
+            split_shared_camera(pycolmap, database)
         if shared is not None and extractor != "sift":  # learned features: our LightGlue
             _match_learned(pycolmap, database, db_images, shared, pairs, extractor, device)
             pycolmap.verify_matches(database, pairs_path, options=verification)
@@ -438,6 +453,8 @@ class Backend:
                 verification_options=verification,
                 device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
             )
+        if per_pair_f:
+            join_cameras(pycolmap, database)
         verified = (
             read_verified_matches(pycolmap, database, db_images, opt.min_num_inliers)
             if shared is not None

@@ -578,6 +578,84 @@ def test_room_auto_mapper(room: RoomCase) -> None:
     assert np.median(rot_err) < 1.0
 
 
+def test_room_with_the_shared_focal_verification(room: RoomCase) -> None:
+    """verify_shared_focal: true (COLMAP's shared-focal solver, the images verified with their
+    common camera) maps the orbit as well as the default (a fundamental matrix per pair), and
+    either way the model has the one camera it was built with."""
+    _root, subset, cameras, _options, pred = room
+    again = Backend(ROOM_OPTIONS.model_copy(update={"verify_shared_focal": True})).predict(subset)
+    again.validate(len(subset))
+    assert again.registered.mean() >= 0.8 and again.info["cameras"] == pred.info["cameras"] == 1
+    rot_err, centre_err, _s, spread = _aligned_errors(again, cameras)
+    assert np.median(rot_err) < 1.0 and np.max(centre_err) < 0.03 * spread
+    K = again.K[again.registered]  # one camera: one focal length in every registered frame
+    np.testing.assert_allclose(K[:, 0, 0], K[0, 0, 0])
+
+
+def test_split_and_join_cameras_keep_the_features_and_the_geometry(tmp_path: Path) -> None:
+    from merg3r_flow.backends.colmap_db import (
+        join_cameras,
+        split_shared_camera,
+        write_feature_database,
+    )
+    from merg3r_flow.features.base import Features
+
+    rng = np.random.default_rng(0)
+    feats = [
+        Features(
+            rng.uniform(0, 60, (20, 2)).astype(np.float32),
+            rng.uniform(0, 1, (20, 128)).astype(np.float32),
+            np.ones(20, np.float32),
+            (64, 48),
+        )
+        for _ in range(3)
+    ]
+    db_path = tmp_path / "database.db"
+    written = write_feature_database(pycolmap, db_path, feats, "SIMPLE_RADIAL", True, True)
+    a, b = (int(v) for v in written.image_ids[:2])
+    db = pycolmap.Database.open(str(db_path))
+    geometry = pycolmap.TwoViewGeometry()
+    geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    geometry.inlier_matches = np.array([[0, 1], [2, 3], [4, 5]], np.uint32)
+    db.write_matches(a, b, np.array([[0, 1], [2, 3], [4, 5], [6, 7]], np.uint32))
+    db.write_two_view_geometry(a, b, geometry)
+    db.close()
+
+    def state() -> tuple[list[int], int, int, list[int], int, int]:
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            images = sorted(db.read_all_images(), key=lambda im: int(im.image_id))
+            frames = db.read_all_frames()
+            cams = [int(im.camera_id) for im in images]
+            # every image in a frame of a rig whose sensor is the image's own camera
+            for im in images:
+                (frame,) = [
+                    f for f in frames if any(int(d.id) == int(im.image_id) for d in f.image_ids)
+                ]
+                assert int(db.read_rig(frame.rig_id).ref_sensor_id.id) == int(im.camera_id)
+            kp = [int(db.num_keypoints_for_image(im.image_id)) for im in images]
+            inliers = len(db.read_two_view_geometry(a, b).inlier_matches)
+            return cams, db.num_rigs(), db.num_frames(), kp, db.num_matches(), inliers
+        finally:
+            db.close()
+
+    cams, rigs, frames, kp, matches, inliers = state()
+    assert len(set(cams)) == 1 and (rigs, frames, kp, matches, inliers) == (1, 3, [20] * 3, 4, 3)
+    assert split_shared_camera(pycolmap, db_path) == 2
+    cams, _rigs, frames, kp, matches, inliers = state()
+    assert len(set(cams)) == 3 and (frames, kp, matches, inliers) == (3, [20] * 3, 4, 3)
+    assert join_cameras(pycolmap, db_path) == 2
+    cams_joined, rigs, frames, kp, matches, inliers = state()
+    assert cams_joined == [cams[0]] * 3 and (rigs, frames, kp, matches, inliers) == (
+        1,
+        3,
+        [20] * 3,
+        4,
+        3,
+    )
+    assert join_cameras(pycolmap, db_path) == 0  # one camera already: nothing to do
+
+
 @pytest.mark.parametrize("mapper", ["incremental", "global"])
 def test_unrelated_noise_images_leave_every_frame_unregistered(tmp_path: Path, mapper: str) -> None:
     from PIL import Image

@@ -598,18 +598,9 @@ def test_split_and_join_cameras_keep_the_features_and_the_geometry(tmp_path: Pat
         split_shared_camera,
         write_feature_database,
     )
-    from merg3r_flow.features.base import Features
+    from tests.backends.tiny import random_features
 
-    rng = np.random.default_rng(0)
-    feats = [
-        Features(
-            rng.uniform(0, 60, (20, 2)).astype(np.float32),
-            rng.uniform(0, 1, (20, 128)).astype(np.float32),
-            np.ones(20, np.float32),
-            (64, 48),
-        )
-        for _ in range(3)
-    ]
+    feats = random_features(3)
     db_path = tmp_path / "database.db"
     written = write_feature_database(pycolmap, db_path, feats, "SIMPLE_RADIAL", True, True)
     a, b = (int(v) for v in written.image_ids[:2])

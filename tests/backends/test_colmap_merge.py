@@ -160,18 +160,9 @@ def test_database_images_reads_back_what_was_written(tmp_path: Path) -> None:
     """The ids by name that the merge reads from a database COLMAP filled itself (features:
     sift), checked on one the feature import wrote."""
     from merg3r_flow.backends.colmap_db import database_images, write_feature_database
-    from merg3r_flow.features.base import Features
+    from tests.backends.tiny import random_features
 
-    rng = np.random.default_rng(0)
-    feats = [
-        Features(
-            rng.uniform(0, 60, (20, 2)).astype(np.float32),
-            rng.uniform(0, 1, (20, 128)).astype(np.float32),
-            np.ones(20, np.float32),
-            (64, 48),
-        )
-        for _ in range(3)
-    ]
+    feats = random_features(3)
     db = tmp_path / "database.db"
     written = write_feature_database(pycolmap, db, feats, "SIMPLE_RADIAL", False, True)
     names = written.names[::-1]

@@ -77,3 +77,22 @@ def infer_subset_with(
         np.testing.assert_allclose(R @ R.transpose(0, 2, 1), eye, atol=1e-4)
         out.append((group, attrs))
     return out
+
+
+def random_features(count: int, seed: int = 0) -> list[object]:
+    """``count`` Features of 20 random keypoints (x, y in [0, 60) px) with 128-d random
+    descriptors, of a 64x48 image each: enough for a COLMAP database round trip."""
+    import numpy as np
+
+    from merg3r_flow.features.base import Features
+
+    rng = np.random.default_rng(seed)
+    return [
+        Features(
+            rng.uniform(0, 60, (20, 2)).astype(np.float32),
+            rng.uniform(0, 1, (20, 128)).astype(np.float32),
+            np.ones(20, np.float32),
+            (64, 48),
+        )
+        for _ in range(count)
+    ]

@@ -153,6 +153,7 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
             "strategy": options.strategy,
             "refined": partition.refined,
             "anchors": options.anchors,
+            "stride": options.stride,
         },
     )
 

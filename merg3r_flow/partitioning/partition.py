@@ -75,6 +75,15 @@ class PartitionOptions(BaseModel):
     )
     refined_min_images: int = Field(1000, ge=1)
     refined_lookahead: int | None = Field(None, ge=1, description="None = 2 x subsets")
+    stride: int = Field(
+        1,
+        ge=1,
+        description="sliding only: each subset takes every stride-th frame of a stretch about "
+        "stride x T frames long (a snake through stride passes of the pseudo-video), so that "
+        "a classical backend sees a longer baseline where frames are dense (dense video: 2 "
+        "mapped a wall-facing stretch of a 2,000-frame walk whole where contiguous subsets "
+        "split; BENCHMARKS.md, N = 2,000)",
+    )
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")
     split_groups: bool = Field(
         False,
@@ -102,6 +111,11 @@ class PartitionOptions(BaseModel):
             raise ConfigError(
                 f"anchors ({self.anchors}) are for interleaved subsets only; set "
                 f"partition.anchors=0 with strategy {self.strategy!r}"
+            )
+        if self.stride > 1 and self.strategy not in ("sliding", "auto"):
+            raise ConfigError(
+                f"stride ({self.stride}) is for sliding subsets only; set partition.stride=1 "
+                f"with strategy {self.strategy!r}"
             )
         if self.anchors and self.overlap + self.anchors >= self.subset_size:
             raise ConfigError(
@@ -182,7 +196,7 @@ def _members(
             return refined_members(path, sim, t, o, opts.refined_lookahead), True
         return interleave_members(path, t, o), False
     if opts.strategy == "sliding":
-        return sliding_members(path, t, o), False
+        return sliding_members(path, t, o, opts.stride), False
     if sim is None:
         raise ConfigError("strategy 'graph' needs a similarity matrix or top-k graph")
     return graph_members(path, sim, t, o, opts.graph_k), False

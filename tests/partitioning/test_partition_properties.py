@@ -79,6 +79,45 @@ def test_invariants_interleave_sliding(p, strategy, seed):
     _check_invariants(part, path, t, o)
 
 
+@settings(max_examples=100, deadline=None)
+@given(params, st.integers(2, 4), st.integers(0, 3))
+def test_strided_sliding_keeps_the_invariants_and_steps_at_most_the_stride(p, stride, seed):
+    """Sliding with a stride is a sliding window over a snake of strided passes: the sliding
+    invariants hold, and within every subset consecutive path positions are at most ``stride``
+    apart (a subset straddling two passes holds both passes' ends of one place)."""
+    n, t, o = p
+    path = np.random.default_rng(seed).permutation(n + 3)[:n]
+    opts = PartitionOptions(strategy="sliding", subset_size=t, overlap=o, stride=stride)
+    part = partition_sequence(path, opts)
+    _check_invariants(part, path, t, o)
+    rank = {int(v): i for i, v in enumerate(path.tolist())}
+    for sub in part.subsets:
+        q = np.sort([rank[int(v)] for v in sub.images.tolist()])
+        assert q.size < 2 or np.diff(q).max() <= stride
+
+
+def test_strided_sliding_spans_stride_times_the_stretch():
+    """2,000 frames, T = 100, O = 5, stride 2: a subset inside one pass is every second frame of
+    about 200; stride 1 is the contiguous partition."""
+    from merg3r_flow.partitioning.sliding import snake_sequence
+
+    assert snake_sequence(np.arange(7), 2).tolist() == [0, 2, 4, 6, 5, 3, 1]
+    assert snake_sequence(np.arange(7), 3).tolist() == [0, 3, 6, 4, 1, 2, 5]
+    plain = partition_sequence(np.arange(2000), PartitionOptions(strategy="sliding"))
+    part = partition_sequence(np.arange(2000), PartitionOptions(strategy="sliding", stride=2))
+    assert len(part.subsets) == len(plain.subsets) == 21
+    spans = [int(s.images.max() - s.images.min()) for s in part.subsets]
+    inside = [s for s in part.subsets if len(set((s.images % 2).tolist())) == 1]
+    assert len(inside) == 20  # one subset straddles the two passes, at the path's end
+    for sub in inside:
+        assert np.all(np.diff(np.sort(sub.images)) == 2)
+        assert int(sub.images.max() - sub.images.min()) == 2 * (len(sub) - 1)
+    assert max(int(s.images.max() - s.images.min()) for s in plain.subsets) == 99
+    assert sorted(spans)[len(spans) // 2] >= 190
+    with pytest.raises(ConfigError, match="stride"):
+        PartitionOptions(strategy="interleave", stride=2)
+
+
 @settings(max_examples=40, deadline=None)
 @given(params)
 def test_invariants_refined_and_graph(p):

@@ -366,6 +366,50 @@ def test_partition_strategy_follows_the_backend(
     )
 
 
+def test_partition_stride_from_the_cli(
+    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``merg3r partition --stride 2``: sliding windows over the snake of two strided passes
+    (recorded in the manifest, a changed stride reruns); with interleaved subsets a one-line
+    error naming the parameter and exit code 2, nothing written."""
+    import json
+
+    from merg3r_flow.partitioning.layout import windows
+    from merg3r_flow.partitioning.sliding import snake_sequence
+
+    w = tmp_path / "w"
+    assert cli("run", scene / "images", "-w", w, "--upto", "order",
+               "--set", "embed.descriptor=histogram") == 0  # fmt: skip
+    path = [
+        r["image_id"]
+        for r in sorted(
+            read_table(w / "order" / "order.parquet", OrderRow).to_pylist(),
+            key=lambda r: (r["rank"] is None, r["rank"]),
+        )
+        if not r["is_outlier"]
+    ]
+    args = ["partition", w, "--strategy", "sliding", "--subset-size", "10", "--overlap", "2"]
+    assert cli(*args, "--stride", "2") == 0
+    manifest = json.loads((w / "partition" / "manifest.json").read_text())
+    assert manifest["params"]["stride"] == 2 and manifest["summary"]["stride"] == 2
+    rows = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+    got = [
+        sorted(r["image_id"] for r in rows if r["subset_id"] == s)
+        for s in sorted({r["subset_id"] for r in rows})
+    ]
+    snake = snake_sequence(np.array(path), 2)
+    assert got == [sorted(x.tolist()) for x in windows(snake, 10, 2)]
+    capsys.readouterr()
+    assert cli(*args, "--stride", "1") == 0
+    assert "partition: done" in "".join(capsys.readouterr())
+    assert json.loads((w / "partition" / "manifest.json").read_text())["params"]["stride"] == 1
+    before = (w / "partition" / "subsets.parquet").read_bytes()
+    assert cli("partition", w, "--strategy", "interleave", "--stride", "2") == 2
+    err = capsys.readouterr().err
+    assert "stride" in err and "partition.stride=1" in err and len(err.strip().splitlines()) == 1
+    assert (w / "partition" / "subsets.parquet").read_bytes() == before
+
+
 def test_partition_refuses_an_unresolved_auto_strategy(tmp_path: Path) -> None:
     """The stage's run is given resolved parameters; an 'auto' that reached it is a bug of the
     caller, named as such, not a silent choice."""

@@ -79,10 +79,10 @@ class PartitionOptions(BaseModel):
         1,
         ge=1,
         description="sliding only: each subset takes every stride-th frame of a stretch about "
-        "stride x T frames long (a snake through stride passes of the pseudo-video), so that "
-        "a classical backend sees a longer baseline where frames are dense (dense video: 2 "
-        "mapped a wall-facing stretch of a 2,000-frame walk whole where contiguous subsets "
-        "split; BENCHMARKS.md, N = 2,000)",
+        "stride x T frames long (a snake through stride passes of the pseudo-video), a longer "
+        "baseline for a classical backend where frames are dense; experimental, 1 by default "
+        "(on a 2,000-frame walk, 2 mapped wall-facing stretches whole where contiguous subsets "
+        "split, but one of its subsets came out whole and wrong: BENCHMARKS.md, N = 2,000)",
     )
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")
     split_groups: bool = Field(

@@ -8,9 +8,10 @@ N <= T gives one subset. With ``stride = 1`` the sequence is the path itself. Wi
 along the whole path at stride s, and each pass starts where the previous one ended (the
 direction alternates), so a window holds about s T consecutive path positions at stride s
 (s times the stretch of a contiguous subset; the subset straddling two passes holds both ends
-of one place). Where frames are dense, a classical backend's mapper needs that longer baseline:
-on a 2,000-frame walk a contiguous subset of 100 frames facing a wall split into many models,
-the same frames at stride 2 mapped whole (BENCHMARKS.md, "N = 2,000"). Passes of one place share
+of one place). Where frames are dense, a classical backend's mapper may need that longer
+baseline: on a 2,000-frame walk contiguous subsets of 100 frames facing a wall split into many
+models, and at stride 2 the checked subsets mapped whole, one of them wrongly (BENCHMARKS.md,
+"N = 2,000"), so the stride stays 1 by default. Passes of one place share
 no frame, so ``align`` connects them through the snake's chain and, where it links subsets by
 their matches (``align.links``), across passes too.
 """

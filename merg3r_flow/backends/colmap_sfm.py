@@ -154,14 +154,16 @@ class Options(BaseModel):
         15, ge=5, description="fewest verified inlier matches for a pair to be used"
     )
     verify_shared_focal: bool = Field(
-        False,
-        description="two-view verification in a subset mapped with one shared camera: true: "
-        "COLMAP's shared-focal solver (it runs when both images have the same camera and no "
-        "focal prior); false (default): a fundamental matrix per pair, as COLMAP does for "
+        True,
+        description="two-view verification in a subset mapped with one shared camera: true "
+        "(default): COLMAP's shared-focal solver (it runs when both images have the same "
+        "camera and no focal prior); false: a fundamental matrix per pair, as COLMAP does for "
         "separate cameras (each image verified with its own copy of the camera, the copies "
-        "joined again before mapping): temple_ring, fountain_p11, fox and lego_synthetic "
+        "joined again before mapping): faster (temple_ring, fountain_p11, fox, lego_synthetic "
         "verified in 1.5 / 2.0 / 64 / 9.1 s instead of 2.4 / 2.6 / 88 / 15.5 s at the same "
-        "AUC@30 (BENCHMARKS.md, Two-view verification with one shared camera)",
+        "AUC@30) but weaker where the views are near-planar: a wall-facing subset of a "
+        "2,000-frame walk kept 59 instead of 81 of 100 frames (BENCHMARKS.md, Two-view "
+        "verification with one shared camera)",
     )
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",

@@ -578,12 +578,13 @@ def test_room_auto_mapper(room: RoomCase) -> None:
     assert np.median(rot_err) < 1.0
 
 
-def test_room_with_the_shared_focal_verification(room: RoomCase) -> None:
-    """verify_shared_focal: true (COLMAP's shared-focal solver, the images verified with their
-    common camera) maps the orbit as well as the default (a fundamental matrix per pair), and
-    either way the model has the one camera it was built with."""
+def test_room_with_a_fundamental_matrix_per_pair(room: RoomCase) -> None:
+    """verify_shared_focal: false (a fundamental matrix per pair, each image verified with its
+    own copy of the camera) maps the orbit as well as the default (COLMAP's shared-focal
+    solver), and either way the model has the one camera it was built with."""
     _root, subset, cameras, _options, pred = room
-    again = Backend(ROOM_OPTIONS.model_copy(update={"verify_shared_focal": True})).predict(subset)
+    assert ROOM_OPTIONS.verify_shared_focal
+    again = Backend(ROOM_OPTIONS.model_copy(update={"verify_shared_focal": False})).predict(subset)
     again.validate(len(subset))
     assert again.registered.mean() >= 0.8 and again.info["cameras"] == pred.info["cameras"] == 1
     rot_err, centre_err, _s, spread = _aligned_errors(again, cameras)

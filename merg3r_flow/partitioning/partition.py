@@ -81,8 +81,9 @@ class PartitionOptions(BaseModel):
         description="sliding only: each subset takes every stride-th frame of a stretch about "
         "stride x T frames long (a snake through stride passes of the pseudo-video), a longer "
         "baseline for a classical backend where frames are dense; experimental, 1 by default "
-        "(on a 2,000-frame walk, 2 mapped wall-facing stretches whole where contiguous subsets "
-        "split, but one of its subsets came out whole and wrong: BENCHMARKS.md, N = 2,000)",
+        "(on a 2,000-frame walk the first 5 subsets at 2 mapped 100/100 each at AUC@30 98.8-"
+        "99.96 where contiguous subsets split; not yet measured end to end: BENCHMARKS.md, "
+        "N = 2,000)",
     )
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")
     split_groups: bool = Field(

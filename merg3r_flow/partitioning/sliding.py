@@ -10,8 +10,9 @@ direction alternates), so a window holds about s T consecutive path positions at
 (s times the stretch of a contiguous subset; the subset straddling two passes holds both ends
 of one place). Where frames are dense, a classical backend's mapper may need that longer
 baseline: on a 2,000-frame walk contiguous subsets of 100 frames facing a wall split into many
-models, and at stride 2 the checked subsets mapped whole, one of them wrongly (BENCHMARKS.md,
-"N = 2,000"), so the stride stays 1 by default. Passes of one place share
+models, and at stride 2 the five checked subsets mapped whole and right (BENCHMARKS.md,
+"N = 2,000"); not yet measured end to end, so the stride stays 1 by default. Passes of one
+place share
 no frame, so ``align`` connects them through the snake's chain and, where it links subsets by
 their matches (``align.links``), across passes too.
 """

@@ -310,6 +310,13 @@ def test_dinov2_with_mnn_rescoring(
     assert "needs patch tokens" in capsys.readouterr().err
 
 
+def _pseudo_video(w: Path) -> list[int]:
+    """The image ids of ``order``'s pseudo-video in ``w``, in path order (outliers left out)."""
+    rows = read_table(w / "order" / "order.parquet", OrderRow).to_pylist()
+    ranked = sorted(rows, key=lambda r: (r["rank"] is None, r["rank"]))
+    return [r["image_id"] for r in ranked if not r["is_outlier"]]
+
+
 def test_partition_strategy_follows_the_backend(
     scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -330,14 +337,7 @@ def test_partition_strategy_follows_the_backend(
     manifest = json.loads((w / "partition" / "manifest.json").read_text())
     assert manifest["params"]["strategy"] == "sliding"
     assert manifest["device_defaults"]["strategy"] == "sliding"
-    path = [
-        r["image_id"]
-        for r in sorted(
-            read_table(w / "order" / "order.parquet", OrderRow).to_pylist(),
-            key=lambda r: (r["rank"] is None, r["rank"]),
-        )
-        if not r["is_outlier"]
-    ]
+    path = _pseudo_video(w)
     rows = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
     got = [
         [r["image_id"] for r in sorted(rows, key=lambda r: r["position"]) if r["subset_id"] == s]
@@ -380,14 +380,7 @@ def test_partition_stride_from_the_cli(
     w = tmp_path / "w"
     assert cli("run", scene / "images", "-w", w, "--upto", "order",
                "--set", "embed.descriptor=histogram") == 0  # fmt: skip
-    path = [
-        r["image_id"]
-        for r in sorted(
-            read_table(w / "order" / "order.parquet", OrderRow).to_pylist(),
-            key=lambda r: (r["rank"] is None, r["rank"]),
-        )
-        if not r["is_outlier"]
-    ]
+    path = _pseudo_video(w)
     args = ["partition", w, "--strategy", "sliding", "--subset-size", "10", "--overlap", "2"]
     assert cli(*args, "--stride", "2") == 0
     manifest = json.loads((w / "partition" / "manifest.json").read_text())

@@ -38,13 +38,30 @@ def sift_to_colmap(descriptors: np.ndarray) -> np.ndarray:
     return np.clip(np.round(d * 512.0), 0, 255).astype(np.uint8)
 
 
-def add_camera(pycolmap: ModuleType, db: Any, camera: Any) -> tuple[int, int]:
-    """Write ``camera`` and a trivial rig holding it (COLMAP 4's data model) into the open
-    database ``db``; returns (camera id, rig id)."""
-    camera_id = int(db.write_camera(camera))
+def add_rig(pycolmap: ModuleType, db: Any, camera_id: int) -> int:
+    """Write a trivial rig holding camera ``camera_id`` (COLMAP 4's data model) into the open
+    database ``db``; returns its id."""
     rig = pycolmap.Rig()
     rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id))
-    return camera_id, int(db.write_rig(rig))
+    return int(db.write_rig(rig))
+
+
+def image_frame(pycolmap: ModuleType, rig_id: int, camera_id: int, image_id: int) -> Any:
+    """A frame of rig ``rig_id`` holding image ``image_id`` of camera ``camera_id`` (not yet
+    written)."""
+    frame = pycolmap.Frame()
+    frame.rig_id = rig_id
+    frame.add_data_id(
+        pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id), image_id)
+    )
+    return frame
+
+
+def add_camera(pycolmap: ModuleType, db: Any, camera: Any) -> tuple[int, int]:
+    """Write ``camera`` and a trivial rig holding it into the open database ``db``; returns
+    (camera id, rig id)."""
+    camera_id = int(db.write_camera(camera))
+    return camera_id, add_rig(pycolmap, db, camera_id)
 
 
 def add_image(
@@ -60,11 +77,7 @@ def add_image(
     ``keypoints`` [K, 2] (OpenCV pixels; written in COLMAP's centres) and, when given, its SIFT
     descriptors [K, 128] (unit-norm floats, written in COLMAP's uint8 form); returns its id."""
     image_id = int(db.write_image(pycolmap.Image(name=name, camera_id=camera_id)))
-    frame = pycolmap.Frame()
-    frame.rig_id = rig_id
-    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-    frame.add_data_id(pycolmap.data_t(sensor, image_id))
-    db.write_frame(frame)
+    db.write_frame(image_frame(pycolmap, rig_id, camera_id, image_id))
     kp = np.asarray(keypoints, np.float32).reshape(-1, 2)
     db.write_keypoints(image_id, colmap_from_opencv_pixels(kp))
     if sift_descriptors is not None:
@@ -222,15 +235,9 @@ def split_shared_camera(pycolmap: ModuleType, database: Path) -> int:
                 continue
             camera = db.read_camera(image.camera_id)
             camera.camera_id = pycolmap.INVALID_CAMERA_ID
-            camera_id = int(db.write_camera(camera))
-            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-            rig = pycolmap.Rig()
-            rig.add_ref_sensor(sensor)
-            rig_id = int(db.write_rig(rig))
-            frame = frames[int(image.image_id)]
-            frame.rig_id = rig_id
-            frame.clear_data_ids()
-            frame.add_data_id(pycolmap.data_t(sensor, int(image.image_id)))
+            camera_id, rig_id = add_camera(pycolmap, db, camera)
+            frame = image_frame(pycolmap, rig_id, camera_id, int(image.image_id))
+            frame.frame_id = frames[int(image.image_id)].frame_id
             db.update_frame(frame)
             image.camera_id = camera_id
             db.update_image(image)
@@ -254,14 +261,9 @@ def join_cameras(pycolmap: ModuleType, database: Path) -> int:
         camera_id = int(images[0].camera_id)
         db.clear_frames()
         db.clear_rigs()
-        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-        rig = pycolmap.Rig()
-        rig.add_ref_sensor(sensor)
-        rig_id = int(db.write_rig(rig))
+        rig_id = add_rig(pycolmap, db, camera_id)
         for image in images:
-            frame = pycolmap.Frame()
-            frame.rig_id = rig_id
-            frame.add_data_id(pycolmap.data_t(sensor, int(image.image_id)))
+            frame = image_frame(pycolmap, rig_id, camera_id, int(image.image_id))
             image.frame_id = int(db.write_frame(frame))
             moved += int(image.camera_id) != camera_id
             image.camera_id = camera_id

@@ -81,8 +81,8 @@ class PartitionOptions(BaseModel):
         description="sliding only: each subset takes every stride-th frame of a stretch about "
         "stride x T frames long (a snake through stride passes of the pseudo-video), a longer "
         "baseline for a classical backend where frames are dense; experimental, 1 by default "
-        "(on a 2,000-frame walk the first 5 subsets at 2 mapped 100/100 each at AUC@30 98.8-"
-        "99.96 where contiguous subsets split; not yet measured end to end: BENCHMARKS.md, "
+        "(on a 2,000-frame walk every subset at 2 registered all its frames where contiguous "
+        "subsets split, but the exported model reached only AUC@30 45: BENCHMARKS.md, "
         "N = 2,000)",
     )
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")

@@ -116,6 +116,8 @@ def test_strided_sliding_spans_stride_times_the_stretch():
     assert sorted(spans)[len(spans) // 2] >= 190
     with pytest.raises(ConfigError, match="stride"):
         PartitionOptions(strategy="interleave", stride=2)
+    with pytest.raises(ValueError, match="stride must be >= 1"):
+        snake_sequence(np.arange(7), 0)
 
 
 @settings(max_examples=40, deadline=None)

@@ -10,7 +10,8 @@ default: every two subsets share them, a complete graph), ``sliding`` with an ov
 half a window (subset s shares frames with s + 1 and s + 2: a graph with cycles) and
 ``contiguous`` (sliding with the small overlap ``--overlap``, the layout of the classical
 backend: a chain of subsets, closed only by ``align.links``; align variant ``no-links`` is the
-same without them). Reports,
+same without them) and ``strided`` (the same windows over ``partition --stride``'s snake of
+``--stride`` passes: passes of one place share no frame, only links join them). Reports,
 per configuration, the ATE of the aligned cameras
 (Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames the backend made
 catastrophically wrong) against the injected translation noise ``sigma_t`` (RMS camera-centre
@@ -133,6 +134,9 @@ def _partitions(args: argparse.Namespace) -> dict[str, tuple[str, list[object]]]
                      args.sliding_overlap]),
         "contiguous": (f"sliding T={t} O={o} (chain)",
                        ["--strategy", "sliding", "--subset-size", t, "--overlap", o]),
+        "strided": (f"sliding T={t} O={o} stride={args.stride}",
+                    ["--strategy", "sliding", "--subset-size", t, "--overlap", o,
+                     "--stride", args.stride]),
     }  # fmt: skip
 
 
@@ -145,6 +149,7 @@ def main() -> None:
     ap.add_argument("--overlap", type=int, default=5)
     ap.add_argument("--sliding-overlap", type=int, default=30)
     ap.add_argument("--anchors", type=int, default=4, help="A of the 'anchors' partition")
+    ap.add_argument("--stride", type=int, default=2, help="passes of the 'strided' partition")
     ap.add_argument("--configs", nargs="+", default=CONFIGS, help="partition:noise")
     ap.add_argument("--aligns", nargs="+", default=list(ALIGN))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/bench_align_e2e.json"))

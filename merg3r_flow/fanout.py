@@ -21,7 +21,7 @@ import os
 import shutil
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -65,17 +65,17 @@ def unit_state(
     stage: str,
     unit: Unit,
     params: Mapping[str, Any],
-    renamed: Sequence[tuple[str, str]] = (),
+    spec: StageSpec | None = None,
 ) -> str | None:
     """None when the unit is fresh, else why it is not (``params``: the stage's current
-    ``params_dict``; ``renamed``: its ``StageSpec.renamed_params``)."""
+    ``params_dict``; ``spec``: the stage's, to read earlier manifests as :func:`same_params`)."""
     try:
         manifest = read_manifest(ws, stage, unit.name)
     except UserError as exc:
         return f"manifest damaged ({exc})"
     if manifest is None:
         return "never run"
-    if not same_params(manifest.params_hash, manifest.params, params, renamed):
+    if not same_params(manifest.params_hash, manifest.params, params, spec):
         return "parameters changed"
     if manifest.inputs.get("unit") != unit.fingerprint:
         return "inputs changed"
@@ -192,8 +192,7 @@ def run_fanned(
     verify_upstream(ws, spec, upstream)
     recorded = params_dict(params)  # what the unit manifests record
     params_hash = hash_json(recorded)
-    renamed = spec.renamed_params
-    todo = [u for u in chosen if force or unit_state(ws, name, u, recorded, renamed) is not None]
+    todo = [u for u in chosen if force or unit_state(ws, name, u, recorded, spec) is not None]
     ws.manifest_path(name).unlink(missing_ok=True)  # the set of units is changing
     failures: dict[str, str] = {}
     started = now()
@@ -280,9 +279,7 @@ def run_fanned(
                 and (entry.name not in current)
             ):
                 shutil.rmtree(entry)  # a unit of an earlier partition
-        incomplete = [
-            u.name for u in units if unit_state(ws, name, u, recorded, renamed) is not None
-        ]
+        incomplete = [u.name for u in units if unit_state(ws, name, u, recorded, spec) is not None]
         if failures:
             first = "; ".join(f"{k}: {v}" for k, v in list(failures.items())[:3])
             raise StageError(

@@ -160,9 +160,7 @@ def write_stamp(
     stamp = Path(stamp_path)
     manifest = read_manifest(ws, name) if ws.manifest_path(name).is_file() else None
     drifted = manifest is not None and (
-        not same_params(
-            manifest.params_hash, manifest.params, params_dict(params), spec.renamed_params
-        )
+        not same_params(manifest.params_hash, manifest.params, params_dict(params), spec)
         or any(manifest.inputs.get(k) != v for k, v in external_inputs(spec, params).items())
     )  # the stage was last run by hand with other parameters: make must rerun it
     if stamp.is_file() and stamp.read_text() == content and not drifted:
@@ -215,8 +213,7 @@ def write_unit_stamp(
     current = params_dict(params)
     content = canonical_json({"params": current, "unit": unit.fingerprint})
     stamp = Path(stamp_path)
-    renamed = pipeline.get(name).renamed_params
-    drifted = unit_state(ws, name, unit, current, renamed) is not None
+    drifted = unit_state(ws, name, unit, current, pipeline.get(name)) is not None
     if stamp.is_file() and stamp.read_text() == content and not drifted:
         return False
     with atomic_path(stamp) as tmp:

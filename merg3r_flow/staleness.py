@@ -9,7 +9,7 @@ its recorded size.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -98,16 +98,27 @@ def same_params(
     recorded_hash: str,
     recorded: Mapping[str, Any],
     current: Mapping[str, Any],
-    renamed: Sequence[tuple[str, str]] = (),
+    spec: StageSpec | None = None,
 ) -> bool:
-    """Whether a manifest's recorded parameters are ``current`` (a ``params_dict``); a run
-    recorded before a parameter was renamed (``StageSpec.renamed_params``) is read under the
-    new names, so that it stays fresh. The one comparison behind stage staleness, Make stamps
-    and fanned-out units."""
+    """Whether a manifest's recorded parameters are ``current`` (a ``params_dict``). The one
+    comparison behind stage staleness, Make stamps and fanned-out units.
+
+    With the stage's ``spec``, a run recorded by an earlier version stays fresh where it differs
+    only in names or in parameters that did not exist then: the recorded values are read under
+    the new names (``StageSpec.renamed_params``) and validated by the current parameter model,
+    which gives a parameter added since (for example ``partition.stride``) its default; they
+    are then compared with ``current``. A parameter added since and set to another value than
+    its default is a change; recorded values that the model refuses never match.
+    """
     target = hash_json(dict(current))
-    if recorded_hash == target:
-        return True
-    return bool(renamed) and hash_json(rename_keys(recorded, renamed)) == target
+    if recorded_hash == target or spec is None:
+        return recorded_hash == target
+    renamed = rename_keys(recorded, spec.renamed_params)
+    try:
+        read_now = params_dict(spec.params.model_validate(renamed))
+    except (ValueError, TypeError, UserError):  # pydantic's ValidationError is a ValueError
+        return False
+    return hash_json(read_now) == target
 
 
 def stage_state(
@@ -130,7 +141,7 @@ def stage_state(
     if manifest is None:
         return StageState(spec.name, "missing", "never run (no manifest)")
     current = params_dict(params)
-    if not same_params(manifest.params_hash, manifest.params, current, spec.renamed_params):
+    if not same_params(manifest.params_hash, manifest.params, current, spec):
         change = describe_param_change(rename_keys(manifest.params, spec.renamed_params), current)
         return StageState(spec.name, "stale", f"parameters changed: {change}", manifest)
     for up in spec.upstream:

@@ -240,7 +240,7 @@ def unit_statuses(
                 latest[index] = (record, (states or {}).get(task, ""))
     out = []
     for unit in spec.units(ctx):
-        why = unit_state(ws, spec.name, unit, current, spec.renamed_params)
+        why = unit_state(ws, spec.name, unit, current, spec)
         record, live = latest.get(unit.index, (None, ""))
         job = ""
         if record is not None:

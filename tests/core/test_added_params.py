@@ -15,6 +15,7 @@ from merg3r_flow.hashing import hash_json
 from merg3r_flow.pipeline import Pipeline
 from merg3r_flow.stages import STAGES
 from merg3r_flow.staleness import same_params
+from tests.conftest import tiny_turntable
 
 PIPELINE = Pipeline(STAGES)
 
@@ -25,15 +26,7 @@ def cli(*argv: object) -> int:
 
 @pytest.fixture(scope="module")
 def images(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from merg3r_flow.synth import SynthOptions, generate
-
-    root = tmp_path_factory.mktemp("added")
-    generate(
-        SynthOptions(scene="turntable", num_frames=12, width=48, height=36, texture_size=32,
-                     cloud_points=1000, seed=2),
-        root,
-    )  # fmt: skip
-    return root / "images"
+    return tiny_turntable(tmp_path_factory.mktemp("added")) / "images"
 
 
 def _drop(path: Path, key: str) -> dict:

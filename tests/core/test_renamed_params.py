@@ -12,6 +12,7 @@ import pytest
 
 from merg3r_flow.cli.app import build_app, run_cli
 from merg3r_flow.hashing import hash_json
+from tests.conftest import tiny_turntable
 
 
 def cli(*argv: object) -> int:
@@ -20,15 +21,7 @@ def cli(*argv: object) -> int:
 
 @pytest.fixture(scope="module")
 def images(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from merg3r_flow.synth import SynthOptions, generate
-
-    root = tmp_path_factory.mktemp("renamed")
-    generate(
-        SynthOptions(scene="turntable", num_frames=10, width=48, height=36, texture_size=32,
-                     cloud_points=1000, seed=1),
-        root,
-    )  # fmt: skip
-    return root / "images"
+    return tiny_turntable(tmp_path_factory.mktemp("renamed")) / "images"
 
 
 def _params(w: Path) -> dict:

@@ -10,8 +10,9 @@ default: every two subsets share them, a complete graph), ``sliding`` with an ov
 half a window (subset s shares frames with s + 1 and s + 2: a graph with cycles) and
 ``contiguous`` (sliding with the small overlap ``--overlap``, the layout of the classical
 backend: a chain of subsets, closed only by ``align.links``; align variant ``no-links`` is the
-same without them) and ``strided`` (the same windows over ``partition --stride``'s snake of
-``--stride`` passes: passes of one place share no frame, only links join them). Reports,
+same without them) and ``strided`` (``partition --stride``: the same windows over each of
+``--stride`` strided passes; passes over one place share frames only where they turn, links
+join them). Reports,
 per configuration, the ATE of the aligned cameras
 (Sim(3)-aligned to the truth, truth units; ``ATE*`` excludes the frames the backend made
 catastrophically wrong) against the injected translation noise ``sigma_t`` (RMS camera-centre

@@ -79,11 +79,9 @@ class PartitionOptions(BaseModel):
         1,
         ge=1,
         description="sliding only: each subset takes every stride-th frame of a stretch about "
-        "stride x T frames long (a snake through stride passes of the pseudo-video), a longer "
-        "baseline for a classical backend where frames are dense; experimental, 1 by default "
-        "(on a 2,000-frame walk every subset at 2 registered all its frames where contiguous "
-        "subsets split, but the exported model reached only AUC@30 45: BENCHMARKS.md, "
-        "N = 2,000)",
+        "stride x T frames long (the pseudo-video walked in stride passes, each laid out in "
+        "windows), a longer baseline for a classical backend where frames are dense; "
+        "experimental, 1 by default (BENCHMARKS.md, N = 2,000)",
     )
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")
     split_groups: bool = Field(

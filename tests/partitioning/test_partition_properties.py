@@ -28,7 +28,8 @@ def _sim(n: int, seed: int = 0) -> DenseSimilarity:
     return DenseSimilarity(x @ x.T)
 
 
-def _check_invariants(part, path: np.ndarray, t: int, o: int) -> None:
+def _check_invariants(part, path: np.ndarray, t: int, o: int, balanced: bool = True) -> None:
+    """``balanced``: all sizes differ by at most one (else: every subset holds more than O)."""
     n = path.size
     members = [set(s.images.tolist()) for s in part.subsets]
     assert set().union(*members) == set(path.tolist())  # every kept image is placed
@@ -53,7 +54,7 @@ def _check_invariants(part, path: np.ndarray, t: int, o: int) -> None:
         assert sub.is_overlap.tolist() == expected
     # no tiny subset: sizes differ by at most one
     sizes = [len(s) for s in part.subsets]
-    assert max(sizes) - min(sizes) <= 1
+    assert max(sizes) - min(sizes) <= 1 if balanced else min(sizes) > o
     # connected subset graph (a chain here)
     seen, frontier = {0}, [0]
     while frontier:
@@ -82,14 +83,15 @@ def test_invariants_interleave_sliding(p, strategy, seed):
 @settings(max_examples=100, deadline=None)
 @given(params, st.integers(2, 4), st.integers(0, 3))
 def test_strided_sliding_keeps_the_invariants_and_steps_at_most_the_stride(p, stride, seed):
-    """Sliding with a stride is a sliding window over a snake of strided passes: the sliding
-    invariants hold, and within every subset consecutive path positions are at most ``stride``
-    apart (a subset straddling two passes holds both passes' ends of one place)."""
+    """Sliding with a stride lays out windows over each strided pass of the path: one chain of
+    subsets, consecutive ones sharing exactly O images, none of O images or fewer; within
+    every subset consecutive path positions are at most ``stride`` apart (where two passes
+    meet a subset holds both passes of one place)."""
     n, t, o = p
     path = np.random.default_rng(seed).permutation(n + 3)[:n]
     opts = PartitionOptions(strategy="sliding", subset_size=t, overlap=o, stride=stride)
     part = partition_sequence(path, opts)
-    _check_invariants(part, path, t, o)
+    _check_invariants(part, path, t, o, balanced=False)
     rank = {int(v): i for i, v in enumerate(path.tolist())}
     for sub in part.subsets:
         q = np.sort([rank[int(v)] for v in sub.images.tolist()])
@@ -97,27 +99,32 @@ def test_strided_sliding_keeps_the_invariants_and_steps_at_most_the_stride(p, st
 
 
 def test_strided_sliding_spans_stride_times_the_stretch():
-    """2,000 frames, T = 100, O = 5, stride 2: a subset inside one pass is every second frame of
-    about 200; stride 1 is the contiguous partition."""
-    from merg3r_flow.partitioning.sliding import snake_sequence
+    """2,000 frames, T = 100, O = 5, stride 2: every subset is every second frame of about 190,
+    also the one where the two passes meet (the last 5 frames of the first pass with 91 of the
+    second, over the same stretch); stride 1 is the contiguous partition."""
+    from merg3r_flow.partitioning.sliding import strided_passes
 
-    assert snake_sequence(np.arange(7), 2).tolist() == [0, 2, 4, 6, 5, 3, 1]
-    assert snake_sequence(np.arange(7), 3).tolist() == [0, 3, 6, 4, 1, 2, 5]
+    assert [r.tolist() for r in strided_passes(np.arange(7), 2)] == [[0, 2, 4, 6], [5, 3, 1]]
+    assert [r.tolist() for r in strided_passes(np.arange(7), 3)] == [[0, 3, 6], [4, 1], [2, 5]]
+    assert [r.tolist() for r in strided_passes(np.arange(2), 3)] == [[0], [1]]
     plain = partition_sequence(np.arange(2000), PartitionOptions(strategy="sliding"))
     part = partition_sequence(np.arange(2000), PartitionOptions(strategy="sliding", stride=2))
-    assert len(part.subsets) == len(plain.subsets) == 21
+    assert len(plain.subsets) == 21 and len(part.subsets) == 22  # 11 windows per pass
     spans = [int(s.images.max() - s.images.min()) for s in part.subsets]
     inside = [s for s in part.subsets if len(set((s.images % 2).tolist())) == 1]
-    assert len(inside) == 20  # one subset straddles the two passes, at the path's end
+    assert len(inside) == 21
     for sub in inside:
         assert np.all(np.diff(np.sort(sub.images)) == 2)
         assert int(sub.images.max() - sub.images.min()) == 2 * (len(sub) - 1)
+    (turn,) = [s for s in part.subsets if len(set((s.images % 2).tolist())) == 2]
+    assert sorted(turn.images.tolist())[:3] == [1819, 1821, 1823]
+    assert sorted(turn.images[turn.images % 2 == 0].tolist()) == [1990, 1992, 1994, 1996, 1998]
     assert max(int(s.images.max() - s.images.min()) for s in plain.subsets) == 99
-    assert sorted(spans)[len(spans) // 2] >= 190
+    assert min(spans) >= 180
     with pytest.raises(ConfigError, match="stride"):
         PartitionOptions(strategy="interleave", stride=2)
     with pytest.raises(ValueError, match="stride must be >= 1"):
-        snake_sequence(np.arange(7), 0)
+        strided_passes(np.arange(7), 0)
 
 
 @settings(max_examples=40, deadline=None)

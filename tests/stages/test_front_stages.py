@@ -369,13 +369,12 @@ def test_partition_strategy_follows_the_backend(
 def test_partition_stride_from_the_cli(
     scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """``merg3r partition --stride 2``: sliding windows over the snake of two strided passes
+    """``merg3r partition --stride 2``: sliding windows over each of two strided passes
     (recorded in the manifest, a changed stride reruns); with interleaved subsets a one-line
     error naming the parameter and exit code 2, nothing written."""
     import json
 
-    from merg3r_flow.partitioning.layout import windows
-    from merg3r_flow.partitioning.sliding import snake_sequence
+    from merg3r_flow.partitioning.sliding import sliding_members
 
     w = tmp_path / "w"
     assert cli("run", scene / "images", "-w", w, "--upto", "order",
@@ -390,8 +389,8 @@ def test_partition_stride_from_the_cli(
         sorted(r["image_id"] for r in rows if r["subset_id"] == s)
         for s in sorted({r["subset_id"] for r in rows})
     ]
-    snake = snake_sequence(np.array(path), 2)
-    assert got == [sorted(x.tolist()) for x in windows(snake, 10, 2)]
+    assert got == [sorted(x.tolist()) for x in sliding_members(np.array(path), 10, 2, 2)]
+    assert len(got) > 2
     capsys.readouterr()
     assert cli(*args, "--stride", "1") == 0
     assert "partition: done" in "".join(capsys.readouterr())

@@ -12,15 +12,24 @@ also share ``anchors`` frames (default 4) wherever a sequence needs ``anchor_min
 or more subsets, so that ``align`` solves a pose graph with cycles rather than chaining along
 a long chain of consecutive overlaps.
 
-Reads: ``order/order.parquet`` and ``order/similarity.zarr``.
+With ``sliding`` subsets, ``stride: auto`` (the default) measures how far the view moves between
+neighbours of the pseudo-video (``embed``'s local features matched on a sample of path
+neighbours, :mod:`merg3r_flow.partitioning.density`) and takes every s-th frame over s times the
+stretch where frames are dense (s <= 4), so that each subset has the baseline a classical mapper
+needs; photos and sparse video keep s = 1. The measured motion and the stride are in the
+manifest's summary and said in the stage's summary line.
+
+Reads: ``embed/features.zarr`` (only for ``stride: auto`` with sliding subsets),
+``order/order.parquet`` and ``order/similarity.zarr``.
 Writes: the artifacts of ``SPEC.outputs`` (the subsets, each with its group).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from merg3r_flow.artifacts import ArtifactSpec
 from merg3r_flow.errors import ConfigError
@@ -29,6 +38,9 @@ from merg3r_flow.partitioning.partition import PartitionOptions
 from merg3r_flow.pipeline import StageContext, StageResult, StageSpec
 from merg3r_flow.schemas.artifacts import SubsetRow
 from merg3r_flow.stages.infer_subset import InferSubsetParams
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SUBSETS = ArtifactSpec(
     "subsets", "subsets.parquet", "table", SubsetRow,
@@ -55,6 +67,22 @@ class PartitionParams(PartitionOptions):
         "(at most (T - O) / 4), 0 otherwise (contiguous subsets could not register a far-away "
         "anchor)",
     )
+    stride: int | Literal["auto"] = Field(  # type: ignore[assignment]
+        "auto",
+        description="sliding only: each subset takes every stride-th frame of a stretch about "
+        "stride x T frames long (the pseudo-video walked in stride passes), the baseline a "
+        "classical mapper needs where frames are dense; auto: from the image motion between "
+        "path neighbours (embed's features on a sample of 48 pairs; 1 for photos and sparse "
+        "video, at most 4; BENCHMARKS.md, 'Choosing the stride by the frame density'), 1 with "
+        "interleave",
+    )
+
+    @field_validator("stride")
+    @classmethod
+    def _stride_at_least_one(cls, value: int | str) -> int | str:
+        if isinstance(value, int) and value < 1:
+            raise ValueError(f"stride must be >= 1 or 'auto', got {value}")
+        return value
 
 
 #: anchors of interleaved subsets when ``partition.anchors`` is not set
@@ -71,6 +99,28 @@ def resolved_anchors(params: PartitionParams) -> int:
     return min(DEFAULT_ANCHORS, (params.subset_size - params.overlap) // 4)
 
 
+def resolved_stride(
+    params: PartitionParams, path: np.ndarray, features: Callable[[int], Any]
+) -> tuple[int, float | None]:
+    """``params.stride``, or for ``auto`` the stride of the measured motion between path
+    neighbours (sliding subsets of a path longer than one subset; 1 otherwise), and the
+    motion (fraction of the image diagonal per step; None when not measured).
+
+    Args:
+        params: the stage's resolved parameters (strategy not ``auto``).
+        path: [N] image ids in pseudo-video order.
+        features: image id -> its local features.
+    """
+    from merg3r_flow.partitioning.density import auto_stride, step_motion
+
+    if params.stride != "auto":
+        return int(params.stride), None
+    if params.strategy != "sliding" or path.size <= params.subset_size:
+        return 1, None
+    motion = step_motion(path, features).median
+    return auto_stride(motion), motion
+
+
 def _preferred(backend: str) -> str:
     from merg3r_flow.backends.registry import preferred_subsets
 
@@ -81,6 +131,20 @@ def _why(strategy: str) -> str:
     if strategy == "sliding":
         return "classical SfM maps neighbouring views; --set partition.strategy=interleave to force"
     return f"{strategy} subsets for this backend; --set partition.strategy=sliding to force"
+
+
+def _feature_reader(ctx: StageContext[PartitionParams]) -> Callable[[int], Any]:
+    """image id -> its local features from ``embed``, the store opened on first use."""
+    store: list[Any] = []
+
+    def features(image_id: int) -> Any:
+        if not store:
+            from merg3r_flow.features.store import FeatureStore
+
+            store.append(FeatureStore(ctx.input_path("embed", "features"), cache=4))
+        return store[0].features(image_id)
+
+    return features
 
 
 def run(ctx: StageContext[PartitionParams]) -> StageResult:
@@ -121,8 +185,9 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
         )
     else:
         similarity = None
+    stride, motion = resolved_stride(params, image_ids[path], _feature_reader(ctx))
     options = PartitionOptions.model_validate(
-        {**params.model_dump(), "anchors": resolved_anchors(params)}
+        {**params.model_dump(), "anchors": resolved_anchors(params), "stride": stride}
     )
     partition = partition_sequence(path, options, similarity, groups)
     rows = partition.records()
@@ -154,6 +219,8 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
             "refined": partition.refined,
             "anchors": options.anchors,
             "stride": options.stride,
+            # median image motion per path step (fraction of the diagonal), when measured
+            "step_motion": None if motion is None or motion == float("inf") else round(motion, 5),
         },
     )
 
@@ -162,7 +229,7 @@ SPEC = StageSpec(
     name="partition",
     help="Split the pseudo-video into overlapping subsets (interleaved or contiguous).",
     params=PartitionParams,
-    upstream=("order",),
+    upstream=("embed", "order"),
     run=run,
     linked_defaults=(
         LinkedDefault("strategy", "infer-subset", InferSubsetParams, "backend", _preferred, _why),

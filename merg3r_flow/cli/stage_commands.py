@@ -47,6 +47,17 @@ def _bool_or_choice(tp: Any) -> tuple[Any, ...] | None:
     return (*typing.get_args(literals[0]), "true", "false")
 
 
+def _int_or_choice(tp: Any) -> tuple[Any, ...] | None:
+    """The literals of an ``int | Literal[...]`` field (it also takes any integer), else None."""
+    if typing.get_origin(tp) not in (Union, types.UnionType):
+        return None
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    literals = [a for a in args if typing.get_origin(a) is Literal]
+    if len(args) != 2 or int not in args or len(literals) != 1:
+        return None
+    return typing.get_args(literals[0])
+
+
 def _default_text(field: FieldInfo) -> str:
     if field.is_required():
         return "required"
@@ -66,6 +77,12 @@ def option_for_field(name: str, field: FieldInfo) -> inspect.Parameter | None:
         values = _bool_or_choice(tp) or typing.get_args(tp)
         choices = ", ".join(str(c) for c in values)
         opt = typer.Option(flag, help=f"{help_text} (one of: {choices})", show_default=False)
+        annotation = Annotated[str | None, opt]
+    elif _int_or_choice(tp):
+        choices = ", ".join(str(c) for c in _int_or_choice(tp) or ())
+        opt = typer.Option(
+            flag, help=f"{help_text} (an integer or one of: {choices})", show_default=False
+        )
         annotation = Annotated[str | None, opt]
     elif tp in _SIMPLE:
         opt = typer.Option(flag, help=help_text, show_default=False)

@@ -80,8 +80,9 @@ class PartitionOptions(BaseModel):
         ge=1,
         description="sliding only: each subset takes every stride-th frame of a stretch about "
         "stride x T frames long (the pseudo-video walked in stride passes, each laid out in "
-        "windows), a longer baseline for a classical backend where frames are dense; "
-        "experimental, 1 by default (BENCHMARKS.md, N = 2,000)",
+        "windows), a longer baseline for a classical backend where frames are dense "
+        "(BENCHMARKS.md, N = 2,000); the partition stage chooses it from the frame density "
+        "(merg3r_flow.partitioning.density)",
     )
     graph_k: int = Field(10, ge=1, description="neighbours of the clustering graph")
     split_groups: bool = Field(
@@ -111,7 +112,8 @@ class PartitionOptions(BaseModel):
                 f"anchors ({self.anchors}) are for interleaved subsets only; set "
                 f"partition.anchors=0 with strategy {self.strategy!r}"
             )
-        if self.stride > 1 and self.strategy not in ("sliding", "auto"):
+        stride = self.stride  # a subclass may also take "auto", resolved to 1 off sliding
+        if isinstance(stride, int) and stride > 1 and self.strategy not in ("sliding", "auto"):
             raise ConfigError(
                 f"stride ({self.stride}) is for sliding subsets only; set partition.stride=1 "
                 f"with strategy {self.strategy!r}"

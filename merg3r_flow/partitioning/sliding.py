@@ -19,8 +19,9 @@ is shorter than T (N < s T), one layout runs over the passes joined end to end i
 
 Where frames are dense, a classical backend's mapper may need that longer baseline: on a
 2,000-frame walk contiguous subsets of 100 frames facing a wall split into many models, while
-at stride 2 every subset registered all its frames (BENCHMARKS.md, "N = 2,000"), so the stride
-is an option (default 1). Passes over one place share no frame but at their turn, so ``align``
+at stride 2 every subset registered all its frames (BENCHMARKS.md, "N = 2,000"); the
+``partition`` stage chooses the stride from the measured frame density by default
+(:mod:`.density`). Passes over one place share no frame but at their turn, so ``align``
 connects them through that chain and, where it links subsets by their matches
 (``align.links``), across passes too.
 """

@@ -78,5 +78,5 @@ def test_the_stage_resolves_its_default_anchors_by_strategy_and_size(
 
     params = PartitionParams(strategy=strategy, subset_size=t, overlap=o, anchors=given)
     assert resolved_anchors(params) == expected
-    # whatever the default resolves to is valid for the engine
-    PartitionOptions.model_validate({**params.model_dump(), "anchors": expected})
+    # whatever the default resolves to is valid for the engine (stride: resolved from data)
+    PartitionOptions.model_validate({**params.model_dump(), "anchors": expected, "stride": 1})

@@ -404,6 +404,52 @@ def test_partition_stride_from_the_cli(
     assert (w / "partition" / "subsets.parquet").read_bytes() == before
 
 
+def test_partition_chooses_the_stride_from_the_measured_motion(
+    scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``stride: auto`` (the default) measures the motion between pseudo-video neighbours
+    from embed's features, records it and the stride it gives in the manifest, and lays the
+    sliding subsets out at that stride; a target motion several steps long gives a stride
+    above 1; an explicit stride wins and measures nothing."""
+    import json
+
+    from merg3r_flow.features.store import FeatureStore
+    from merg3r_flow.partitioning import density
+    from merg3r_flow.partitioning.sliding import sliding_members
+
+    w = tmp_path / "w"
+    assert cli("run", scene / "images", "-w", w, "--upto", "order",
+               "--set", "embed.descriptor=histogram") == 0  # fmt: skip
+    path = np.array(_pseudo_video(w))
+    measured = density.step_motion(
+        path, FeatureStore(w / "embed" / "features.zarr").features
+    ).median
+    assert 0 < measured < 1  # the rendered room's neighbours match
+    args = ["partition", w, "--strategy", "sliding", "--subset-size", "8", "--overlap", "2"]
+
+    def partitioned() -> tuple[dict, list[list[int]]]:
+        manifest = json.loads((w / "partition" / "manifest.json").read_text())
+        rows = read_table(w / "partition" / "subsets.parquet", SubsetRow).to_pylist()
+        got = [
+            sorted(r["image_id"] for r in rows if r["subset_id"] == s)
+            for s in sorted({r["subset_id"] for r in rows})
+        ]
+        return manifest, got
+
+    for target, stride in ((measured * 1.5, 1), (measured * 2.5, 2), (measured * 3.2, 3)):
+        monkeypatch.setattr(density, "TARGET_MOTION", target)
+        assert cli(*args, "--force") == 0
+        manifest, got = partitioned()
+        assert manifest["params"]["stride"] == "auto"
+        assert manifest["summary"]["step_motion"] == pytest.approx(measured, abs=1e-5)
+        assert manifest["summary"]["stride"] == stride
+        assert got == [sorted(x.tolist()) for x in sliding_members(path, 8, 2, stride)]
+    assert cli(*args, "--stride", "1") == 0
+    manifest, got = partitioned()
+    assert manifest["summary"]["stride"] == 1 and manifest["summary"]["step_motion"] is None
+    assert got == [sorted(x.tolist()) for x in sliding_members(path, 8, 2, 1)]
+
+
 def test_partition_refuses_an_unresolved_auto_strategy(tmp_path: Path) -> None:
     """The stage's run is given resolved parameters; an 'auto' that reached it is a bug of the
     caller, named as such, not a silent choice."""

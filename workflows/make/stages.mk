@@ -78,7 +78,7 @@ endif
 
 $(eval $(call merg3r_stage,embed,,--images $(IMAGES) $(EMBED_ARGS)))
 $(eval $(call merg3r_stage,order,embed,$(ORDER_ARGS)))
-$(eval $(call merg3r_stage,partition,order,$(PARTITION_ARGS)))
+$(eval $(call merg3r_stage,partition,embed order,$(PARTITION_ARGS)))
 ifneq ($(MERG3R_UNITS),)
 include $(WORK)/.make/infer-subset.units.mk
 endif

@@ -77,12 +77,15 @@ class PartitionParams(PartitionOptions):
         "interleave",
     )
 
-    @field_validator("stride")
+    @field_validator("stride", mode="before")
     @classmethod
-    def _stride_at_least_one(cls, value: int | str) -> int | str:
-        if isinstance(value, int) and value < 1:
-            raise ValueError(f"stride must be >= 1 or 'auto', got {value}")
-        return value
+    def _stride_auto_or_at_least_one(cls, value: object) -> object:
+        text = str(value).strip()
+        if text == "auto":
+            return "auto"
+        if isinstance(value, bool) or not text.isdigit() or int(text) < 1:
+            raise ValueError(f"stride must be an integer >= 1 or 'auto', got {value!r}")
+        return int(text)
 
 
 #: anchors of interleaved subsets when ``partition.anchors`` is not set

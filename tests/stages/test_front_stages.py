@@ -399,8 +399,12 @@ def test_partition_stride_from_the_cli(
     assert cli("partition", w, "--strategy", "interleave", "--stride", "2") == 2
     err = capsys.readouterr().err
     assert "stride" in err and "partition.stride=1" in err and len(err.strip().splitlines()) == 1
-    assert cli(*args, "--stride", "0") == 2
-    assert "stride" in capsys.readouterr().err
+    for bad in ("0", "x", "2.5"):
+        assert cli(*args, "--stride", bad) == 2
+        err = capsys.readouterr().err
+        assert (
+            "stride must be an integer >= 1 or 'auto'" in err and len(err.strip().splitlines()) == 1
+        )
     assert (w / "partition" / "subsets.parquet").read_bytes() == before
 
 

@@ -92,16 +92,19 @@ def test_changing_the_feature_extraction_reruns_exactly_what_reads_it(
     scene: tuple[Path, Path], tmp_path: Path
 ) -> None:
     """With a global descriptor that does not read the local features (histogram), a new
-    max_keypoints reruns embed, the subsets (they reconstruct from the features) and what
-    follows; order's output is unchanged, so partition stays fresh."""
+    max_keypoints reruns embed, partition (its stride: auto reads the features), the subsets
+    (they reconstruct from the features) and what follows; order's output is unchanged, and
+    so are the subsets' members here (stride 1 either way)."""
     data, src = scene
     w = tmp_path / "w"
     shutil.copytree(src, w)
     fixed = [*BASE, "--set", "embed.features=sift", "--set", "embed.descriptor=histogram"]
     assert cli("run", data / "images", "-w", w, *fixed) == 0  # the histogram baseline
     before = {s: manifest(w, s)["finished_at"] for s in ("order", "partition", "infer-subset")}
+    subsets = (w / "partition" / "subsets.parquet").read_bytes()
     assert cli("run", data / "images", "-w", w, *fixed, "--set", "embed.max_keypoints=1000") == 0
     after = {s: manifest(w, s)["finished_at"] for s in before}
     assert manifest(w, "embed")["params"]["max_keypoints"] == 1000
-    assert after["partition"] == before["partition"]  # fresh: order's output is the same
+    assert after["partition"] != before["partition"]  # partition reads embed's features
+    assert (w / "partition" / "subsets.parquet").read_bytes() == subsets
     assert after["infer-subset"] != before["infer-subset"]  # the subsets read the features

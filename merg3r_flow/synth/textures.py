@@ -6,8 +6,13 @@ mapped onto the surface with its own scale, angle and offset. That gives SIFT/AL
 features at many scales and no two identical surfaces.
 
 Texture images are stored as uint8 ``[T, S, S, 3]`` (sRGB-ish values, 0..255); a surface maps its
-2-D coordinates in metres to texels through ``SurfaceMaps``; lookups use mirrored repetition and
-bilinear filtering.
+2-D coordinates in metres to texels through ``SurfaceMaps``; lookups use bilinear filtering.
+A surface larger than one texture period is cut into cells of one period, and each cell reads
+the texture at its own pseudo-random offset (:func:`_cells`), so that no surface repeats itself.
+Mirrored repetition did: every point where a horizontal and a vertical fold line cross was a
+centre of 180-degree symmetry of the texture, and a camera facing a wall there could be
+registered upside down, reflected through that point, with no reprojection error to tell
+(subsets of the 2,000-frame walk, BENCHMARKS.md "The real pipeline at scale").
 """
 
 from __future__ import annotations
@@ -162,11 +167,26 @@ class SurfaceMaps:
         return int(self.levels[0].shape[1])
 
 
-def _mirror(x: np.ndarray, n: int) -> np.ndarray:
-    """Fold coordinates onto [0, n - 1] by mirrored repetition."""
-    period = 2.0 * (n - 1)
-    f = np.mod(x, period)
-    return np.where(f > n - 1, period - f, f)
+def _cells(
+    x: np.ndarray, y: np.ndarray, surface: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fold texel coordinates ``x, y`` [M] of surfaces ``surface`` [M] onto [0, n - 1]: the
+    plane is cut into square cells of one period (n - 1 texels) and every (surface, cell) reads
+    the texture at its own offset, hashed from the three integers and wrapped inside the
+    period; no mirror, rotation or translation of a surface maps its texture onto itself."""
+    period = float(n - 1)
+    cx = np.floor(x / period).astype(np.int64)
+    cy = np.floor(y / period).astype(np.int64)
+    h = (cx * 73856093) ^ (cy * 19349663) ^ (surface.astype(np.int64) * 83492791)
+    h = (h * 2654435761 + 97531) & 0xFFFFFFFF
+    h ^= h >> 15
+    h = (h * 2246822519) & 0xFFFFFFFF
+    h ^= h >> 13
+    ox = (h & 0xFFFF).astype(np.float32) * np.float32(period / 65536.0)
+    oy = (h >> 16).astype(np.float32) * np.float32(period / 65536.0)
+    xs = np.mod(x - cx * period + ox, period)
+    ys = np.mod(y - cy * period + oy, period)
+    return xs.astype(np.float32), ys.astype(np.float32)
 
 
 def _bilinear(level: np.ndarray, image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -213,8 +233,12 @@ def sample_surfaces(
     c, si = maps.cos_sin[surface, 0], maps.cos_sin[surface, 1]
     u = uv[:, 0].astype(np.float32)
     v = uv[:, 1].astype(np.float32)
-    x = _mirror((c * u - si * v) * s + maps.offset[surface, 0], n)
-    y = _mirror((si * u + c * v) * s + maps.offset[surface, 1], n)
+    x, y = _cells(
+        (c * u - si * v) * s + maps.offset[surface, 0],
+        (si * u + c * v) * s + maps.offset[surface, 1],
+        surface,
+        n,
+    )
     image = maps.image_of[surface]
     if footprint is None:
         return _bilinear(maps.levels[0], image, x, y) * np.float32(1.0 / 255.0)

@@ -11,7 +11,8 @@ A surface larger than one texture period is cut into cells of one period, and ea
 the texture at its own pseudo-random offset (:func:`_cells`), so that no surface repeats itself.
 Mirrored repetition did: every point where a horizontal and a vertical fold line cross was a
 centre of 180-degree symmetry of the texture, and a camera facing a wall there could be
-registered upside down, reflected through that point, with no reprojection error to tell
+registered upside down (turned about the wall's normal through that point), with no
+reprojection error to tell
 (subsets of the 2,000-frame walk, BENCHMARKS.md "The real pipeline at scale").
 """
 

@@ -18,6 +18,7 @@ Layout of ``OUT`` (read by the reference loaders and the evaluation):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -49,9 +50,13 @@ def _stream(seed: int, purpose: int) -> np.random.Generator:
 
 
 @lru_cache(maxsize=4)
-def cached_scene(name: str, seed: int, texture_size: int) -> Scene:
-    """``build_scene`` memoised (texture generation dominates small datasets)."""
-    return build_scene(name, seed, texture_size)
+def cached_scene(name: str, seed: int, texture_size: int, texture_tiling: str = "cells") -> Scene:
+    """``build_scene`` memoised (texture generation dominates small datasets), its textures
+    covering large surfaces by ``texture_tiling`` (:class:`~.textures.SurfaceMaps`)."""
+    scene = build_scene(name, seed, texture_size)
+    if texture_tiling == scene.maps.tiling:
+        return scene
+    return dataclasses.replace(scene, maps=dataclasses.replace(scene.maps, tiling=texture_tiling))
 
 
 def frame_plan(options: SynthOptions) -> list[dict[str, object]]:
@@ -135,14 +140,16 @@ def _write_dataset(
     )  # fmt: skip
     H = max(look.height for look in looks)
     W = max(look.width for look in looks)
-    scene = cached_scene(options.scene, options.seed, options.texture_size)
+    scene = cached_scene(options.scene, options.seed, options.texture_size, options.texture_tiling)
     cams = make_trajectory(scene, options.resolved_trajectory(), N, _stream(options.seed, 1))
     plan = frame_plan(options)
     distractor_scene: Scene | None = None
     distractor_cams = np.zeros((0, 3, 4))
     if options.distractors:
         other = DISTRACTOR_SCENE[options.scene]
-        distractor_scene = cached_scene(other, options.seed + 7919, options.texture_size)
+        distractor_scene = cached_scene(
+            other, options.seed + 7919, options.texture_size, options.texture_tiling
+        )
         distractor_cams = make_trajectory(
             distractor_scene, "random", options.distractors, _stream(options.seed, 2)
         )

@@ -31,6 +31,7 @@ class SynthOptions(BaseModel):
         image_format: png (lossless) or jpg (quality 95).
         antialias: supersample pixels on geometric edges.
         texture_size: side of the texture images in texels (power of two; smaller is faster).
+        texture_tiling: ``cells`` or ``mirrored`` repetition of textures on large surfaces.
         cloud_points: candidate surface samples for the reference cloud (only those seen by a
             scene camera are kept).
         collection: ``video`` (one camera for all frames) or ``internet``: photos of a
@@ -54,6 +55,13 @@ class SynthOptions(BaseModel):
     image_format: Literal["png", "jpg"] = "png"
     antialias: bool = True
     texture_size: int = Field(512, ge=32, le=2048)
+    texture_tiling: Literal["cells", "mirrored"] = Field(
+        "cells",
+        description="how a texture covers a surface larger than one period: cells at their "
+        "own offsets (no symmetry), or mirrored repetition (renders before 5be7a13: 180-degree "
+        "symmetric about every fold crossing, so a camera facing a wall can be registered "
+        "upside down)",
+    )
     cloud_points: int = Field(200_000, ge=1000, le=5_000_000)
     collection: Literal["video", "internet"] = "video"
 

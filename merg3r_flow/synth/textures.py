@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from typing import Literal
 
 import numpy as np
 
@@ -154,6 +155,9 @@ class SurfaceMaps:
         texels_per_metre: float32 ``[F]`` scale of surface f.
         cos_sin: float32 ``[F, 2]`` in-plane rotation of the mapping.
         offset: float32 ``[F, 2]`` texel offset.
+        tiling: how a texture covers a surface larger than one period: ``cells`` (the
+            default, :func:`_cells`) or ``mirrored`` (the renderer before 5be7a13, kept to
+            reproduce earlier renders; symmetric under 180 degrees about its fold crossings).
     """
 
     levels: tuple[np.ndarray, ...]
@@ -161,11 +165,19 @@ class SurfaceMaps:
     texels_per_metre: np.ndarray
     cos_sin: np.ndarray
     offset: np.ndarray
+    tiling: Literal["cells", "mirrored"] = "cells"
 
     @property
     def size(self) -> int:
         """Side S of the level-0 texture images in texels."""
         return int(self.levels[0].shape[1])
+
+
+def _mirror(x: np.ndarray, n: int) -> np.ndarray:
+    """Fold coordinates onto [0, n - 1] by mirrored repetition (``tiling: mirrored``)."""
+    period = 2.0 * (n - 1)
+    f = np.mod(x, period)
+    return np.where(f > n - 1, period - f, f)
 
 
 def _cells(
@@ -234,12 +246,12 @@ def sample_surfaces(
     c, si = maps.cos_sin[surface, 0], maps.cos_sin[surface, 1]
     u = uv[:, 0].astype(np.float32)
     v = uv[:, 1].astype(np.float32)
-    x, y = _cells(
-        (c * u - si * v) * s + maps.offset[surface, 0],
-        (si * u + c * v) * s + maps.offset[surface, 1],
-        surface,
-        n,
-    )
+    x = (c * u - si * v) * s + maps.offset[surface, 0]
+    y = (si * u + c * v) * s + maps.offset[surface, 1]
+    if maps.tiling == "mirrored":
+        x, y = _mirror(x, n), _mirror(y, n)
+    else:
+        x, y = _cells(x, y, surface, n)
     image = maps.image_of[surface]
     if footprint is None:
         return _bilinear(maps.levels[0], image, x, y) * np.float32(1.0 / 255.0)

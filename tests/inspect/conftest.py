@@ -31,7 +31,13 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     data = root / "data"
     generate(
         SynthOptions(
-            scene="turntable", num_frames=FRAMES, width=96, height=72, texture_size=64, seed=1
+            scene="turntable",
+            num_frames=FRAMES,
+            width=96,
+            height=72,
+            texture_size=64,
+            seed=1,
+            texture_tiling="mirrored",  # the renders (and ordering outlier) before 5be7a13
         ),
         data,
     )

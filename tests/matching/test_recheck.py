@@ -88,7 +88,17 @@ def misplaced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("recheck")
     data = root / "data"
     generate(
-        SynthOptions(scene="room", num_frames=30, width=160, height=120, texture_size=128, seed=5),
+        # the renderer before 5be7a13 (mirrored textures): the misplaced cameras below were
+        # found on its renders
+        SynthOptions(
+            scene="room",
+            num_frames=30,
+            width=160,
+            height=120,
+            texture_size=128,
+            seed=5,
+            texture_tiling="mirrored",
+        ),
         data,
     )
     w = root / "w"

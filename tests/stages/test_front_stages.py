@@ -40,6 +40,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
             texture_size=64,
             cloud_points=2000,
             seed=1,
+            texture_tiling="mirrored",  # the renders before 5be7a13, as these tests were written
         ),
         out,
     )

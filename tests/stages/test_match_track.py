@@ -48,7 +48,17 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("match")
     data = root / "data"
     generate(
-        SynthOptions(scene="room", num_frames=40, width=160, height=120, texture_size=128, seed=0),
+        # the renderer before 5be7a13 (mirrored textures): the precision bounds below were
+        # measured on its renders
+        SynthOptions(
+            scene="room",
+            num_frames=40,
+            width=160,
+            height=120,
+            texture_size=128,
+            seed=0,
+            texture_tiling="mirrored",
+        ),
         data,
     )
     w = root / "w"

@@ -67,6 +67,20 @@ def tiny_turntable(out: Path) -> Path:
     return out
 
 
+def small_room(out: Path, frames: int, seed: int) -> Path:
+    """Render a 160x120 room (texture 128) of ``frames`` frames into ``out`` with the renderer
+    before 5be7a13 (mirrored textures), on whose renders the bounds of the tests using it were
+    measured; returns ``out``."""
+    from merg3r_flow.synth import SynthOptions, generate
+
+    options = SynthOptions(
+        scene="room", num_frames=frames, width=160, height=120, texture_size=128, seed=seed,
+        texture_tiling="mirrored",
+    )  # fmt: skip
+    generate(options, out)
+    return out
+
+
 #: test files that take minutes (measured: `pytest --durations`), scheduled first so that the
 #: parallel run does not end with one of them alone on a core; only the order changes, so a
 #: stale entry costs nothing

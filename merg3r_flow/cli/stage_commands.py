@@ -35,27 +35,27 @@ def _unwrap(tp: Any) -> Any:
     return tp
 
 
-def _bool_or_choice(tp: Any) -> tuple[Any, ...] | None:
-    """The choices of a ``bool | Literal[...]`` field (``true``, ``false`` and the literals),
-    else None."""
+def _literals_beside(tp: Any, base: type) -> tuple[Any, ...] | None:
+    """The literals of a ``base | Literal[...]`` field (``None`` allowed too), else None."""
     if typing.get_origin(tp) not in (Union, types.UnionType):
         return None
     args = [a for a in typing.get_args(tp) if a is not type(None)]
     literals = [a for a in args if typing.get_origin(a) is Literal]
-    if len(args) != 2 or bool not in args or len(literals) != 1:
+    if len(args) != 2 or base not in args or len(literals) != 1:
         return None
-    return (*typing.get_args(literals[0]), "true", "false")
+    return typing.get_args(literals[0])
+
+
+def _bool_or_choice(tp: Any) -> tuple[Any, ...] | None:
+    """The choices of a ``bool | Literal[...]`` field (``true``, ``false`` and the literals),
+    else None."""
+    literals = _literals_beside(tp, bool)
+    return None if literals is None else (*literals, "true", "false")
 
 
 def _int_or_choice(tp: Any) -> tuple[Any, ...] | None:
     """The literals of an ``int | Literal[...]`` field (it also takes any integer), else None."""
-    if typing.get_origin(tp) not in (Union, types.UnionType):
-        return None
-    args = [a for a in typing.get_args(tp) if a is not type(None)]
-    literals = [a for a in args if typing.get_origin(a) is Literal]
-    if len(args) != 2 or int not in args or len(literals) != 1:
-        return None
-    return typing.get_args(literals[0])
+    return _literals_beside(tp, int)
 
 
 def _default_text(field: FieldInfo) -> str:

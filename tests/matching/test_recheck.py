@@ -14,6 +14,7 @@ import pytest
 
 from merg3r_flow.tracks import LocaliseOptions
 from merg3r_flow.tracks.recheck import agreeing, recheck_aligned
+from tests.conftest import small_room
 from tests.matching.orbit import H, K, W, images_of, observations, orbit, rotated_about_origin
 from tests.matching.workspace import auc30, cli, rerun_track_with
 
@@ -83,24 +84,9 @@ def test_recheck_leaves_cameras_alone_when_off_or_without_evidence() -> None:
 def misplaced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A room orbit whose subsets seat about one view in five at a random pose (the simulated
     backend's ``outlier_rate``), among them views that only that subset holds."""
-    from merg3r_flow.synth import SynthOptions, generate
-
     root = tmp_path_factory.mktemp("recheck")
     data = root / "data"
-    generate(
-        # the renderer before 5be7a13 (mirrored textures): the misplaced cameras below were
-        # found on its renders
-        SynthOptions(
-            scene="room",
-            num_frames=30,
-            width=160,
-            height=120,
-            texture_size=128,
-            seed=5,
-            texture_tiling="mirrored",
-        ),
-        data,
-    )
+    small_room(data, frames=30, seed=5)  # the renders the bounds were measured on
     w = root / "w"
     w.mkdir()
     (w / "merg3r.yaml").write_text(json.dumps({

@@ -28,6 +28,7 @@ from merg3r_flow.schemas.matching import (
 )
 from merg3r_flow.stages import STAGES
 from merg3r_flow.store import open_zarr, read_table
+from tests.conftest import small_room
 
 PIPELINE = Pipeline(STAGES)
 K_PAIRS = 5
@@ -43,24 +44,9 @@ def summary(w: Path, stage: str) -> dict:
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    from merg3r_flow.synth import SynthOptions, generate
-
     root = tmp_path_factory.mktemp("match")
     data = root / "data"
-    generate(
-        # the renderer before 5be7a13 (mirrored textures): the precision bounds below were
-        # measured on its renders
-        SynthOptions(
-            scene="room",
-            num_frames=40,
-            width=160,
-            height=120,
-            texture_size=128,
-            seed=0,
-            texture_tiling="mirrored",
-        ),
-        data,
-    )
+    small_room(data, frames=40, seed=0)  # the renders the bounds were measured on
     w = root / "w"
     assert (
         cli(

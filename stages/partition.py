@@ -26,8 +26,9 @@ Writes: the artifacts of ``SPEC.outputs`` (the subsets, each with its group).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field, field_validator
 
@@ -103,7 +104,7 @@ def resolved_anchors(params: PartitionParams) -> int:
 
 
 def resolved_stride(
-    params: PartitionParams, path: np.ndarray, features: Callable[[int], Any]
+    params: PartitionParams, path: np.ndarray, embed_dir: Path
 ) -> tuple[int, float | None]:
     """``params.stride``, or for ``auto`` the stride of the measured motion between path
     neighbours (sliding subsets of a path longer than one subset; 1 otherwise), and the
@@ -112,15 +113,17 @@ def resolved_stride(
     Args:
         params: the stage's resolved parameters (strategy not ``auto``).
         path: [N] image ids in pseudo-video order.
-        features: image id -> its local features.
+        embed_dir: ``embed``'s directory; its features are read only when the motion is
+            measured.
     """
+    from merg3r_flow.features.store import FeatureStore, features_path
     from merg3r_flow.partitioning.density import auto_stride, step_motion
 
     if params.stride != "auto":
         return int(params.stride), None
     if params.strategy != "sliding" or path.size <= params.subset_size:
         return 1, None
-    motion = step_motion(path, features).median
+    motion = step_motion(path, FeatureStore(features_path(embed_dir), cache=4).features).median
     return auto_stride(motion), motion
 
 
@@ -134,20 +137,6 @@ def _why(strategy: str) -> str:
     if strategy == "sliding":
         return "classical SfM maps neighbouring views; --set partition.strategy=interleave to force"
     return f"{strategy} subsets for this backend; --set partition.strategy=sliding to force"
-
-
-def _feature_reader(ctx: StageContext[PartitionParams]) -> Callable[[int], Any]:
-    """image id -> its local features from ``embed``, the store opened on first use."""
-    store: list[Any] = []
-
-    def features(image_id: int) -> Any:
-        if not store:
-            from merg3r_flow.features.store import FeatureStore
-
-            store.append(FeatureStore(ctx.input_path("embed", "features"), cache=4))
-        return store[0].features(image_id)
-
-    return features
 
 
 def run(ctx: StageContext[PartitionParams]) -> StageResult:
@@ -188,7 +177,7 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
         )
     else:
         similarity = None
-    stride, motion = resolved_stride(params, image_ids[path], _feature_reader(ctx))
+    stride, motion = resolved_stride(params, image_ids[path], ctx.inputs.get("embed", Path()))
     options = PartitionOptions.model_validate(
         {**params.model_dump(), "anchors": resolved_anchors(params), "stride": stride}
     )
@@ -223,7 +212,7 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
             "anchors": options.anchors,
             "stride": options.stride,
             # median image motion per path step (fraction of the diagonal), when measured
-            "step_motion": None if motion is None or motion == float("inf") else round(motion, 5),
+            "step_motion": None if motion is None or math.isinf(motion) else round(motion, 5),
         },
     )
 

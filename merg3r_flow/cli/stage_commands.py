@@ -78,8 +78,8 @@ def option_for_field(name: str, field: FieldInfo) -> inspect.Parameter | None:
         choices = ", ".join(str(c) for c in values)
         opt = typer.Option(flag, help=f"{help_text} (one of: {choices})", show_default=False)
         annotation = Annotated[str | None, opt]
-    elif _int_or_choice(tp):
-        choices = ", ".join(str(c) for c in _int_or_choice(tp) or ())
+    elif int_literals := _int_or_choice(tp):
+        choices = ", ".join(str(c) for c in int_literals)
         opt = typer.Option(
             flag, help=f"{help_text} (an integer or one of: {choices})", show_default=False
         )

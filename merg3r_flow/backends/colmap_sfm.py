@@ -14,7 +14,8 @@ a rerun sweeps what a killed run left):
    or of each image with its most similar ones by global descriptor
    (:mod:`merg3r_flow.backends.colmap_pairs`);
 4. incremental or global (GLOMAP) mapping (``auto``, the default: incremental, then global
-   too if incremental left images out, see :func:`mapping_plan`); when a mapping splits the
+   too if incremental registered fewer than ``global_below`` of the images, see
+   :func:`mapping_plan`); when a mapping splits the
    subset into several models, those that the subset's verified matches tie to the largest by
    a Sim(3) are joined to it (:mod:`merg3r_flow.backends.colmap_merge`); the joined model with
    most registered images wins, images outside it are unregistered;
@@ -34,6 +35,7 @@ it causes at the image corner, in prediction pixels).
 
 from __future__ import annotations
 
+import math
 import shutil
 import tempfile
 import time
@@ -168,9 +170,20 @@ class Options(BaseModel):
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",
         description="COLMAP mapping. auto (default): incremental, then global (GLOMAP) too when "
-        "incremental leaves images unregistered, keeping the model with more registered "
-        "images. 'global': GLOMAP, incremental where it builds no model. 'incremental': "
-        "incremental only (measurements in BENCHMARKS.md)",
+        "incremental registers fewer than global_below of the subset's images, keeping the "
+        "model with more registered images. 'global': GLOMAP, incremental where it builds no "
+        "model. 'incremental': incremental only (measurements in BENCHMARKS.md)",
+    )
+    global_below: float = Field(
+        0.9,
+        ge=0.0,
+        le=1.0,
+        description="mapper auto: the share of the subset's images below which incremental "
+        "mapping's model is not kept without trying global mapping too (1.0: whenever an image "
+        "is left out; the images a kept model leaves out are registered later by track). A "
+        "96-frame subset where incremental left 2 out: global mapping registered all 96 but "
+        "bent (AUC@30 58.3 against 90.9); one where it left 25 out: global 96/96 at 99.98 "
+        "(BENCHMARKS.md, The real pipeline at scale)",
     )
     ba_ignore_redundant_points: bool = Field(
         True,
@@ -260,12 +273,13 @@ def mapping_plan(option: str) -> tuple[tuple[str, ...], bool]:
     """The mappers that may run on a subset, in order, and whether a later one also runs when
     an earlier one's model leaves images unregistered (else only when it built no model).
 
-    ``auto``: incremental first, then global (GLOMAP) too when incremental leaves images
-    unregistered; the model with more registered images is kept. On contiguous subsets
-    (``partition.strategy`` sliding, the default for this backend) incremental mapping often
-    splits a stretch of the pseudo-video into two models, which GLOMAP's global rotation and
-    position averaging keeps in one (BENCHMARKS.md, "Divide and conquer"). ``global``: GLOMAP,
-    incremental when it builds no model. ``incremental``: incremental only.
+    ``auto``: incremental first, then global (GLOMAP) too when incremental registers fewer
+    than ``Options.global_below`` of the images; the model with more registered images is
+    kept. On contiguous subsets (``partition.strategy`` sliding, the default for this backend)
+    incremental mapping often splits a stretch of the pseudo-video into two models, which
+    GLOMAP's global rotation and position averaging keeps in one (BENCHMARKS.md, "Divide and
+    conquer"). ``global``: GLOMAP, incremental when it builds no model. ``incremental``:
+    incremental only.
     """
     if option == "incremental":
         return ("incremental",), False
@@ -604,9 +618,9 @@ class Backend:
         ``min_size`` images or more are joined by ``assemble`` (see
         :mod:`~merg3r_flow.backends.colmap_merge`), and the joined model with the most
         registered images is kept (then points; the earlier mapper on a tie). The next mapper
-        runs when none built a model, or, with ``until_complete``, while the best one leaves
-        images of the subset unregistered. ``single``: the subset's images share one camera
-        (for ``mapping_ba: auto``).
+        runs when none built a model, or, with ``until_complete``, while the best one registers
+        fewer than ``global_below`` of the subset's images. ``single``: the subset's images
+        share one camera (for ``mapping_ba: auto``).
 
         Returns:
             the model (None: none of ``min_size`` images), what built it ("incremental",
@@ -614,12 +628,14 @@ class Backend:
             and the fate of each model that run built.
         """
         t = len(subset)
+        # registered images that end the plan (the 1e-9: 0.55 * 100 is 55.00000000000001)
+        enough = math.ceil(self.options.global_below * t - 1e-9)
         best: SparseModel | None = None
         best_rank = (0, 0)
         records: list[MergeRecord] = []
         label = " then ".join(mappers)  # what was tried, if nothing is built
         for k, mapper in enumerate(mappers):
-            if best is not None and (not until_complete or best_rank[0] >= t):
+            if best is not None and (not until_complete or best_rank[0] >= enough):
                 break
             if k > 0:
                 subset.say(

@@ -465,6 +465,16 @@ class _FakeModel:
             "auto", {"incremental": (7, 500), "global": (6, 900)}, ["incremental", "global"],
             500, "incremental",
         ),
+        # auto: incremental at global_below (9 of 10 at the default 0.9) is kept as it is
+        (
+            "auto", {"incremental": (9, 500), "global": (10, 300)}, ["incremental"],
+            500, "incremental",
+        ),
+        # ... below it, global runs
+        (
+            "auto", {"incremental": (8, 500), "global": (10, 300)}, ["incremental", "global"],
+            300, "global, after incremental",
+        ),
         # explicit global: incremental only when global built nothing
         ("global", {"incremental": (10, 500), "global": (7, 300)}, ["global"], 300, "global"),
         (
@@ -485,6 +495,43 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
     kept: int | None,
     label: str,
 ) -> None:
+    calls, rec, mapper, records, said = _run_plan(tmp_path, Options(mapper=option), built)
+    assert calls == ran
+    assert (None if rec is None else len(rec.points)) == kept
+    assert len(records) == (0 if rec is None else 1)
+    assert mapper == label
+    assert len(said) == len(ran) - 1  # one line for each mapper after the first
+
+
+@pytest.mark.parametrize(
+    ("global_below", "incremental", "ran"),
+    [
+        (1.0, 9, ["incremental", "global"]),  # any image left out
+        (1.0, 10, ["incremental"]),
+        (0.55, 6, ["incremental"]),  # 0.55 * 10 rounds up to 6
+        (0.55, 5, ["incremental", "global"]),
+        (0.0, 3, ["incremental"]),  # global only where incremental built nothing
+    ],
+)
+def test_global_below_sets_when_auto_tries_global_mapping_too(
+    tmp_path: Path, global_below: float, incremental: int, ran: list[str]
+) -> None:
+    built = {"incremental": (incremental, 500), "global": (10, 300)}
+    options = Options(mapper="auto", global_below=global_below)
+    calls, rec, _mapper, _records, said = _run_plan(tmp_path, options, built)
+    assert calls == ran
+    assert len(rec.points) == (300 if len(ran) == 2 else 500)
+    if len(ran) == 2:
+        assert said == [f"incremental mapping registered {incremental} of 10 images; "
+                        "global mapping too"]  # fmt: skip
+
+
+def _run_plan(
+    tmp_path: Path, options: Options, built: dict[str, tuple[int, int] | None]
+) -> tuple[list[str], Any, str, list[MergeRecord], list[str]]:
+    """Run ``Backend._map_best`` of a 10-image subset with ``options`` on fake mappers
+    (``built``: mapper -> (registered images, points) of its model, None: no model);
+    returns (mappers called, kept model, its label, its merge records, lines said)."""
     subset = SubsetInput(
         0, np.arange(10), tuple(Path(f"{i}") for i in range(10)), np.ones((10, 2)),
         tuple(f"{i}" for i in range(10)), Path(), report=lambda m: said.append(m),
@@ -504,19 +551,15 @@ def test_map_best_runs_the_plan_and_keeps_the_best_model(
         joined = SimpleNamespace(registered=reg, points=np.zeros((best.points, 3)))
         return joined, [MergeRecord(m.registered, 0, 0, m is best) for m in models]
 
-    backend = Backend(Options(mapper=option))
-    mappers, until_complete = mapping_plan(option)
+    backend = Backend(options)
+    mappers, until_complete = mapping_plan(options.mapper)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Backend, "_map", fake_map)
         rec, mapper, records = backend._map_best(
             None, tmp_path / "db", tmp_path, tmp_path / "out", mappers, until_complete, 3, subset,
             True, assemble,
         )  # fmt: skip
-    assert calls == ran
-    assert (None if rec is None else len(rec.points)) == kept
-    assert len(records) == (0 if rec is None else 1)
-    assert mapper == label
-    assert len(said) == len(ran) - 1  # one line for each mapper after the first
+    return calls, rec, mapper, records, said
 
 
 def _incremental_options(tmp_path: Path, options: Options, single: bool = True) -> Any:

@@ -197,7 +197,8 @@ class LocalisedCameraRow(TableSchema):
         description="align gave it a camera, which track re-checked (false: align left it out)"
     )
     agreed: int | None = Field(
-        description="correspondences that agreed with the aligned pose (null: not aligned)"
+        description="correspondences that agreed with the aligned pose (null: not aligned, "
+        "or only moved with its camera group)"
     )
     registered: bool = Field(
         description="it has a camera after track (an accepted absolute pose); false for an "

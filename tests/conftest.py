@@ -67,15 +67,15 @@ def tiny_turntable(out: Path) -> Path:
     return out
 
 
-def small_room(out: Path, frames: int, seed: int) -> Path:
-    """Render a 160x120 room (texture 128) of ``frames`` frames into ``out`` with the renderer
-    before 5be7a13 (mirrored textures), on whose renders the bounds of the tests using it were
-    measured; returns ``out``."""
+def small_room(out: Path, frames: int, seed: int, tiling: str = "cells") -> Path:
+    """Render a 160x120 room (texture 128) of ``frames`` frames into ``out`` (``tiling``: the
+    synthetic textures' ``texture_tiling``; "mirrored" is the renderer before 5be7a13);
+    returns ``out``."""
     from merg3r_flow.synth import SynthOptions, generate
 
     options = SynthOptions(
         scene="room", num_frames=frames, width=160, height=120, texture_size=128, seed=seed,
-        texture_tiling="mirrored",
+        texture_tiling=tiling,
     )  # fmt: skip
     generate(options, out)
     return out

@@ -46,7 +46,7 @@ def summary(w: Path, stage: str) -> dict:
 def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("match")
     data = root / "data"
-    small_room(data, frames=40, seed=0)  # the renders the bounds were measured on
+    small_room(data, frames=40, seed=0)
     w = root / "w"
     assert (
         cli(
@@ -220,7 +220,9 @@ def test_verification_raises_precision_against_ground_truth(scene: tuple[Path, P
     raw_precision, precision = raw_ok / raw_n, ver_ok / ver_n
     print(f"precision raw {raw_precision:.3f} ({raw_n}), verified {precision:.3f} ({ver_n})")
     assert precision > 0.97, (precision, raw_precision)
-    assert precision > raw_precision + 0.1, (precision, raw_precision)
+    # most wrong raw matches are removed (cells render: 4.5% of the raw matches wrong, 0.06%
+    # of the verified)
+    assert 1 - precision < 0.2 * (1 - raw_precision), (precision, raw_precision)
     assert ver_n > 0.3 * raw_ok  # recall: most correct raw matches survive
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from merg3r_flow.synth.options import SceneName, TrajectoryName
+from merg3r_flow.synth.options import SceneName, TextureTiling, TrajectoryName
 
 
 def synth_command(
@@ -36,6 +36,20 @@ def synth_command(
             "per-photo sizes, focal lengths, EXIF camera models, exposure, occluders)"
         ),
     ] = "video",
+    texture_size: Annotated[
+        int,
+        typer.Option(help="side of the texture images in texels (a power of two, 32..2048)"),
+    ] = 512,
+    texture_tiling: Annotated[
+        TextureTiling,
+        typer.Option(
+            help="cells (each texture period at its own offset) or mirrored (the renders "
+            "before 5be7a13, symmetric about every fold crossing)"
+        ),
+    ] = "cells",
+    cloud_points: Annotated[
+        int, typer.Option(help="candidate surface samples for the reference point cloud")
+    ] = 200_000,
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="replace a non-empty output folder")
     ] = False,
@@ -63,6 +77,9 @@ def synth_command(
         seed=seed,
         image_format=image_format,
         collection=collection,
+        texture_size=texture_size,
+        texture_tiling=texture_tiling,
+        cloud_points=cloud_points,
     )
     summary = generate(options, out, overwrite=overwrite)
     console = Console(highlight=False)

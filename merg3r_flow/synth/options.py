@@ -12,6 +12,7 @@ from merg3r_flow.errors import ConfigError
 
 SceneName = Literal["room", "turntable", "house", "facade"]
 TrajectoryName = Literal["orbit", "walk", "random"]
+TextureTiling = Literal["cells", "mirrored"]
 
 
 class SynthOptions(BaseModel):
@@ -55,7 +56,7 @@ class SynthOptions(BaseModel):
     image_format: Literal["png", "jpg"] = "png"
     antialias: bool = True
     texture_size: int = Field(512, ge=32, le=2048)
-    texture_tiling: Literal["cells", "mirrored"] = Field(
+    texture_tiling: TextureTiling = Field(
         "cells",
         description="how a texture covers a surface larger than one period: cells at their "
         "own offsets (no symmetry), or mirrored repetition (renders before 5be7a13: 180-degree "

@@ -160,6 +160,16 @@ def test_cli_command_writes_dataset_and_rejects_bad_input(tmp_path: Path) -> Non
     assert isinstance(bad.exception, ConfigError) and "num_frames" in str(bad.exception)
     again = CliRunner().invoke(app, args)
     assert isinstance(again.exception, UserError) and "--overwrite" in str(again.exception)
+    # the texture and reference-cloud options reach the render (recorded in scene.json)
+    tex = tmp_path / "tex"
+    extra = ["--texture-size", "64", "--texture-tiling", "mirrored", "--cloud-points", "3000"]
+    result = CliRunner().invoke(app, [str(tex), *args[1:], *extra])
+    assert result.exit_code == 0, result.output
+    recorded = json.loads((tex / "gt" / "scene.json").read_text())["options"]
+    assert (recorded["texture_size"], recorded["texture_tiling"]) == (64, "mirrored")
+    assert recorded["cloud_points"] == 3000
+    bad = CliRunner().invoke(app, [str(tmp_path / "y"), *args[1:], "--texture-size", "100"])
+    assert isinstance(bad.exception, ConfigError) and "texture_size" in str(bad.exception)
 
 
 def test_internet_collection_varies_cameras_and_keeps_exact_ground_truth(tmp_path: Path) -> None:

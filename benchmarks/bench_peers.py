@@ -51,7 +51,11 @@ Usage:
     .venv/bin/python benchmarks/bench_peers.py --quick
     .venv/bin/python benchmarks/bench_peers.py [--scenes temple_ring synth:room:500:320x240]
         [--peers ours colmap-global colmap-incremental colmap-global-ourpairs]
-        [--colmap-threads -1] [--keep DIR] [--out FILE]
+        [--colmap-threads -1] [--colmap-map-limit SECONDS] [--keep DIR] [--out FILE]
+
+``--colmap-map-limit``: each COLMAP mapping then runs in a process of its own and is stopped
+after that many seconds; its row says so and its time (extraction + matching + the limit) is a
+lower bound, like ``colmap-bound``'s.
 
 Prints a table and writes JSON (default benchmarks/results/bench_peers.json).
 """
@@ -265,11 +269,14 @@ def run_colmap(
     pairs: list[tuple[str, str]] | None,
     sample_images: int = 64,
     resume: bool = False,
+    map_limit_s: float | None = None,
 ) -> list[dict[str, Any]]:
     """The COLMAP ``variants`` of one scene in one fresh worker process, each scored by
     ``merg3r eval``; one row per variant (``colmap-bound``: a time only, see the module
     docstring; ``sample_images``: the size of its random sample). ``resume``: keep the stages
-    that an earlier worker in ``out`` finished (see :func:`colmap_worker`).
+    that an earlier worker in ``out`` finished (see :func:`colmap_worker`). ``map_limit_s``:
+    a mapping still running after that many seconds is stopped; its row then has
+    ``unfinished: True``, no accuracy, and a ``total_s`` that is a lower bound.
 
     SIFT extraction runs once; exhaustive matching once for ``colmap-global`` and
     ``colmap-incremental`` (on a copy of the database holding the features), matching of our
@@ -286,6 +293,7 @@ def run_colmap(
         "pairs": pairs,
         "sample_images": sample_images,
         "resume": resume,
+        "map_limit_s": map_limit_s,
     }
     (out / "job.json").write_text(json.dumps(job))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out / "job.json")]
@@ -322,7 +330,9 @@ def run_colmap(
             "stages": stages,
             "num_models": v["num_models"],
         }
-        if v["model"] is None:
+        if v.get("unfinished"):
+            row.update({"unfinished": True, "map_limit_s": v["map_limit_s"]})
+        elif v["model"] is None:
             row.update({"registered": 0, "registered_fraction": 0.0, "auc30": 0.0})
         else:
             ev = out / variant
@@ -442,9 +452,15 @@ def colmap_worker(job_path: Path) -> None:
         model_dir = out / variant / "best"
         if entry is not None and done(map_stage, model_dir if entry["model"] else db):
             continue
-        progress["variants"][variant] = _colmap_map(
-            out / variant, db, image_dir, mapper, threads, map_stage, record
-        )
+        limit = job.get("map_limit_s")
+        if limit is None:
+            entry = _colmap_map(out / variant, db, image_dir, mapper, threads, map_stage, record)
+        else:
+            entry = _colmap_map_limited(
+                out / variant, db, image_dir, mapper, threads, map_stage, float(limit)
+            )
+            stages[map_stage] = entry.pop("stage")
+        progress["variants"][variant] = entry
         progress["variants"][variant].update(
             {
                 "matching": matched,
@@ -520,6 +536,85 @@ def _colmap_map(
         write_ply(out / "points.ply", xyz)
         entry.update({"model": str(model_dir), "points": str(out / "points.ply")})
     return entry
+
+
+def _colmap_map_limited(
+    out: Path, db: Path, image_dir: Path, mapper: str, threads: int, stage: str, limit_s: float
+) -> dict[str, Any]:
+    """:func:`_colmap_map` in a fresh process (``--map-worker``), stopped after ``limit_s``
+    seconds. Returns its entry plus ``"stage"`` (seconds and peak MiB of the mapping: the
+    child's own, or for a stopped one the limit and ``unfinished``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    job = out / f"{stage}.job.json"
+    answer = out / f"{stage}.result.json"
+    answer.unlink(missing_ok=True)
+    job.write_text(
+        json.dumps(
+            {
+                "out": str(out),
+                "db": str(db),
+                "images": str(image_dir),
+                "mapper": mapper,
+                "threads": threads,
+                "stage": stage,
+                "answer": str(answer),
+            }
+        )
+    )
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--map-worker", str(job)]
+    start = time.perf_counter()
+    with (out / f"{stage}.log").open("w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            rc = proc.wait(timeout=limit_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            waited = round(time.perf_counter() - start, 2)
+            print(f"{stage}: stopped after {waited} s (limit {limit_s:g} s)", flush=True)
+            return {
+                "mapper": mapper,
+                "num_models": 0,
+                "model": None,
+                "points": None,
+                "unfinished": True,
+                "map_limit_s": limit_s,
+                "stage": {"s": waited, "peak_mib": 0.0, "unfinished": True},
+            }
+    if rc != 0:
+        raise RuntimeError(f"{stage} failed ({rc}): see {out / f'{stage}.log'}")
+    return json.loads(answer.read_text())
+
+
+def map_worker(job_path: Path) -> None:
+    """The child of :func:`_colmap_map_limited`: one mapping, its entry and stage record
+    written to the job's ``answer`` file."""
+    import pycolmap
+
+    job = json.loads(job_path.read_text())
+    pycolmap.set_random_seed(0)
+    pycolmap.logging.minloglevel = 2
+    recorded: dict[str, dict[str, float]] = {}
+
+    def record(stage: str, mon: Any) -> None:
+        recorded[stage] = {
+            "s": round(mon.wall_time_s, 2),
+            "peak_mib": round(mon.peak_rss_bytes / MIB, 1),
+        }
+
+    entry = _colmap_map(
+        Path(job["out"]),
+        Path(job["db"]),
+        Path(job["images"]),
+        job["mapper"],
+        int(job["threads"]),
+        job["stage"],
+        record,
+    )
+    entry["stage"] = recorded[job["stage"]]
+    tmp = Path(job["answer"]).with_suffix(".tmp")
+    tmp.write_text(json.dumps(entry))
+    tmp.replace(job["answer"])
 
 
 def _extract(db: Path, image_dir: Path, names: list[str], extraction: Any) -> None:
@@ -610,12 +705,13 @@ def run_scene(
     sample_images: int = 64,
     save: Any = None,
     resume: bool = False,
+    map_limit_s: float | None = None,
 ) -> list[dict[str, Any]]:
     """Every requested peer on one scene; failures become rows with an ``error``.
     ``size``: the subset size of ``ours-split`` (None: the demo's rule); ``sample_images``: that
     of ``colmap-bound``; ``save(rows)`` is called after each of our runs (a long scene keeps
     them when the COLMAP worker after them is stopped); ``resume``: the COLMAP worker keeps the
-    stages an earlier one finished in ``root``."""
+    stages an earlier one finished in ``root``; ``map_limit_s``: see :func:`run_colmap`."""
     base: dict[str, Any] = {"scene": label, "images": n}
     rows: list[dict[str, Any]] = []
     pairs = None
@@ -649,7 +745,9 @@ def run_scene(
         try:
             rows.extend(
                 {**base, **r}
-                for r in run_colmap(data, root, variants, threads, pairs, sample_images, resume)
+                for r in run_colmap(
+                    data, root, variants, threads, pairs, sample_images, resume, map_limit_s
+                )
             )
         except RuntimeError as exc:
             print(str(exc)[-2000:], flush=True)
@@ -680,6 +778,13 @@ def print_tables(rows: list[dict[str, Any]]) -> str:
                 f"| {r['scene']} | {r['method']} | - (no mapping) | - | - | - | - | - | "
                 f">= {r['total_s']:.1f} (matching estimated from {st['sample_pairs']:,} of "
                 f"{st['num_pairs']:,} pairs) | {r['peak_mib']:.0f} | - |"
+            )
+            continue
+        if r.get("unfinished"):
+            lines.append(
+                f"| {r['scene']} | {r['method']} | not finished: mapping stopped after "
+                f"{r['map_limit_s']:g} s | - | - | - | - | - | >= {r['total_s']:.1f} | "
+                f"{r['peak_mib']:.0f} | - |"
             )
             continue
         if r["scene"] in glob:
@@ -725,15 +830,25 @@ def main() -> None:
         default=64,
         help="colmap-bound: images drawn at random and matched exhaustively (default 64)",
     )
+    parser.add_argument(
+        "--colmap-map-limit",
+        type=float,
+        default=None,
+        help="stop a COLMAP mapping after this many seconds (its row: a lower bound)",
+    )
     parser.add_argument("--keep", type=Path, default=None, help="keep workspaces in DIR")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument(
         "--resume", action="store_true", help="keep the rows already in --out, run the rest"
     )
     parser.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--map-worker", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
         colmap_worker(args.worker)
+        return
+    if args.map_worker is not None:
+        map_worker(args.map_worker)
         return
     scenes = args.scenes or (QUICK_SCENES if args.quick else FULL_SCENES)
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_peers_"))
@@ -764,7 +879,9 @@ def main() -> None:
                     r["load_at_start"] = load  # 1, 5, 15 min load averages at the scene's start
                     if size is not None and r["method"] == "ours-split":
                         r["subset_size"] = size
-                write_results(args.out, args, skip=("worker",), rows=rows + new, table="")
+                write_results(
+                    args.out, args, skip=("worker", "map_worker"), rows=rows + new, table=""
+                )
 
             new = run_scene(
                 label,
@@ -777,6 +894,7 @@ def main() -> None:
                 sample_images=args.colmap_sample_images,
                 save=save,
                 resume=args.resume,
+                map_limit_s=args.colmap_map_limit,
             )
             save(new)
             rows.extend(new)
@@ -794,7 +912,12 @@ def main() -> None:
     total = time.perf_counter() - start
     text = print_tables(rows)
     write_results(
-        args.out, args, skip=("worker",), total_seconds=round(total, 1), rows=rows, table=text
+        args.out,
+        args,
+        skip=("worker", "map_worker"),
+        total_seconds=round(total, 1),
+        rows=rows,
+        table=text,
     )
     print(f"total {total:.0f} s; wrote {args.out}")
 

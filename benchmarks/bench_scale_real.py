@@ -172,7 +172,11 @@ def accuracy_table(rows: list[dict[str, Any]]) -> str:
         if not r.get("complete"):
             continue
         n, a, e = r["n"], r["aligned"], r["final"]
-        mapped = [p for p in r.get("peers", []) if "error" not in p and not p.get("bound")]
+        mapped = [
+            p
+            for p in r.get("peers", [])
+            if "error" not in p and not p.get("bound") and not p.get("unfinished")
+        ]
         fastest = min((p["total_s"] for p in mapped), default=None)
         ratio = f(r["total_s"] / fastest, 3) if fastest else "-"
         lines.append(
@@ -193,6 +197,12 @@ def accuracy_table(rows: list[dict[str, Any]]) -> str:
                     f"| {r['scene']} | {n} | {p['method']} | - | - | - | - | - | - | "
                     f">= {p['total_s']:.0f} | ours <= {f(r['total_s'] / p['total_s'], 3)} |"
                 )
+            elif p.get("unfinished"):
+                lines.append(
+                    f"| {r['scene']} | {n} | {p['method']} (mapping stopped after "
+                    f"{p['map_limit_s']:g} s) | - | - | - | - | - | - | >= {p['total_s']:.0f} | "
+                    f"ours <= {f(r['total_s'] / p['total_s'], 3)} |"
+                )
             else:
                 pts = f"{f(p.get('accuracy'), 3)} / {f(p.get('completion'), 3)}"
                 lines.append(
@@ -211,6 +221,12 @@ def main() -> None:
     parser.add_argument("--peers", nargs="*", default=DEFAULT_PEERS, choices=PEERS)
     parser.add_argument("--colmap-threads", type=int, default=-1)
     parser.add_argument("--colmap-sample-images", type=int, default=64)
+    parser.add_argument(
+        "--colmap-map-limit",
+        type=float,
+        default=None,
+        help="stop a COLMAP mapping after this many seconds (its row: a lower bound)",
+    )
     parser.add_argument(
         "--root",
         type=Path,
@@ -259,6 +275,7 @@ def main() -> None:
                 pairs,
                 args.colmap_sample_images,
                 resume=True,
+                map_limit_s=args.colmap_map_limit,
             )
             kept = [p for p in row.get("peers", []) if p["method"] in done]
             row["peers"] = kept + peer_rows

@@ -252,3 +252,33 @@ def test_subset_pairs_maps_variants_of_a_real_subset_and_keeps_them_on_rerun(
     bench_subset_pairs.main()  # the row is kept, not mapped again
     again = json.loads(out.read_text())
     assert again["rows"] == [rows["k=4"]]
+
+
+def test_peers_mapping_limit_keeps_a_finished_map_and_stops_a_long_one(
+    bench_path: None, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--colmap-map-limit``: a mapping that finishes inside the limit runs in its own process
+    and is scored as without a limit; one that does not is stopped, and its row is a lower
+    bound with no accuracy, printed as not finished."""
+    pytest.importorskip("pycolmap")
+    from bench_peers import _colmap_map_limited, print_tables, run_colmap
+
+    from merg3r_flow.synth import SynthOptions, generate
+
+    data = tmp_path / "data"
+    generate(SynthOptions(scene="room", num_frames=12, width=320, height=240, seed=1), data)
+    names = sorted(p.name for p in (data / "images").iterdir())
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    out = tmp_path / "colmap"
+    [row] = run_colmap(data, out, ["colmap-global-ourpairs"], 1, pairs, map_limit_s=600)
+    assert not row.get("unfinished") and row["registered"] >= 10 and row["auc30"] > 50
+    mapping = row["stages"]["global-mapping-ourpairs"]
+    assert 0 < mapping["s"] < row["total_s"] and mapping["peak_mib"] > 0
+    stopped = _colmap_map_limited(
+        tmp_path / "stopped", out / "ourpairs.db", data / "images", "global", 1, "m", 0.01
+    )
+    assert stopped["unfinished"] and stopped["model"] is None
+    assert stopped["stage"]["s"] >= 0.01 and stopped["map_limit_s"] == 0.01
+    unfinished = {**row, "scene": "s", "images": 12, "unfinished": True, "map_limit_s": 0.01}
+    text = print_tables([unfinished])
+    assert "not finished: mapping stopped after 0.01 s" in text and ">= " in text

@@ -133,8 +133,11 @@ class ExtractorPool:
         )
         # the pool starts a process on each of the first submits: they start with SIGINT and
         # SIGTERM blocked (the mask is inherited through exec), so a Ctrl-C while a worker is
-        # still importing prints nothing there; the parent handles one as soon as they exist
-        with _signals_held():
+        # still importing prints nothing there; the parent handles one as soon as they exist.
+        # They need nothing of the main module (the merg3r CLI): it is not run in them again
+        from merg3r_flow.workers import main_module_hidden
+
+        with _signals_held(), main_module_hidden():
             for _ in range(workers):
                 self.executor.submit(_ready)
 

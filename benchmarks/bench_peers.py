@@ -341,6 +341,11 @@ def run_colmap(
     return rows
 
 
+def _stage_numbers(mon: Any) -> dict[str, float]:
+    """Seconds and peak MiB of a finished :class:`~merg3r_flow.resources.ResourceMonitor`."""
+    return {"s": round(mon.wall_time_s, 2), "peak_mib": round(mon.peak_rss_bytes / MIB, 1)}
+
+
 def colmap_worker(job_path: Path) -> None:
     """COLMAP SIFT, matching and mapping of every requested variant in this process; writes
     ``result.json`` (per stage seconds and peak MiB, per variant its model).
@@ -377,10 +382,7 @@ def colmap_worker(job_path: Path) -> None:
         tmp.replace(progress_path)
 
     def record(stage: str, mon: ResourceMonitor) -> None:
-        stages[stage] = {
-            "s": round(mon.wall_time_s, 2),
-            "peak_mib": round(mon.peak_rss_bytes / MIB, 1),
-        }
+        stages[stage] = _stage_numbers(mon)
         save()
 
     def done(stage: str, path: Path) -> bool:
@@ -597,10 +599,7 @@ def map_worker(job_path: Path) -> None:
     recorded: dict[str, dict[str, float]] = {}
 
     def record(stage: str, mon: Any) -> None:
-        recorded[stage] = {
-            "s": round(mon.wall_time_s, 2),
-            "peak_mib": round(mon.peak_rss_bytes / MIB, 1),
-        }
+        recorded[stage] = _stage_numbers(mon)
 
     entry = _colmap_map(
         Path(job["out"]),

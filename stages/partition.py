@@ -104,7 +104,7 @@ def resolved_anchors(params: PartitionParams) -> int:
 
 
 def resolved_stride(
-    params: PartitionParams, path: np.ndarray, embed_dir: Path
+    params: PartitionParams, path: np.ndarray, features: Path
 ) -> tuple[int, float | None]:
     """``params.stride``, or for ``auto`` the stride of the measured motion between path
     neighbours (sliding subsets of a path longer than one subset; 1 otherwise), and the
@@ -113,17 +113,16 @@ def resolved_stride(
     Args:
         params: the stage's resolved parameters (strategy not ``auto``).
         path: [N] image ids in pseudo-video order.
-        embed_dir: ``embed``'s directory; its features are read only when the motion is
-            measured.
+        features: ``embed``'s ``features.zarr``, read only when the motion is measured.
     """
-    from merg3r_flow.features.store import FeatureStore, features_path
+    from merg3r_flow.features.store import FeatureStore
     from merg3r_flow.partitioning.density import auto_stride, step_motion
 
     if params.stride != "auto":
         return int(params.stride), None
     if params.strategy != "sliding" or path.size <= params.subset_size:
         return 1, None
-    motion = step_motion(path, FeatureStore(features_path(embed_dir), cache=4).features).median
+    motion = step_motion(path, FeatureStore(features, cache=4).features).median
     return auto_stride(motion), motion
 
 
@@ -177,7 +176,8 @@ def run(ctx: StageContext[PartitionParams]) -> StageResult:
         )
     else:
         similarity = None
-    stride, motion = resolved_stride(params, image_ids[path], ctx.inputs.get("embed", Path()))
+    features = ctx.input_path("embed", "features")
+    stride, motion = resolved_stride(params, image_ids[path], features)
     options = PartitionOptions.model_validate(
         {**params.model_dump(), "anchors": resolved_anchors(params), "stride": stride}
     )

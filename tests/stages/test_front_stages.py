@@ -136,7 +136,8 @@ def test_partition_splits_the_groups_of_order(scene: Path, tmp_path: Path) -> No
         out.mkdir(exist_ok=True)
         given = {"subset_size": 10, "overlap": 3, "split_groups": True, "strategy": "interleave"}
         opts = PartitionParams(**{**given, **params})
-        result = run_partition(StageContext(Workspace(w), opts, out, {"order": order_dir}))
+        inputs = {"embed": w / "embed", "order": order_dir}  # the stage's upstream, order edited
+        result = run_partition(StageContext(Workspace(w), opts, out, inputs))
         members: dict[int, set[int]] = {}
         group: dict[int, int] = {}
         for row in read_table(out / "subsets.parquet", SubsetRow).to_pylist():

@@ -282,3 +282,18 @@ def test_peers_mapping_limit_keeps_a_finished_map_and_stops_a_long_one(
     unfinished = {**row, "scene": "s", "images": 12, "unfinished": True, "map_limit_s": 0.01}
     text = print_tables([unfinished])
     assert "not finished: mapping stopped after 0.01 s" in text and ">= " in text
+
+
+def test_peers_limited_mapping_that_fails_raises_with_its_log(
+    bench_path: None, tmp_path: Path
+) -> None:
+    """A mapping child that fails inside the limit (here: no database) is an error naming its
+    log, not a row that looks stopped or empty."""
+    pytest.importorskip("pycolmap")
+    from bench_peers import _colmap_map_limited
+
+    (tmp_path / "images").mkdir()
+    with pytest.raises(RuntimeError, match=r"m failed .*m\.log"):
+        _colmap_map_limited(
+            tmp_path / "out", tmp_path / "none.db", tmp_path / "images", "global", 1, "m", 600
+        )

@@ -271,3 +271,22 @@ def join_cameras(pycolmap: ModuleType, database: Path) -> int:
     finally:
         db.close()
     return moved
+
+
+def keep_verified_pairs(pycolmap: ModuleType, database: Path, min_inliers: int) -> list[str]:
+    """Forget every two-view geometry, keeping the putative matches, and return the pairs that
+    had at least ``min_inliers`` inliers, as lines ``name_a name_b`` of a COLMAP match list
+    (to verify those pairs again with other options)."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        name = {int(im.image_id): im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+        kept = []
+        for pair_id, count in zip(pair_ids, counts, strict=True):
+            if int(count) >= min_inliers:
+                a, b = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pair_id)))
+                kept.append(f"{name[a]} {name[b]}\n")
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+    return kept

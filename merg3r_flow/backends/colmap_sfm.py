@@ -68,6 +68,7 @@ from merg3r_flow.backends.colmap_db import (
     DatabaseImages,
     database_images,
     join_cameras,
+    keep_verified_pairs,
     read_verified_matches,
     split_shared_camera,
     write_feature_database,
@@ -166,6 +167,19 @@ class Options(BaseModel):
         "AUC@30) but weaker where the views are near-planar: a wall-facing subset of a "
         "2,000-frame walk kept 59 instead of 81 of 100 frames (BENCHMARKS.md, Two-view "
         "verification with one shared camera)",
+    )
+    verify_prefilter: Literal["auto", "always", "never"] = Field(
+        "auto",
+        description="with verify_shared_focal: first verify the pairs with a fundamental "
+        "matrix per pair (COLMAP's cheap test; matches that fit an essential matrix with the "
+        "shared focal length fit a fundamental matrix too), then run the shared-focal solver "
+        "on only the pairs that passed, so that pairs which do not overlap (where that solver "
+        "runs all its RANSAC trials) are dropped cheaply. auto (default): when every pair of "
+        "the subset is matched (exhaustive pairing), where such pairs are many. Verification "
+        "alone, the same verified pairs and inliers: temple_ring 0.45 s instead of 1.08, "
+        "fountain_p11 1.04 instead of 1.23, fox 35 instead of 66; a 96-frame walk subset's "
+        "1,110 retrieval pairs 40.3 s instead of 35.2, hence not there (BENCHMARKS.md, "
+        "Two-view verification with one shared camera)",
     )
     mapper: Literal["auto", "incremental", "global"] = Field(
         "auto",
@@ -454,9 +468,22 @@ class Backend:
         verification = pycolmap.TwoViewGeometryOptions()
         verification.min_num_inliers = opt.min_num_inliers
         verification.ransac.random_seed = opt.seed
-        # the shared-focal solver costs more per pair than a fundamental matrix (see the option)
-        per_pair_f = single and t > 1 and not opt.verify_shared_focal
-        if per_pair_f:
+        # the shared-focal solver costs more per pair than a fundamental matrix (see the
+        # options): one camera per image while verifying, for every pair (verify_shared_focal
+        # false) or as the first pass of verify_prefilter; the solver runs only for one
+        # shared camera without a focal prior (with one, COLMAP fits an essential matrix)
+        shared_focal = single and t > 1 and num_priors == 0
+        per_pair_f = shared_focal and not opt.verify_shared_focal
+        prefilter = (
+            shared_focal
+            and opt.verify_shared_focal
+            and (
+                opt.verify_prefilter == "always"
+                or (opt.verify_prefilter == "auto" and len(pairs) == t * (t - 1) // 2)
+            )
+        )
+        passed: list[str] = []
+        if per_pair_f or prefilter:
             split_shared_camera(pycolmap, database)
         if shared is not None and extractor != "sift":  # learned features: our LightGlue
             _match_learned(pycolmap, database, db_images, shared, pairs, extractor, device)
@@ -469,8 +496,21 @@ class Backend:
                 verification_options=verification,
                 device=pycolmap.Device.cuda if use_gpu else pycolmap.Device.cpu,
             )
-        if per_pair_f:
+        if per_pair_f or prefilter:
             join_cameras(pycolmap, database)
+        if prefilter:  # the pairs that passed, again with the shared-focal solver
+            passed = keep_verified_pairs(pycolmap, database, opt.min_num_inliers)
+            passed_path = tmp / "passed_pairs.txt"
+            passed_path.write_text("".join(passed))
+            if passed:
+                pycolmap.verify_matches(database, passed_path, options=verification)
+        verification_kind = (
+            "per-pair fundamental" if per_pair_f
+            else f"shared focal on the {len(passed):,} pairs a per-pair fundamental passed"
+            if prefilter
+            else "shared focal" if shared_focal
+            else "COLMAP's own (one camera per image or a focal prior)"
+        )  # fmt: skip
         verified = (
             read_verified_matches(pycolmap, database, db_images, opt.min_num_inliers)
             if shared is not None
@@ -593,6 +633,7 @@ class Backend:
                 "k1_max_disp_px": float(np.max(disp_px)),
                 "extract_seconds": float(extract_s),
                 "match_seconds": float(features_s - extract_s),
+                "verification": verification_kind,
                 "seconds": float(time.perf_counter() - start),
                 **dense_info,
             },

@@ -636,6 +636,34 @@ def test_room_with_a_fundamental_matrix_per_pair(room: RoomCase) -> None:
     np.testing.assert_allclose(K[:, 0, 0], K[0, 0, 0])
 
 
+def test_room_prefilter_verifies_the_same_pairs_as_the_shared_focal_solver(
+    room: RoomCase,
+) -> None:
+    """verify_prefilter (auto: on with exhaustive pairs, as here): a fundamental matrix per
+    pair first, then the shared-focal solver on the pairs that passed, gives exactly the
+    verified pairs and inliers of the solver on every pair; the orbit has pairs that do not
+    overlap, which it drops."""
+    _root, subset, _cameras, _options, pred = room
+    assert ROOM_OPTIONS.verify_prefilter == "auto"
+    assert "fundamental passed" in pred.info["verification"]
+    plain = Backend(ROOM_OPTIONS.model_copy(update={"verify_prefilter": "never"})).predict(subset)
+    assert plain.info["verification"] == "shared focal"
+    assert pred.matches is not None and plain.matches is not None
+    np.testing.assert_array_equal(pred.matches.pairs, plain.matches.pairs)
+    for ours, theirs in zip(pred.matches.matches, plain.matches.matches, strict=True):
+        np.testing.assert_array_equal(ours, theirs)
+    verified = sum(len(m) > 0 for m in pred.matches.matches)
+    assert 0 < verified < len(pred.matches.pairs)
+    np.testing.assert_array_equal(pred.registered, plain.registered)
+    # neighbouring pairs only (not every pair): auto leaves the prefilter out, always forces it
+    few = {"pairing": "window", "window": 4}
+    auto = Backend(ROOM_OPTIONS.model_copy(update=few)).predict(subset)
+    assert auto.info["verification"] == "shared focal"
+    always = ROOM_OPTIONS.model_copy(update={**few, "verify_prefilter": "always"})
+    forced = Backend(always).predict(subset)
+    assert "fundamental passed" in forced.info["verification"]
+
+
 def test_split_and_join_cameras_keep_the_features_and_the_geometry(tmp_path: Path) -> None:
     from merg3r_flow.backends.colmap_db import (
         join_cameras,

@@ -30,12 +30,15 @@ def component_labels(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    u = np.asarray(u, np.int64).reshape(-1)
-    v = np.asarray(v, np.int64).reshape(-1)
+    # integer ids in their own width (int32 keeps a graph of millions of edges at half the
+    # memory), the edge list turned into CSR before scipy adds its transpose
+    u, v = (np.asarray(a).reshape(-1) for a in (u, v))
+    u, v = (a if a.dtype.kind in "iu" else a.astype(np.int64) for a in (u, v))
     if num_nodes == 0:
         return np.zeros(0, np.int64)
-    graph = coo_matrix((np.ones(u.size), (u, v)), shape=(num_nodes, num_nodes))
+    graph = coo_matrix((np.ones(u.size), (u, v)), shape=(num_nodes, num_nodes)).tocsr()
     _, raw = connected_components(graph, directed=False)
+    del graph
     # renumber by first occurrence (smallest node) whatever scipy's own numbering
     _, first, inverse = np.unique(raw, return_index=True, return_inverse=True)
     rank = np.empty(first.size, np.int64)

@@ -98,6 +98,11 @@ class TrackParams(BaseModel):
     )
 
 
+def _index_dtype(values: np.ndarray) -> type:
+    """int32 for ids that fit in it (all but the largest collections), else int64."""
+    return np.int32 if values.size == 0 or int(values.max()) < 2**31 else np.int64
+
+
 def run(ctx: StageContext[TrackParams]) -> StageResult:
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.features.store import FeatureStore, features_path
@@ -114,14 +119,21 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     from merg3r_flow.tracks.recheck import recheck_aligned
 
     params = ctx.params
-    matches = read_table(ctx.input_path("match", "matches"), MatchRow)
+    names = ("image_a", "kp_a", "image_b", "kp_b", "score")
+    matches = read_table(ctx.input_path("match", "matches"), MatchRow, columns=names)
     num_matches = matches.num_rows
-    col = {k: column_numpy(matches.column(k)) for k in ("image_a", "kp_a", "image_b", "kp_b")}
-    score = column_numpy(matches.column("score"))
-    del matches  # the table and the match arrays are not needed past the tracks (~1 GB at
-    # N = 1,000), and the stage's peak comes later
-    graph = build_tracks(col["image_a"], col["kp_a"], col["image_b"], col["kp_b"], score)
-    del col, score
+    # each column leaves the table as it becomes a 4-byte array (image ids as int32: the
+    # 30 M matches of a 2,000-frame walk are 600 MB so, not 840 plus the copies)
+    col: dict[str, np.ndarray] = {}
+    for name in names:
+        values = column_numpy(matches.column(name))
+        dtype = np.float32 if name == "score" else _index_dtype(values)
+        col[name] = values.astype(dtype, copy=False)
+        matches = matches.drop_columns([name])
+        del values
+    del matches
+    graph = build_tracks(col["image_a"], col["kp_a"], col["image_b"], col["kp_b"], col["score"])
+    del col
     images = read_aligned(ctx.inputs["align"])
     aligned_rows = read_table(ctx.input_path("align", "cameras"), AlignedCameraRow)
     lost = {

@@ -46,6 +46,12 @@ class TrackGraph:
         return np.bincount(self.track, minlength=self.num_tracks)
 
 
+def _integers(values: np.ndarray) -> np.ndarray:
+    """``values`` as a flat integer array, in its own width when it is one already."""
+    a = np.asarray(values).reshape(-1)
+    return a if a.dtype.kind in "iu" else a.astype(np.int64)
+
+
 def connected_components(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """[num_nodes] int64 component label (the smallest node id of the component) per node.
 
@@ -66,24 +72,28 @@ def _node_ids(
     numbered in order.
 
     Returns:
-        ``(eu, ev)`` [E] int64 node ids of each edge's ends, and per node its image and
-        keypoint ([V] int64).
+        ``(eu, ev)`` [E] node ids of each edge's ends (int32 while the slots fit in it, else
+        int64), and per node its image and keypoint ([V] int64).
     """
     n_images = int(max(i0.max(), i1.max())) + 1
     top = np.zeros(n_images, np.int64)
     np.maximum.at(top, i0, k0)
     np.maximum.at(top, i1, k1)
     offset = np.concatenate([[0], np.cumsum(top + 1)])
+    # slots and node ids in int32 where they fit: E edges hold 4 bytes per end, not 8
     slot = np.int32 if offset[-1] < 2**31 else np.int64
-    s0 = (offset[i0] + k0).astype(slot)
-    s1 = (offset[i1] + k1).astype(slot)
     used = np.zeros(int(offset[-1]), bool)
-    used[s0] = True
-    used[s1] = True
-    number = np.cumsum(used, dtype=np.int64) - 1
+    ends = []
+    for images, keypoints in ((i0, k0), (i1, k1)):
+        s = offset.astype(slot)[images]
+        np.add(s, keypoints, out=s, casting="unsafe")  # fits: offset[-1] < the slot's range
+        used[s] = True
+        ends.append(s)
+    number = np.cumsum(used, dtype=slot) - 1
     slots = np.flatnonzero(used)
     node_image = np.searchsorted(offset, slots, side="right") - 1
-    return number[s0], number[s1], node_image, slots - offset[node_image]
+    eu, ev = (number[s] for s in ends)
+    return eu, ev, node_image, slots - offset[node_image]
 
 
 def _split_component(
@@ -137,12 +147,10 @@ def build_tracks(
     Returns:
         the observations of every track of two or more observations (see :class:`TrackGraph`).
     """
-    i0 = np.asarray(image0, np.int64)
-    k0 = np.asarray(keypoint0, np.int64)
-    i1 = np.asarray(image1, np.int64)
-    k1 = np.asarray(keypoint1, np.int64)
+    # integer arrays stay in their own width (int32 ids keep the edges at 4 bytes per index)
+    i0, k0, i1, k1 = (_integers(a) for a in (image0, keypoint0, image1, keypoint1))
     e = i0.size
-    w = np.ones(e) if score is None else np.asarray(score, np.float64)
+    w = np.ones(e, np.float32) if score is None else np.asarray(score, np.float32)
     if e == 0:
         z = np.zeros(0, np.int64)
         return TrackGraph(z, z, z, 0, 0, 0, 0)
@@ -154,7 +162,9 @@ def build_tracks(
     eu, ev, node_image, node_kp = _node_ids(i0, k0, i1, k1)
     del i0, k0, i1, k1
     self_loop = eu == ev
-    eu, ev, w = eu[~self_loop], ev[~self_loop], w[~self_loop]
+    if self_loop.any():
+        eu, ev, w = eu[~self_loop], ev[~self_loop], w[~self_loop]
+    del self_loop
     label = connected_components(len(node_image), eu, ev)
 
     # conflicts: a component holding two nodes of the same image

@@ -232,3 +232,30 @@ def test_node_numbering_is_the_sorted_image_keypoint_order() -> None:
     uniq, inv = np.unique(key, return_inverse=True)
     assert np.array_equal(node_image * 10_000 + node_kp, uniq)
     assert np.array_equal(np.concatenate([eu, ev]), inv.reshape(-1))
+
+
+def test_tracks_from_int32_ids_are_those_of_int64_ids() -> None:
+    """The track stage passes int32 image and keypoint ids and float32 scores (half the
+    memory of a large match table); the tracks, conflicts and dropped edges are those of the
+    same matches in int64 and float64, and the node ids stay int32 inside."""
+    from merg3r_flow.tracks.unionfind import _node_ids
+
+    rng = np.random.default_rng(3)
+    e = 4000
+    i0 = rng.integers(0, 30, e)
+    i1 = (i0 + rng.integers(1, 4, e)) % 30  # a few images apart, so conflicts arise
+    k0, k1 = rng.integers(0, 60, e), rng.integers(0, 60, e)
+    w = rng.random(e)
+    wide = build_tracks(i0, k0, i1, k1, w)
+    narrow = build_tracks(
+        i0.astype(np.int32), k0.astype(np.int32), i1.astype(np.int32), k1.astype(np.int32),
+        w.astype(np.float32),
+    )  # fmt: skip
+    assert wide.conflicting > 0 and wide.removed_edges > 0
+    for name in ("track", "image", "keypoint"):
+        np.testing.assert_array_equal(getattr(narrow, name), getattr(wide, name))
+    assert (narrow.num_tracks, narrow.conflicting, narrow.removed_edges) == (
+        wide.num_tracks, wide.conflicting, wide.removed_edges,
+    )  # fmt: skip
+    eu, ev, _image, _kp = _node_ids(*(a.astype(np.int32) for a in (i0, k0, i1, k1)))
+    assert eu.dtype == ev.dtype == np.int32

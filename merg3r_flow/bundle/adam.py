@@ -6,6 +6,11 @@ log f_known_i)^2)`` (see :mod:`merg3r_flow.bundle.losses`) over the deltas of
 their count, so per-parameter gradients stay well above Adam's epsilon however many
 observations there are); the history reports the mean.
 
+Memory: the autograd graph of the residuals holds about 200 bytes per observation, so the data
+term is evaluated and back-propagated in blocks of :data:`OBSERVATIONS_PER_BLOCK` observations
+(the gradients accumulate; one block, the whole problem, below it): the graph then stays
+bounded whatever the number of observations.
+
 History: one row every ``log_every`` steps and one after the last; row ``i`` is the state after
 ``i`` steps (row 0: the start), with the learning rate of step ``i`` (0 after the last step of a
 cosine schedule).
@@ -19,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from merg3r_flow.bundle.losses import rho, weighted_mean
+from merg3r_flow.bundle.losses import rho
 from merg3r_flow.bundle.options import BAOptions
 from merg3r_flow.bundle.params import BAParameters, Observations
 from merg3r_flow.bundle.problem import CameraState
@@ -27,6 +32,9 @@ from merg3r_flow.errors import InputError, option_hint
 
 if TYPE_CHECKING:
     import torch
+
+#: observations whose residuals one autograd graph holds at a time (about 200 MB)
+OBSERVATIONS_PER_BLOCK = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -171,13 +179,29 @@ def solve_adam(
     opt = Adam(list(params.parameters())) if params.trainable else None
     history: list[dict[str, Any]] = []
 
-    def evaluate() -> tuple[torch.Tensor, torch.Tensor]:
-        res = params.residuals()
-        s = (res * res).sum(dim=1)
-        loss = weighted_mean(rho(s, options), params.weight)
+    step_rows = OBSERVATIONS_PER_BLOCK
+    blocks = [slice(a, min(a + step_rows, m)) for a in range(0, m, step_rows)] or [slice(0, 0)]
+    total_weight = params.weight.double().sum()
+
+    def evaluate(backward: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loss, [M] squared errors), both detached; with ``backward`` the gradient of the
+        optimised sum (loss times M) is accumulated block by block on the way."""
+        parts, errors = [], []
+        for rows in blocks:
+            res = params.residuals(rows=rows)
+            s = (res * res).sum(dim=1)
+            part = (rho(s, options).double() * params.weight[rows].double()).sum() / total_weight
+            if backward:
+                (part * m).backward()
+            parts.append(part.detach())
+            errors.append(s.detach())
+        loss = torch.stack(parts).sum() if len(parts) > 1 else parts[0]
         if prior is not None:
-            loss = loss + options.prior_weight * prior_penalty(params, *prior)
-        return loss, s
+            penalty = options.prior_weight * prior_penalty(params, *prior)
+            if backward:
+                (penalty * m).backward()
+            loss = loss + penalty.detach()
+        return loss, torch.cat(errors) if len(errors) > 1 else errors[0]
 
     def log(step: int, loss: torch.Tensor, s: torch.Tensor, lr: float) -> None:
         with torch.no_grad():
@@ -201,12 +225,11 @@ def solve_adam(
     with progress_bar("bundle adjustment", total, "steps") as update:
         for step in range(total):
             lr = learning_rate(options, step)
-            loss, s = evaluate()
+            opt.zero_grad()  # type: ignore[union-attr]
+            loss, s = evaluate(backward=True)
             if step % options.log_every == 0:
                 check(step, loss)
                 log(step, loss, s, lr)
-            opt.zero_grad()  # type: ignore[union-attr]
-            (loss * m).backward()
             opt.step(lr)  # type: ignore[union-attr]
             update(step + 1, total)
     steps = options.max_iterations if opt is not None else 0

@@ -130,11 +130,15 @@ class BAParameters:
         """The trainable delta tensors (for the optimiser)."""
         return [self.deltas[name] for name in self.trainable]
 
-    def residuals(self, deltas: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """[M, 2] pixel residuals ``pi(X) - y`` of every observation.
+    def residuals(
+        self, deltas: dict[str, torch.Tensor] | None = None, rows: slice | None = None
+    ) -> torch.Tensor:
+        """[M, 2] pixel residuals ``pi(X) - y`` of every observation (of ``rows`` only: [b - a,
+        2] for ``slice(a, b)``, so that a large problem's graph is built a block at a time).
 
         Args:
             deltas: replacements for some of the current deltas (gradient checks).
+            rows: a contiguous block of observations (None: all).
         """
         import torch
 
@@ -143,15 +147,17 @@ class BAParameters:
         R = so3_exp_torch(v["rotation"]) @ self._R0  # [N, 3, 3]
         C = self._C0 + v["centre"]
         X = self._X0 + v["points"]
-        cam, g = self.camera, self.obs_group
-        x_cam = (R[cam] @ (X[self.point] - C[cam]).unsqueeze(-1)).squeeze(-1)
+        block = slice(None) if rows is None else rows
+        cam, g, point = self.camera[block], self.obs_group[block], self.point[block]
+        xy_c = self.xy_c[block]
+        x_cam = (R[cam] @ (X[point] - C[cam]).unsqueeze(-1)).squeeze(-1)
         f = self._f0 * torch.exp(v["focal"])  # [G, 1 or 2]
         fo = f[g]
         k1 = (self._k0 + v["distortion"])[g] if self.radial else None
         u, w = project_torch(x_cam, fo[:, 0], fo[:, -1], k1)
         offset = (self._f0 * v["principal"])[g]  # [M, 2]: principal-point shift, pixels
-        res_x = u + offset[:, 0] - self.xy_c[:, 0]
-        res_y = w + offset[:, 1] - self.xy_c[:, 1]
+        res_x = u + offset[:, 0] - xy_c[:, 0]
+        res_y = w + offset[:, 1] - xy_c[:, 1]
         return torch.stack((res_x, res_y), dim=1)
 
     def log_focal(self, deltas: dict[str, torch.Tensor] | None = None) -> torch.Tensor:

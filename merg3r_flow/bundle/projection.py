@@ -43,6 +43,10 @@ def project(
     return uv, z
 
 
+#: observations whose reprojection errors are computed at once (memory, not speed)
+ERROR_BLOCK = 1 << 18
+
+
 def reprojection_errors(
     cam_from_world: np.ndarray,
     K: np.ndarray,
@@ -66,17 +70,23 @@ def reprojection_errors(
     """
     m = len(obs_point)
     err = np.full(m, np.nan)
-    has = np.asarray(obs_camera) >= 0
-    if not has.any():
-        return err
-    cam = np.asarray(obs_camera)[has]
-    P = np.asarray(cam_from_world, np.float64)[cam]
-    X = np.asarray(points, np.float64)[np.asarray(obs_point)[has]]
-    x_cam = np.einsum("mij,mj->mi", P[:, :, :3], X) + P[:, :, 3]
-    uv, _z = project(x_cam, np.asarray(K)[cam], np.asarray(k1)[cam])
-    with np.errstate(invalid="ignore"):
-        e = np.linalg.norm(uv - np.asarray(obs_xy, np.float64)[has], axis=1)
-    err[has] = np.where(np.isfinite(e), e, np.inf)
+    rows_with_camera = np.flatnonzero(np.asarray(obs_camera) >= 0)
+    poses = np.asarray(cam_from_world, np.float64)
+    K, k1 = np.asarray(K, np.float64), np.asarray(k1, np.float64)
+    points, obs_xy = np.asarray(points, np.float64), np.asarray(obs_xy, np.float64)
+    # a block of observations at a time: the gathered [B, 3, 4] poses and [B, 3, 3]
+    # intrinsics are about 250 bytes per observation (1.3 GB at 5 M), each row's arithmetic
+    # the same whatever the block
+    for a in range(0, rows_with_camera.size, ERROR_BLOCK):
+        rows = rows_with_camera[a : a + ERROR_BLOCK]
+        cam = np.asarray(obs_camera)[rows]
+        P = poses[cam]
+        X = points[np.asarray(obs_point)[rows]]
+        x_cam = np.einsum("mij,mj->mi", P[:, :, :3], X) + P[:, :, 3]
+        uv, _z = project(x_cam, K[cam], k1[cam])
+        with np.errstate(invalid="ignore"):
+            e = np.linalg.norm(uv - obs_xy[rows], axis=1)
+        err[rows] = np.where(np.isfinite(e), e, np.inf)
     return err
 
 

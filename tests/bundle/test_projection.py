@@ -85,3 +85,21 @@ def test_torch_residuals_match_numpy_errors(radial: bool) -> None:
     params32 = BAParameters(state, obs, radial, set())  # float32 compute stays sub-millipixel
     res32 = params32.residuals().detach().numpy()
     assert np.abs(res32 - res).max() < 2e-3
+
+
+def test_errors_in_blocks_are_the_errors_of_one_block(monkeypatch: pytest.MonkeyPatch) -> None:
+    """reprojection_errors works a block of observations at a time (bounded memory on millions
+    of them); blocks that do not divide the count, and observations without a camera between
+    them, give bitwise the errors of one block."""
+    import merg3r_flow.bundle.projection as projection
+
+    p = synthetic_problem(6, 200, seed=2).problem
+    cam = p.obs_camera.copy()
+    cam[::7] = -1  # some observations have no camera
+    args = (p.cam_from_world, p.K, p.k1, p.points, cam, p.obs_point, p.obs_xy)
+    whole = reprojection_errors(*args)
+    monkeypatch.setattr(projection, "ERROR_BLOCK", 97)
+    assert len(cam) > 5 * 97
+    blocked = reprojection_errors(*args)
+    np.testing.assert_array_equal(blocked, whole)
+    assert np.isnan(blocked[::7]).all() and np.isfinite(np.delete(blocked, np.s_[::7])).all()

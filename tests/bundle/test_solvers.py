@@ -362,3 +362,27 @@ def test_auto_intrinsics_split_a_camera_whose_estimates_disagree() -> None:
     key = np.array([0, 0, 0, 1, 1, 1])
     wide = BAOptions(auto_focal_spread=1.0)
     assert initial_state(replace(q, camera_key=key), wide).group.tolist() == [0, 0, 0, 1, 1, 1]
+
+
+def test_adam_in_blocks_of_observations_is_adam_on_the_whole(
+    syn: SyntheticBA, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The data term evaluated and back-propagated a block of observations at a time (bounded
+    autograd memory on large problems) gives the solution and history of one block, to float
+    precision (float32 sums in another order), with the focal prior's term added once."""
+    import merg3r_flow.bundle.adam as adam
+
+    known = _known(syn, 1.1)
+    options = BAOptions(solver="adam", intrinsics_mode="prior", iterations=60)
+    whole = bundle_adjust(syn.problem, options, known)
+    monkeypatch.setattr(adam, "OBSERVATIONS_PER_BLOCK", 257)  # not a divisor of the count
+    assert len(syn.problem.obs_point) > 4 * 257
+    blocked = bundle_adjust(syn.problem, options, known)
+    np.testing.assert_allclose(
+        blocked.state.cam_from_world, whole.state.cam_from_world, rtol=0, atol=1e-5
+    )
+    np.testing.assert_allclose(blocked.state.points, whole.state.points, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(blocked.state.focal, whole.state.focal, rtol=1e-5)
+    for a, b in zip(blocked.history, whole.history, strict=True):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4)
+        assert a["median_error"] == pytest.approx(b["median_error"], rel=1e-3)

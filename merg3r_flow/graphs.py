@@ -16,6 +16,18 @@ from __future__ import annotations
 import numpy as np
 
 
+def index_dtype(largest: int) -> type:
+    """The narrowest of int32 / int64 that holds ids up to ``largest`` (int32 halves the memory
+    of the edge lists of millions of matches)."""
+    return np.int32 if largest < 2**31 else np.int64
+
+
+def integer_ids(values: np.ndarray) -> np.ndarray:
+    """``values`` as a flat integer array, kept in its own width when it is one already."""
+    a = np.asarray(values).reshape(-1)
+    return a if a.dtype.kind in "iu" else a.astype(np.int64)
+
+
 def component_labels(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """[num_nodes] int64 component label of every node of the undirected graph ``(u, v)``.
 
@@ -32,8 +44,7 @@ def component_labels(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray
 
     # integer ids in their own width (int32 keeps a graph of millions of edges at half the
     # memory), the edge list turned into CSR before scipy adds its transpose
-    u, v = (np.asarray(a).reshape(-1) for a in (u, v))
-    u, v = (a if a.dtype.kind in "iu" else a.astype(np.int64) for a in (u, v))
+    u, v = integer_ids(u), integer_ids(v)
     if num_nodes == 0:
         return np.zeros(0, np.int64)
     graph = coo_matrix((np.ones(u.size), (u, v)), shape=(num_nodes, num_nodes)).tocsr()

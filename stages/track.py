@@ -98,14 +98,10 @@ class TrackParams(BaseModel):
     )
 
 
-def _index_dtype(values: np.ndarray) -> type:
-    """int32 for ids that fit in it (all but the largest collections), else int64."""
-    return np.int32 if values.size == 0 or int(values.max()) < 2**31 else np.int64
-
-
 def run(ctx: StageContext[TrackParams]) -> StageResult:
     from merg3r_flow.catalog import image_paths
     from merg3r_flow.features.store import FeatureStore, features_path
+    from merg3r_flow.graphs import index_dtype
     from merg3r_flow.matching.depth_source import DepthSource
     from merg3r_flow.results import read_aligned
     from merg3r_flow.schemas.artifacts import AlignedCameraRow
@@ -127,7 +123,8 @@ def run(ctx: StageContext[TrackParams]) -> StageResult:
     col: dict[str, np.ndarray] = {}
     for name in names:
         values = column_numpy(matches.column(name))
-        dtype = np.float32 if name == "score" else _index_dtype(values)
+        largest = int(values.max()) if values.size else 0
+        dtype = np.float32 if name == "score" else index_dtype(largest)
         col[name] = values.astype(dtype, copy=False)
         matches = matches.drop_columns([name])
         del values

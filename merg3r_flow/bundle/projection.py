@@ -70,7 +70,8 @@ def reprojection_errors(
     """
     m = len(obs_point)
     err = np.full(m, np.nan)
-    rows_with_camera = np.flatnonzero(np.asarray(obs_camera) >= 0)
+    obs_camera, obs_point = np.asarray(obs_camera), np.asarray(obs_point)
+    rows_with_camera = np.flatnonzero(obs_camera >= 0)
     poses = np.asarray(cam_from_world, np.float64)
     K, k1 = np.asarray(K, np.float64), np.asarray(k1, np.float64)
     points, obs_xy = np.asarray(points, np.float64), np.asarray(obs_xy, np.float64)
@@ -79,9 +80,9 @@ def reprojection_errors(
     # the same whatever the block
     for a in range(0, rows_with_camera.size, ERROR_BLOCK):
         rows = rows_with_camera[a : a + ERROR_BLOCK]
-        cam = np.asarray(obs_camera)[rows]
+        cam = obs_camera[rows]
         P = poses[cam]
-        X = points[np.asarray(obs_point)[rows]]
+        X = points[obs_point[rows]]
         x_cam = np.einsum("mij,mj->mi", P[:, :, :3], X) + P[:, :, 3]
         uv, _z = project(x_cam, K[cam], k1[cam])
         with np.errstate(invalid="ignore"):

@@ -15,7 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from merg3r_flow.graphs import UnionFind, component_labels, smallest_member
+from merg3r_flow.graphs import (
+    UnionFind,
+    component_labels,
+    index_dtype,
+    integer_ids,
+    smallest_member,
+)
 
 
 @dataclass(frozen=True)
@@ -44,12 +50,6 @@ class TrackGraph:
     def lengths(self) -> np.ndarray:
         """[L] observations per track."""
         return np.bincount(self.track, minlength=self.num_tracks)
-
-
-def _integers(values: np.ndarray) -> np.ndarray:
-    """``values`` as a flat integer array, in its own width when it is one already."""
-    a = np.asarray(values).reshape(-1)
-    return a if a.dtype.kind in "iu" else a.astype(np.int64)
 
 
 def connected_components(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -81,11 +81,12 @@ def _node_ids(
     np.maximum.at(top, i1, k1)
     offset = np.concatenate([[0], np.cumsum(top + 1)])
     # slots and node ids in int32 where they fit: E edges hold 4 bytes per end, not 8
-    slot = np.int32 if offset[-1] < 2**31 else np.int64
+    slot = index_dtype(int(offset[-1]))
+    slot_offset = offset.astype(slot)
     used = np.zeros(int(offset[-1]), bool)
     ends = []
     for images, keypoints in ((i0, k0), (i1, k1)):
-        s = offset.astype(slot)[images]
+        s = slot_offset[images]
         np.add(s, keypoints, out=s, casting="unsafe")  # fits: offset[-1] < the slot's range
         used[s] = True
         ends.append(s)
@@ -148,7 +149,7 @@ def build_tracks(
         the observations of every track of two or more observations (see :class:`TrackGraph`).
     """
     # integer arrays stay in their own width (int32 ids keep the edges at 4 bytes per index)
-    i0, k0, i1, k1 = (_integers(a) for a in (image0, keypoint0, image1, keypoint1))
+    i0, k0, i1, k1 = (integer_ids(a) for a in (image0, keypoint0, image1, keypoint1))
     e = i0.size
     w = np.ones(e, np.float32) if score is None else np.asarray(score, np.float32)
     if e == 0:

@@ -70,3 +70,14 @@ def test_union_find_path_compression() -> None:
         uf.union(a, a + 1)  # a chain 0 -> 1 -> 2 -> 3 -> 4
     assert uf.find(0) == 4
     assert uf.parent == [4, 4, 4, 4, 4]
+
+
+def test_index_dtype_and_integer_ids() -> None:
+    from merg3r_flow.graphs import index_dtype, integer_ids
+
+    assert index_dtype(0) is np.int32 and index_dtype(2**31 - 1) is np.int32
+    assert index_dtype(2**31) is np.int64
+    narrow = np.array([[1, 2], [3, 4]], np.int32)
+    assert integer_ids(narrow).dtype == np.int32 and integer_ids(narrow).shape == (4,)
+    assert integer_ids(np.array([1.0, 2.0])).dtype == np.int64
+    assert integer_ids([5, 6]).tolist() == [5, 6]

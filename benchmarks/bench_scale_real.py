@@ -35,6 +35,14 @@ Usage:
 Prints tables, writes JSON (default ``benchmarks/results/bench_scale_real.json``) and, per
 scene with at least two sizes, log-log plots next to it (``<out stem>_<scene>_time.png`` and
 ``_memory.png``, one line per stage and a line of slope 1).
+
+Sizes measured in different sittings or commits, each in its own results file, are tabulated
+and plotted together without running anything:
+
+    .venv/bin/python benchmarks/bench_scale_real.py --report A.json B.json --out C.json
+
+(the complete rows of every file, a later file's row replacing an earlier one of the same scene
+and size; each row keeps the file it came from in ``source``).
 """
 
 from __future__ import annotations
@@ -213,6 +221,22 @@ def accuracy_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def merged_rows(paths: list[Path]) -> list[dict[str, Any]]:
+    """The complete rows of the results files ``paths``, one per ``spec`` (scene, N, size): a
+    later file's row replaces an earlier one's. Each row gets ``source``, its file's name."""
+    by_spec: dict[str, dict[str, Any]] = {}
+    for path in paths:
+        try:
+            rows = json.loads(path.read_text())["rows"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            message = f"--report {path}: not a bench_scale_real results file ({exc})"
+            raise SystemExit(message) from None
+        for row in rows:
+            if row.get("complete"):
+                by_spec[row["spec"]] = {**row, "source": path.name}
+    return sorted(by_spec.values(), key=lambda r: (r["scene"], r["n"]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="house:60 and house:120 at 320x240")
@@ -234,7 +258,22 @@ def main() -> None:
         help="scenes, workspaces and COLMAP databases (kept: a rerun resumes from them)",
     )
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--report",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="only tabulate and plot the complete rows of these results files (into --out)",
+    )
     args = parser.parse_args()
+    if args.report:
+        rows = merged_rows(args.report)
+        for r in rows:
+            print(f"{r['spec']}: {r['source']}")
+        text = report(rows, args.out)
+        write_results(args.out, args, rows=rows, table=text)
+        print(f"wrote {args.out}")
+        return
     scenes = args.scenes or (QUICK_SCENES if args.quick else DEFAULT_SCENES)
     size = args.size or ("320x240" if args.quick else "640x480")
     args.root.mkdir(parents=True, exist_ok=True)

@@ -91,6 +91,31 @@ def test_scale_real_slopes(bench_path: None) -> None:
     assert slopes([row(1000, 1.0)]) == {}
 
 
+def test_scale_real_report_merges_the_complete_rows_of_several_sittings(
+    bench_path: None, tmp_path: Path
+) -> None:
+    from bench_scale_real import merged_rows
+
+    def write(name: str, *rows: dict) -> Path:
+        path = tmp_path / name
+        path.write_text(json.dumps({"rows": list(rows)}))
+        return path
+
+    def row(spec: str, n: int, complete: bool, total: float) -> dict:
+        return {"spec": spec, "scene": "house", "n": n, "complete": complete, "total_s": total}
+
+    a = write("a.json", row("house:2000@x", 2000, True, 1.0), row("house:500@x", 500, True, 5))
+    b = write("b.json", row("house:2000@x", 2000, True, 2.0), row("house:5000@x", 5000, False, 9))
+    got = merged_rows([a, b])
+    assert [(r["n"], r["total_s"], r["source"]) for r in got] == [
+        (500, 5, "a.json"),
+        (2000, 2.0, "b.json"),  # the later file's row; the unfinished 5,000 left out
+    ]
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(SystemExit, match=r"bad\.json: not a bench_scale_real results file"):
+        merged_rows([tmp_path / "bad.json"])
+
+
 def test_peers_table_divides_by_the_bound_without_colmap_global(
     bench_path: None, capsys: pytest.CaptureFixture[str]
 ) -> None:

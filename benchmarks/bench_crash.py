@@ -61,8 +61,9 @@ CRASH_ENV = "MERG3R_CRASH_AT"
 
 # Runs the CLI with os.replace wrapped: SIGKILL itself right before or right after publishing
 # a path (relative to the workspace) that matches the glob in $MERG3R_CRASH_AT ("before:GLOB",
-# "after:GLOB"), or SIGSTOP itself right before it ("stop:GLOB", for tests that need a run
-# held in the middle of a stage; SIGCONT resumes it).
+# "after:GLOB"), SIGSTOP itself right before it ("stop:GLOB", for tests that need a run
+# held in the middle of a stage; SIGCONT resumes it), or send itself SIGINT there and swallow the
+# KeyboardInterrupt, as a library's callback or a finalizer may ("swallow:GLOB").
 _INJECT = r"""
 import fnmatch, os, signal, sys
 spec = os.environ.get("MERG3R_CRASH_AT", "")
@@ -76,6 +77,11 @@ def _replace(src, dst, *a, **k):
         os.kill(os.getpid(), signal.SIGKILL)
     if hit and when == "stop":
         os.kill(os.getpid(), signal.SIGSTOP)
+    if hit and when == "swallow":
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            pass
     _real(src, dst, *a, **k)
     if hit and when == "after":
         os.kill(os.getpid(), signal.SIGKILL)

@@ -28,6 +28,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from merg3r_flow import interrupts
 from merg3r_flow.config import params_dict
 from merg3r_flow.errors import StageError, UserError
 from merg3r_flow.hashing import hash_json
@@ -243,6 +244,7 @@ def run_fanned(
                     for u in todo
                 }
                 for fut in as_completed(futures):
+                    interrupts.check()
                     u = futures[fut]
                     try:
                         fut.result()
@@ -253,6 +255,7 @@ def run_fanned(
         else:
             device = devices[0] if devices else None
             for u in todo:
+                interrupts.check()  # one swallowed inside the last unit stops here
                 try:
                     _run_one(
                         str(ws.root),

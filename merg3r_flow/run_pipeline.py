@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from merg3r_flow import interrupts
 from merg3r_flow.config import deep_merge, did_you_mean
 from merg3r_flow.devices import device_kind
 from merg3r_flow.errors import ConfigError
@@ -139,6 +140,7 @@ def run_pipeline(
         log(line)
     reports = []
     for name in names:
+        interrupts.check()  # a Ctrl-C that the last stage's libraries swallowed stops here
         spec = pipeline.get(name)
         try:
             outcome = run_stage(

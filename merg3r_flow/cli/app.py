@@ -20,7 +20,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from merg3r_flow import __version__
+from merg3r_flow import __version__, interrupts
 from merg3r_flow.cli.console import console, err_console, print_outcome
 from merg3r_flow.cli.eval import eval_command
 from merg3r_flow.cli.inspect_cmds import register as register_inspect_commands
@@ -144,6 +144,15 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
 
 def _run_cli(app: typer.Typer, argv: list[str] | None) -> int:
     _state["verbose"] = False
+    interrupts.reset()
+    code = _run_app(app, argv)
+    if code == 0 and interrupts.received():  # a KeyboardInterrupt that something swallowed
+        err_console.print(INTERRUPTED)
+        return 130
+    return code
+
+
+def _run_app(app: typer.Typer, argv: list[str] | None) -> int:
     try:
         # typer turns Ctrl-C inside a command into a returned 130 (not an exception)
         returned = app(args=argv, prog_name="merg3r", standalone_mode=False)
@@ -186,16 +195,10 @@ INTERRUPTED = (
 )
 
 
-def _terminate(signum: int, _frame: object) -> None:
-    """SIGTERM (SLURM's time limit, ``kill``) ends the run like Ctrl-C: atomic writes roll
-    back, the exit code is 130."""
-    raise KeyboardInterrupt
-
-
 class _KeepTerminateHandler(importlib.abc.MetaPathFinder):
     """pycolmap's glog installs its own SIGTERM handler when pycolmap is imported (it prints a
-    C stack and kills the process); this finder re-registers :func:`_terminate` right after that
-    import, without importing pycolmap up front (a quarter second for every command)."""
+    C stack and kills the process); this finder re-registers :func:`interrupts.on_signal` right
+    after that import, without importing pycolmap up front (a quarter second for every command)."""
 
     def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
         if name != "pycolmap":
@@ -212,15 +215,16 @@ class _KeepTerminateHandler(importlib.abc.MetaPathFinder):
 
             run(module)
             if threading.current_thread() is threading.main_thread():  # the only one allowed
-                signal.signal(signal.SIGTERM, _terminate)
+                signal.signal(signal.SIGTERM, interrupts.on_signal)
 
         loader.exec_module = exec_module
         return spec
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM behaves like Ctrl-C for the rest of the process, pycolmap or not."""
-    signal.signal(signal.SIGTERM, _terminate)
+    """SIGTERM behaves like Ctrl-C for the rest of the process, pycolmap or not, and both are
+    recorded when they arrive (:mod:`merg3r_flow.interrupts`)."""
+    interrupts.install()
     if "pycolmap" not in sys.modules and not any(
         isinstance(f, _KeepTerminateHandler) for f in sys.meta_path
     ):

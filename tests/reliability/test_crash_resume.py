@@ -180,3 +180,24 @@ def test_rerun_removes_temporaries_whose_pid_is_alive(
     assert not any(path.exists() for path in stale)
     assert bc.leftovers(ws) == []
     assert bc.compare_outputs(ws, reference) == []
+
+
+def test_an_interrupt_that_a_library_swallows_still_stops_the_run(
+    scene: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A Ctrl-C whose KeyboardInterrupt is swallowed (here inside embed, right before its
+    catalog is published, as a library callback or a finalizer may): embed finishes whole, the
+    run stops before the next stage with exit code 130 and its one line, and the rerun goes on
+    from there."""
+    images, reference = scene
+    ws = tmp_path / "w"
+    code, err = bc.finish(bc.start(images, ws, "swallow:embed/catalog.parquet"))
+    assert code == 130, err
+    assert "interrupted: " in err and "Traceback" not in err
+    assert bc.check_consistent(ws) == []
+    done = bc.snapshot(ws)
+    assert "embed" in done and "order" not in done
+    code, err, _wall = bc.run_to_end(images, ws)
+    assert code == 0, err
+    assert bc.check_resumed(done, bc.snapshot(ws)) == []
+    assert bc.compare_outputs(ws, reference) == []
